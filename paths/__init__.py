@@ -1,0 +1,1 @@
+"""Reference paths: shapes, arc-length resampling, waypoint files, and path kinematics."""

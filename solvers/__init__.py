@@ -1,0 +1,49 @@
+"""Trajectory-tracking solvers for differential-drive robots: models, the tracking problem,
+per-waypoint LQR, TVLQR and iLQR/DDP. Knows nothing of the GUI or of config files."""
+
+from .ilqr import ILQROptions, IterationInfo, forward_pass, ilqr, initial_controls
+from .lqr import LQRUndefinedError, dare_gain, linearize, per_waypoint_gains, per_waypoint_lqr, tvlqr
+from .models import MODELS, POSE, DiffDrive7, Model, Unicycle3, get_model
+from .problem import (
+    ControllerResult,
+    Plant,
+    ProblemError,
+    TrackingProblem,
+    closed_loop,
+    cost_gradient,
+    rollout,
+    tracking_metrics,
+    wrap_angle,
+)
+from .riccati import BackwardPass, backward_pass
+
+__all__ = [
+    "MODELS",
+    "POSE",
+    "BackwardPass",
+    "ControllerResult",
+    "DiffDrive7",
+    "ILQROptions",
+    "IterationInfo",
+    "LQRUndefinedError",
+    "Model",
+    "Plant",
+    "ProblemError",
+    "TrackingProblem",
+    "Unicycle3",
+    "backward_pass",
+    "closed_loop",
+    "cost_gradient",
+    "dare_gain",
+    "forward_pass",
+    "get_model",
+    "ilqr",
+    "initial_controls",
+    "linearize",
+    "per_waypoint_gains",
+    "per_waypoint_lqr",
+    "rollout",
+    "tracking_metrics",
+    "tvlqr",
+    "wrap_angle",
+]

@@ -1,0 +1,221 @@
+"""iLQR and DDP for the tracking problem.
+
+Each iteration: linearize along the current rollout (vectorized over the horizon), one
+backward pass for `k, K`, then a forward pass that tries all line-search step sizes at once
+(one batched rollout) and accepts the lowest-cost step whose actual reduction is at least
+`armijo` times the expected one. The Levenberg-Marquardt term `mu` on `Quu` becomes bolder
+(smaller) after an accepted step and more careful (larger) after a rejected one (Tassa,
+Erez & Todorov 2012); past `mu_max` the solve has failed.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from .lqr import LQRUndefinedError, linearize, per_waypoint_lqr, tvlqr
+from .problem import ControllerResult, Plant, TrackingProblem, evaluate_controller, rollout
+from .riccati import backward_pass
+
+
+@dataclass(frozen=True)
+class ILQROptions:
+    """Stopping rules, line search and regularization schedule.
+
+    `tolerance`: stop when the relative cost change of an accepted step is below it.
+    `gradient_tolerance`: stop when `max |dJ/dU|` is below it. `ddp`: add the second-order
+    dynamics terms. `init`: `"best"` (the better of nominal and LQR), `"nominal"` (`U = ur`)
+    or `"lqr"` (the LQR closed-loop controls); a given `U_init` overrides it.
+    """
+
+    tolerance: float = 1e-6
+    gradient_tolerance: float = 1e-6
+    max_iterations: int = 200
+    ddp: bool = False
+    init: str = "best"
+    step_sizes: tuple[float, ...] = tuple(0.5**i for i in range(10))
+    armijo: float = 1e-4
+    mu_init: float = 0.0
+    mu_min: float = 1e-6
+    mu_max: float = 1e10
+    mu_factor: float = 2.0
+
+
+@dataclass(frozen=True)
+class IterationInfo:
+    """Passed to the callback after every iteration."""
+
+    iteration: int
+    cost: float
+    gradient_norm: float
+    step_size: float  # 0 when the step was rejected
+    mu: float
+    U: np.ndarray  # current controls (N-1, m); do not modify
+
+
+Callback = Callable[[IterationInfo], object]
+"""Returning the string "stop" ends the solve with the best iterate so far."""
+
+INITS = ("best", "nominal", "lqr")
+ROUNDOFF = 10 * np.finfo(float).eps  # relative cost changes below this cannot be measured
+
+
+def initial_controls(
+    problem: TrackingProblem, init: str, lqr: ControllerResult | None = None
+) -> tuple[np.ndarray, str]:
+    """The initial controls `(N-1, m)` for `init` and the name of the start used.
+
+    `"lqr"` uses the closed-loop controls of `lqr` (computed with the per-waypoint LQR, or
+    TVLQR where that is undefined, when not given); `"best"` the lower-cost of both.
+    """
+    if init not in INITS:
+        raise ValueError(f"ilqr.init: unknown initial guess {init!r}; allowed: {', '.join(INITS)}")
+    nominal = np.array(problem.ur)
+    if init == "nominal":
+        return nominal, "nominal"
+    if lqr is None:
+        try:
+            lqr = per_waypoint_lqr(problem)
+        except LQRUndefinedError:
+            lqr = tvlqr(problem)
+    if init == "lqr":
+        return np.array(lqr.controls), "lqr"
+    nominal_cost = problem.cost(rollout(problem, nominal), nominal)
+    if lqr.cost <= nominal_cost:
+        return np.array(lqr.controls), "lqr"
+    return nominal, "nominal"
+
+
+def forward_pass(
+    problem: TrackingProblem, X: np.ndarray, U: np.ndarray, k: np.ndarray, K: np.ndarray, alphas: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rollouts of `u = U + alpha k + K (x - X)` for every step size at once.
+
+    `alphas: (L,)` -> states `(L, N, n)`, controls `(L, N-1, m)` and costs `(L,)` (inf where
+    the rollout is not finite).
+    """
+    L, N = alphas.shape[0], X.shape[0]
+    Xs = np.empty((L, N, X.shape[1]))
+    Us = np.empty((L, N - 1, U.shape[1]))
+    x = np.broadcast_to(problem.x0, (L, X.shape[1])).copy()
+    alpha_col = alphas[:, None]
+    with np.errstate(all="ignore"):
+        for i in range(N - 1):
+            Xs[:, i] = x
+            u = U[i] + alpha_col * k[i] + (x - X[i]) @ K[i].T
+            Us[:, i] = u
+            x = problem.step(x, u)
+        Xs[:, -1] = x
+        costs = problem.cost(Xs, Us)
+    costs = np.where(np.isfinite(costs), costs, np.inf)
+    return Xs, Us, costs
+
+
+def ilqr(
+    problem: TrackingProblem,
+    U_init: np.ndarray | None = None,
+    options: ILQROptions = ILQROptions(),
+    callback: Callback | None = None,
+    lqr: ControllerResult | None = None,
+    plant: Plant | None = None,
+) -> ControllerResult:
+    """Optimize the controls from `U_init: (N-1, m)` (or `options.init`), then close the loop
+    of the optimal plan with its final TVLQR gains on the plant.
+
+    `info` holds `init` (the start used), `gradient_norm` (`max |dJ/dU|` at the plan), `mu`
+    and `reason` (why it stopped).
+    """
+    start = time.perf_counter()
+    if U_init is None:
+        U, init_name = initial_controls(problem, options.init, lqr)
+    else:
+        U, init_name = np.array(U_init, dtype=float), "given"
+        if U.shape != problem.ur.shape or not np.all(np.isfinite(U)):
+            raise ValueError(f"U_init: expected finite values of shape {problem.ur.shape}, got {U.shape}")
+    X = rollout(problem, U)
+    J = float(problem.cost(X, U))
+    if not np.isfinite(J):
+        raise ValueError("U_init: the initial rollout is not finite")
+    alphas = np.array(options.step_sizes)
+    model, dt = problem.model, problem.dt
+    mu, delta = options.mu_init, 1.0
+    history = [J]
+    status, reason, gradient_norm = "max_iterations", "reached max_iterations", np.inf
+    iterations = 0
+    bp = None
+    while True:
+        A, B = linearize(problem, X, U)
+        hessians = model.hessians(X[:-1], U, dt) if options.ddp else None
+        bp = backward_pass(problem, X, U, A, B, mu, hessians)
+        while bp is None:  # Quu not positive definite: more careful
+            delta = max(options.mu_factor, delta * options.mu_factor)
+            mu = max(options.mu_min, mu * delta)
+            if mu > options.mu_max:
+                break
+            bp = backward_pass(problem, X, U, A, B, mu, hessians)
+        if bp is None:
+            status, reason = "failed", f"regularization exceeded mu_max={options.mu_max:g} (Quu not positive definite)"
+            break
+        gradient_norm = float(np.abs(bp.gradient).max())
+        if gradient_norm < options.gradient_tolerance:
+            status, reason = "converged", f"gradient {gradient_norm:.2e} < {options.gradient_tolerance:g}"
+            break
+        if iterations >= options.max_iterations:
+            break
+        iterations += 1
+        Xs, Us, costs = forward_pass(problem, X, U, bp.k, bp.K, alphas)
+        with np.errstate(all="ignore"):
+            reduction = np.where(np.isfinite(costs), -problem.cost_change(X, U, Xs, Us), -np.inf)
+        expected = -(alphas * bp.dV[0] + alphas**2 * bp.dV[1])
+        accepted = (reduction > 0.0) & (reduction >= options.armijo * np.maximum(expected, 0.0))
+        step_size = 0.0
+        if accepted.any():
+            best = int(np.argmax(np.where(accepted, reduction, -np.inf)))
+            step_size = float(alphas[best])
+            J_old, J = J, J - float(reduction[best])
+            X, U = Xs[best], Us[best]
+            history.append(J)
+            delta = min(1.0 / options.mu_factor, delta / options.mu_factor)
+            mu = mu * delta if mu * delta >= options.mu_min else 0.0
+            relative_change = (J_old - J) / max(abs(J_old), 1e-300)
+        elif expected[0] <= ROUNDOFF * abs(J):
+            status, reason = "converged", f"expected cost change {expected[0]:.1e} below round-off"
+            break
+        else:
+            delta = max(options.mu_factor, delta * options.mu_factor)
+            mu = max(options.mu_min, mu * delta)
+            relative_change = np.inf
+        if callback is not None:
+            info = IterationInfo(iterations, J, gradient_norm, step_size, mu, U)
+            if callback(info) == "stop":
+                status, reason = "stopped", "stopped by callback"
+                break
+        if relative_change < options.tolerance:
+            status, reason = "converged", f"relative cost change {relative_change:.2e} < {options.tolerance:g}"
+            break
+        if mu > options.mu_max:
+            status, reason = "failed", f"no descent step found up to mu_max={options.mu_max:g}"
+            break
+    # Feedback for the final plan: the Gauss-Newton (TVLQR) gains along it.
+    A, B = linearize(problem, X, U)
+    final = backward_pass(problem, X, U, A, B)
+    if final is not None:
+        gradient_norm = float(np.abs(final.gradient).max())
+    gains = final.K if final is not None else np.zeros((U.shape[0], U.shape[1], X.shape[1]))
+    elapsed = time.perf_counter() - start
+    return evaluate_controller(
+        problem,
+        "ilqr",
+        X,
+        U,
+        gains,
+        plant,
+        status=status,
+        iterations=iterations,
+        cost_history=history,
+        solve_time_s=elapsed,
+        info={"init": init_name, "gradient_norm": gradient_norm, "mu": mu, "reason": reason, "ddp": options.ddp},
+    )

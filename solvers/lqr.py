@@ -1,0 +1,119 @@
+"""LQR controllers on the linearized reference: per-waypoint (the paper's) and TVLQR."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.linalg
+
+from .problem import ControllerResult, Plant, ProblemError, TrackingProblem, evaluate_controller
+from .riccati import backward_pass
+
+STABLE_RADIUS = 1.0 - 1e-9  # a closed loop at or above this spectral radius is not stabilizing
+
+
+class LQRUndefinedError(ProblemError):
+    """The per-waypoint DARE has a stabilizing solution at no knot at all."""
+
+
+def linearize(problem: TrackingProblem, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`A: (N-1, n, n)`, `B: (N-1, n, m)` of the model at `X[:-1]: (N-1, n)`, `U: (N-1, m)`."""
+    return problem.model.jacobians(X[: U.shape[0]], U, problem.dt)
+
+
+def dare_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Infinite-horizon discrete LQR gain `K: (m, n)` (`u = -K x`) from scipy's DARE.
+
+    Raises `np.linalg.LinAlgError` when there is no stabilizing solution, including the case
+    where scipy returns a finite solution whose closed loop `A - B K` is not stable.
+    """
+    try:
+        S = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise np.linalg.LinAlgError(f"DARE has no solution ({exc})") from None
+    if not np.all(np.isfinite(S)):
+        raise np.linalg.LinAlgError("DARE solution is not finite")
+    K = np.linalg.solve(R + B.T @ S @ B, B.T @ S @ A)
+    radius = np.abs(np.linalg.eigvals(A - B @ K)).max()
+    if not radius < STABLE_RADIUS:
+        raise np.linalg.LinAlgError(f"closed loop not stable (spectral radius {radius:.6f})")
+    return K
+
+
+def per_waypoint_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, dict[int, str]]:
+    """`K: (N, m, n)` with `K[k] = dare_gain(A[k], B[k], Q, R)`, and the knots where that is
+    undefined with the reason.
+
+    Fallback at an undefined knot: the gain of the nearest earlier defined knot (the robot
+    keeps the gain it had), or of the first defined knot before any. Raises
+    `LQRUndefinedError` when no knot is defined.
+    """
+    N, n, m = B.shape
+    K = np.empty((N, m, n))
+    undefined: dict[int, str] = {}
+    for k in range(N):
+        try:
+            K[k] = dare_gain(A[k], B[k], Q, R)
+        except np.linalg.LinAlgError as exc:
+            undefined[k] = str(exc)
+    if len(undefined) == N:
+        raise LQRUndefinedError(
+            "Q",
+            f"per-waypoint LQR is undefined at every knot ({undefined[0]}): the DARE needs every "
+            "state mode to be stabilizable and seen by Q; a zero weight on x or y, or a reference "
+            "that never moves, makes it undefined. Use TVLQR or raise the x/y weights.",
+        )
+    defined = np.array(sorted(set(range(N)) - set(undefined)))
+    for k in undefined:
+        earlier = defined[defined < k]
+        K[k] = K[earlier[-1] if earlier.size else defined[0]]
+    return K, undefined
+
+
+def per_waypoint_lqr(problem: TrackingProblem, plant: Plant | None = None) -> ControllerResult:
+    """The paper's controller: at each knot the DARE gain of the model linearized at
+    `(r_k, ur_k)`, law `u_k = ur_k - K_k (x_k - r_k)`.
+
+    `info["undefined_knots"]` lists the knots where the DARE had no stabilizing solution and
+    the held gain was used instead (`info["undefined_reasons"]` says why).
+    """
+    start = time.perf_counter()
+    A, B = linearize(problem, problem.r, problem.ur)
+    K, undefined = per_waypoint_gains(A, B, problem.Q, problem.R)
+    elapsed = time.perf_counter() - start
+    return evaluate_controller(
+        problem,
+        "lqr",
+        problem.r,
+        problem.ur,
+        -K,
+        plant,
+        solve_time_s=elapsed,
+        info={
+            "mode": "per_waypoint",
+            "undefined_knots": sorted(undefined),
+            "undefined_reasons": undefined,
+            "fallback": "hold_previous_gain" if undefined else None,
+        },
+    )
+
+
+def tvlqr_gains(problem: TrackingProblem) -> np.ndarray:
+    """Finite-horizon time-varying LQR gains `(N-1, m, n)` (`u = ur - K dx` convention flipped:
+    the returned gains enter as `u_k = ur_k + G_k dx_k`) along the reference."""
+    A, B = linearize(problem, problem.r, problem.ur)
+    bp = backward_pass(problem, problem.r, problem.ur, A, B)
+    assert bp is not None, "R is positive definite, so Quu is"
+    return bp.K
+
+
+def tvlqr(problem: TrackingProblem, plant: Plant | None = None) -> ControllerResult:
+    """Finite-horizon LQR on the linearized reference (the Riccati recursion backwards with
+    the problem's Q, R and Qf), law `u_k = ur_k + G_k (x_k - r_k)`."""
+    start = time.perf_counter()
+    G = tvlqr_gains(problem)
+    elapsed = time.perf_counter() - start
+    return evaluate_controller(
+        problem, "tvlqr", problem.r, problem.ur, G, plant, solve_time_s=elapsed, info={"mode": "tvlqr"}
+    )

@@ -1,0 +1,245 @@
+"""The tracking problem that feeds every solver, its cost, and the closed-loop rollout.
+
+    J = sum_{k=0}^{N-2} [ 1/2 (x_k - r_k)' Q (x_k - r_k) + 1/2 (u_k - ur_k)' R (u_k - ur_k) ]
+        + 1/2 (x_{N-1} - r_{N-1})' Qf (x_{N-1} - r_{N-1})
+
+Knots `x_0..x_{N-1}`, controls `u_0..u_{N-2}`. Angles are plain differences: references are
+unwrapped and so are rolled-out states.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .models import Model
+
+Plant = Callable[[np.ndarray, np.ndarray], np.ndarray]
+"""A plant maps the state `(n,)` and the applied control `(m,)` to the next state `(n,)`."""
+
+
+class ProblemError(ValueError):
+    """Invalid input to a solver; `field` names the offending argument."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(f"{field}: {message}")
+        self.field = field
+
+
+def _array(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ProblemError(name, f"not a numeric array ({exc})") from None
+    if arr.shape != shape:
+        raise ProblemError(name, f"expected shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ProblemError(name, "contains NaN or infinite values")
+    return arr
+
+
+def _weight(name: str, value, size: int, positive_definite: bool) -> np.ndarray:
+    W = _array(name, value, (size, size))
+    if not np.allclose(W, W.T, rtol=0.0, atol=1e-12 * max(1.0, np.abs(W).max())):
+        raise ProblemError(name, "must be symmetric")
+    lowest = np.linalg.eigvalsh(W).min()
+    if positive_definite and lowest <= 0.0:
+        raise ProblemError(name, f"must be positive definite (smallest eigenvalue {lowest:.3g})")
+    if lowest < -1e-12 * max(1.0, np.abs(W).max()):
+        raise ProblemError(name, f"must be positive semidefinite (smallest eigenvalue {lowest:.3g})")
+    return W
+
+
+@dataclass(frozen=True)
+class TrackingProblem:
+    """Model, time step and the tracking cost: everything a solver needs.
+
+    `dt`: s; `r: (N, n)` reference states; `ur: (N-1, m)` reference controls;
+    `Q, Qf: (n, n)` positive semidefinite; `R: (m, m)` positive definite; `x0: (n,)`.
+    Construction validates shapes and values and raises `ProblemError` naming the argument.
+    """
+
+    model: Model
+    dt: float
+    r: np.ndarray
+    ur: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    Qf: np.ndarray
+    x0: np.ndarray
+
+    def __post_init__(self):
+        n, m = self.model.n, self.model.m
+        dt = float(self.dt)
+        if not (np.isfinite(dt) and dt > 0.0):
+            raise ProblemError("dt", f"must be a positive finite time step in s, got {self.dt!r}")
+        try:
+            N = len(self.r)
+        except TypeError:
+            N = 0
+        if N < 2:
+            raise ProblemError("r", f"expected shape (N, {n}) with N >= 2, got {np.shape(self.r)}")
+        fields = {
+            "dt": dt,
+            "r": _array("r", self.r, (N, n)),
+            "ur": _array("ur", self.ur, (N - 1, m)),
+            "Q": _weight("Q", self.Q, n, positive_definite=False),
+            "R": _weight("R", self.R, m, positive_definite=True),
+            "Qf": _weight("Qf", self.Qf, n, positive_definite=False),
+            "x0": _array("x0", self.x0, (n,)),
+        }
+        for name, value in fields.items():
+            if isinstance(value, np.ndarray):
+                value.flags.writeable = False
+            object.__setattr__(self, name, value)
+
+    @property
+    def N(self) -> int:
+        """Number of knots."""
+        return self.r.shape[0]
+
+    def step(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """The model's next states at this problem's `dt`. `X: (..., n)`, `U: (..., m)`."""
+        return self.model.step(X, U, self.dt)
+
+    def cost(self, X: np.ndarray, U: np.ndarray) -> np.ndarray | float:
+        """J of `X: (..., N, n)`, `U: (..., N-1, m)`; batched over leading axes."""
+        dX, dU = X - self.r, U - self.ur
+        stage = np.einsum("...ki,ij,...kj->...", dX[..., :-1, :], self.Q, dX[..., :-1, :])
+        stage = stage + np.einsum("...ki,ij,...kj->...", dU, self.R, dU)
+        terminal = np.einsum("...i,ij,...j->...", dX[..., -1, :], self.Qf, dX[..., -1, :])
+        return 0.5 * (stage + terminal)
+
+    def cost_change(self, X: np.ndarray, U: np.ndarray, X_new: np.ndarray, U_new: np.ndarray) -> np.ndarray | float:
+        """`J(X_new, U_new) - J(X, U)`, accurate even when the change is far below J's
+        round-off (summed term by term as `(a - b)' W (a + b - 2 ref)`). `X_new: (..., N, n)`."""
+        dX, sX = X_new - X, X_new + X - 2.0 * self.r
+        dU, sU = U_new - U, U_new + U - 2.0 * self.ur
+        stage = np.einsum("...ki,ij,...kj->...", dX[..., :-1, :], self.Q, sX[..., :-1, :])
+        stage = stage + np.einsum("...ki,ij,...kj->...", dU, self.R, sU)
+        terminal = np.einsum("...i,ij,...j->...", dX[..., -1, :], self.Qf, sX[..., -1, :])
+        return 0.5 * (stage + terminal)
+
+    def with_x0(self, x0: np.ndarray) -> TrackingProblem:
+        """The same problem from another initial state."""
+        return TrackingProblem(self.model, self.dt, self.r, self.ur, self.Q, self.R, self.Qf, x0)
+
+
+def rollout(problem: TrackingProblem, U: np.ndarray, x0: np.ndarray | None = None) -> np.ndarray:
+    """Open-loop states `(N, n)` of the model driven by `U: (N-1, m)` from `x0` (default the
+    problem's)."""
+    X = np.empty((U.shape[0] + 1, problem.model.n))
+    X[0] = problem.x0 if x0 is None else x0
+    for k in range(U.shape[0]):
+        X[k + 1] = problem.step(X[k], U[k])
+    return X
+
+
+def cost_gradient(problem: TrackingProblem, U: np.ndarray) -> np.ndarray:
+    """dJ/dU `(N-1, m)` of the single-shooting cost `J(rollout(x0, U), U)`, by an adjoint pass."""
+    X = rollout(problem, U)
+    A, B = problem.model.jacobians(X[:-1], U, problem.dt)
+    dX, dU = X - problem.r, U - problem.ur
+    lam = problem.Qf @ dX[-1]
+    grad = np.empty_like(U)
+    for k in range(U.shape[0] - 1, -1, -1):
+        grad[k] = problem.R @ dU[k] + B[k].T @ lam
+        lam = problem.Q @ dX[k] + A[k].T @ lam
+    return grad
+
+
+def closed_loop(
+    problem: TrackingProblem,
+    plan_states: np.ndarray,
+    plan_controls: np.ndarray,
+    gains: np.ndarray,
+    plant: Plant | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Run `u_k = plan_controls[k] + gains[k] @ (x_k - plan_states[k])` from the problem's x0.
+
+    `plan_states: (N, n)`, `plan_controls: (N-1, m)`, `gains: (N-1, m, n)`; `plant` defaults
+    to the model itself. Returns the states `(N, n)` and applied controls `(N-1, m)`.
+    """
+    step = plant if plant is not None else problem.step
+    N = plan_states.shape[0]
+    X = np.empty((N, problem.model.n))
+    U = np.empty((N - 1, problem.model.m))
+    X[0] = problem.x0
+    for k in range(N - 1):
+        U[k] = plan_controls[k] + gains[k] @ (X[k] - plan_states[k])
+        X[k + 1] = step(X[k], U[k])
+    return X, U
+
+
+def wrap_angle(angle: np.ndarray) -> np.ndarray:
+    """Angles wrapped to [-pi, pi)."""
+    return (angle + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def tracking_metrics(problem: TrackingProblem, X: np.ndarray, U: np.ndarray) -> dict[str, float]:
+    """Tracking quality of `X: (N, n)`, `U: (N-1, m)` against the reference.
+
+    Position errors in m (distance to the reference point at each knot), heading error in rad
+    (wrapped), `control_effort = dt * sum_k |u_k|^2`.
+    """
+    position_error = np.hypot(X[:, 0] - problem.r[:, 0], X[:, 1] - problem.r[:, 1])
+    heading_error = wrap_angle(X[:, 2] - problem.r[:, 2])
+    return {
+        "rms_position_error": float(np.sqrt(np.mean(position_error**2))),
+        "max_position_error": float(position_error.max()),
+        "final_position_error": float(position_error[-1]),
+        "rms_heading_error": float(np.sqrt(np.mean(heading_error**2))),
+        "control_effort": float(problem.dt * np.sum(U**2)),
+    }
+
+
+@dataclass
+class ControllerResult:
+    """What every controller returns.
+
+    The plan (`plan_states: (N, n)`, `plan_controls: (N-1, m)`) and gains `(N-1, m, n)` define
+    the law `u_k = plan_controls[k] + gains[k] @ (x_k - plan_states[k])`; `states: (N, n)` and
+    `controls: (N-1, m)` are its closed-loop rollout on the plant, `cost` its J.
+    `status` is `"ok"` for the LQR controllers and `converged | max_iterations | failed |
+    stopped` for iLQR; `info` holds solver-specific facts (e.g. LQR fallback knots).
+    """
+
+    name: str
+    plan_states: np.ndarray
+    plan_controls: np.ndarray
+    gains: np.ndarray
+    states: np.ndarray
+    controls: np.ndarray
+    cost: float
+    metrics: dict[str, float]
+    status: str = "ok"
+    iterations: int = 0
+    cost_history: list[float] = field(default_factory=list)
+    solve_time_s: float = 0.0
+    info: dict = field(default_factory=dict)
+
+
+def evaluate_controller(
+    problem: TrackingProblem,
+    name: str,
+    plan_states: np.ndarray,
+    plan_controls: np.ndarray,
+    gains: np.ndarray,
+    plant: Plant | None = None,
+    **extra,
+) -> ControllerResult:
+    """Close the loop of a plan and its gains on the plant and measure it."""
+    X, U = closed_loop(problem, plan_states, plan_controls, gains, plant)
+    return ControllerResult(
+        name=name,
+        plan_states=plan_states,
+        plan_controls=plan_controls,
+        gains=gains,
+        states=X,
+        controls=U,
+        cost=float(problem.cost(X, U)),
+        metrics=tracking_metrics(problem, X, U),
+        **extra,
+    )

@@ -1,0 +1,285 @@
+"""Solvers against independent results: the CasADi + IPOPT optima and LQR costs of the
+reference problems, scipy's DARE, finite differences, and the problem's own equations."""
+
+import numpy as np
+import pytest
+import scipy.linalg
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from solvers import (
+    ILQROptions,
+    LQRUndefinedError,
+    ProblemError,
+    TrackingProblem,
+    backward_pass,
+    cost_gradient,
+    get_model,
+    ilqr,
+    linearize,
+    per_waypoint_lqr,
+    rollout,
+    tvlqr,
+)
+
+TIGHT = {
+    False: ILQROptions(tolerance=0.0, gradient_tolerance=1e-7, max_iterations=2000, init="nominal"),
+    True: ILQROptions(tolerance=0.0, gradient_tolerance=1e-10, max_iterations=500, init="nominal", ddp=True),
+}
+GRADIENT_BOUND = {False: 1e-5, True: 1e-8}
+
+
+def assert_closed_loop_consistent(problem, result):
+    """States follow the model under the applied controls, and the controls follow the law."""
+    X, U = result.states, result.controls
+    np.testing.assert_array_equal(X[0], problem.x0)
+    np.testing.assert_allclose(X[1:], problem.step(X[:-1], U), rtol=0, atol=1e-12)
+    law = result.plan_controls + np.einsum("kij,kj->ki", result.gains, X[:-1] - result.plan_states[:-1])
+    np.testing.assert_allclose(U, law, rtol=0, atol=1e-12)
+    assert result.cost == pytest.approx(float(problem.cost(X, U)), rel=1e-14)
+
+
+def test_reference_is_dynamically_consistent(reference):
+    problem, data = reference
+    X = rollout(problem, problem.ur, x0=problem.r[0])
+    assert np.abs(X - problem.r).max() < 1e-12
+
+
+@pytest.mark.parametrize("ddp", [False, True], ids=["ilqr", "ddp"])
+def test_ilqr_reaches_the_ipopt_optimum_from_the_nominal_start(reference, ddp):
+    problem, data = reference
+    result = ilqr(problem, options=TIGHT[ddp])
+    J_star = data["optimum"]["J"]
+    assert result.status == "converged", result.info["reason"]
+    assert abs(result.cost - J_star) <= 1e-8 * J_star
+    gradient = cost_gradient(problem, result.plan_controls)
+    assert np.abs(gradient).max() < GRADIENT_BOUND[ddp]
+    np.testing.assert_allclose(result.plan_controls, data["optimum"]["controls"], atol=1e-4)
+    history = np.array(result.cost_history)
+    assert np.all(np.diff(history) <= 0.0)
+    assert history[0] == pytest.approx(data["initial_guess"]["J"], rel=1e-12)
+    assert_closed_loop_consistent(problem, result)
+    # on the model the closed loop of the optimal plan is the plan itself
+    np.testing.assert_allclose(result.states, result.plan_states, atol=1e-12)
+
+
+def test_per_waypoint_lqr_matches_scipy_dare_and_reference_cost(reference):
+    problem, data = reference
+    result = per_waypoint_lqr(problem)
+    A, B = linearize(problem, problem.r, problem.ur)
+    for k in range(0, problem.N - 1, 7):
+        S = scipy.linalg.solve_discrete_are(A[k], B[k], problem.Q, problem.R)
+        K = np.linalg.solve(problem.R + B[k].T @ S @ B[k], B[k].T @ S @ A[k])
+        np.testing.assert_allclose(result.gains[k], -K, rtol=1e-10, atol=1e-12)
+    assert result.info["undefined_knots"] == data["lqr"]["undefined_knots"] == []
+    assert result.cost == pytest.approx(data["lqr"]["cost"], rel=1e-10)
+    np.testing.assert_array_equal(result.plan_states, problem.r)
+    assert_closed_loop_consistent(problem, result)
+
+
+def test_tvlqr_gains_solve_the_finite_horizon_riccati_recursion(reference):
+    problem, _ = reference
+    result = tvlqr(problem)
+    A, B = linearize(problem, problem.r, problem.ur)
+    P = problem.Qf
+    for k in range(problem.N - 2, -1, -1):  # textbook recursion, independent of backward_pass
+        K = np.linalg.solve(problem.R + B[k].T @ P @ B[k], B[k].T @ P @ A[k])
+        P = problem.Q + A[k].T @ P @ A[k] - A[k].T @ P @ B[k] @ K
+        np.testing.assert_allclose(result.gains[k], -K, rtol=1e-9, atol=1e-10)
+    assert_closed_loop_consistent(problem, result)
+
+
+def test_default_start_reaches_a_local_optimum_no_worse_than_lqr(reference):
+    problem, data = reference
+    lqr = per_waypoint_lqr(problem)
+    result = ilqr(problem, options=ILQROptions(tolerance=0.0, gradient_tolerance=1e-7, max_iterations=2000), lqr=lqr)
+    assert result.status == "converged"
+    assert result.cost <= lqr.cost
+    assert np.abs(cost_gradient(problem, result.plan_controls)).max() < 1e-5
+    known = [m["J"] for m in data["local_minima"]["minima"]]
+    assert min(abs(result.cost - J) / J for J in known) < 1e-8, "ends on one of the known local minima"
+    assert_closed_loop_consistent(problem, result)
+
+
+def test_adjoint_gradient_matches_finite_differences_and_backward_pass():
+    problem = _small_problem(np.random.default_rng(3), "diffdrive7", N=12)
+    U = problem.ur + 0.1 * np.random.default_rng(4).normal(size=problem.ur.shape)
+    gradient = cost_gradient(problem, U)
+    h = 1e-6
+    fd = np.empty_like(U)
+    for idx in np.ndindex(U.shape):
+        Up, Um = U.copy(), U.copy()
+        Up[idx] += h
+        Um[idx] -= h
+        fd[idx] = (problem.cost(rollout(problem, Up), Up) - problem.cost(rollout(problem, Um), Um)) / (2 * h)
+    np.testing.assert_allclose(gradient, fd, rtol=1e-6, atol=1e-7)
+    X = rollout(problem, U)
+    bp = backward_pass(problem, X, U, *linearize(problem, X, U))
+    np.testing.assert_allclose(bp.gradient, gradient, rtol=1e-12, atol=1e-13)
+
+
+def test_cost_change_is_exact_difference():
+    problem = _small_problem(np.random.default_rng(5), "unicycle3", N=20)
+    U = problem.ur.copy()
+    X = rollout(problem, U)
+    U2 = U + 1e-3
+    X2 = rollout(problem, U2)
+    assert problem.cost_change(X, U, X2, U2) == pytest.approx(problem.cost(X2, U2) - problem.cost(X, U), rel=1e-9)
+
+
+def test_callback_stop_ends_with_best_iterate():
+    problem, _ = _reference_unicycle()
+    seen = []
+
+    def callback(info):
+        seen.append(info.cost)
+        return "stop" if info.iteration == 2 else None
+
+    result = ilqr(problem, options=ILQROptions(init="nominal"), callback=callback)
+    assert result.status == "stopped" and result.iterations == 2
+    assert result.cost_history[-1] == pytest.approx(seen[-1]) and result.cost == pytest.approx(
+        min(result.cost_history), rel=1e-12
+    )
+
+
+def test_warm_start_from_the_optimum_needs_no_iterations():
+    problem, data = _reference_unicycle()
+    first = ilqr(problem, options=TIGHT[True])
+    again = ilqr(problem, U_init=first.plan_controls, options=ILQROptions(gradient_tolerance=1e-6))
+    assert again.info["init"] == "given" and again.iterations == 0
+    assert again.cost == pytest.approx(first.cost, rel=1e-14)
+
+
+def test_max_iterations_status():
+    problem, _ = _reference_unicycle()
+    result = ilqr(problem, options=ILQROptions(tolerance=0, gradient_tolerance=0, max_iterations=3, init="nominal"))
+    assert result.status == "max_iterations" and result.iterations == 3 and len(result.cost_history) <= 4
+
+
+def test_failed_status_when_regularization_runs_out():
+    # Steps so short that no reduction can satisfy Armijo at any mu: the schedule must end in "failed".
+    problem, _ = _reference_unicycle()
+    options = ILQROptions(tolerance=0, gradient_tolerance=0, init="nominal", armijo=2.0, mu_max=1e3)
+    result = ilqr(problem, options=options)
+    assert result.status == "failed" and "mu_max" in result.info["reason"]
+    assert np.isfinite(result.cost) and result.cost == pytest.approx(result.cost_history[-1], rel=1e-12)
+
+
+def test_stop_in_the_reference_uses_documented_fallback():
+    """A repeated waypoint: zero reference speed, the lateral direction is uncontrollable there."""
+    model = get_model("unicycle3")
+    dt, N = 0.1, 30
+    xs = np.concatenate([np.linspace(0, 1.5, 15), [1.5, 1.5], np.linspace(1.6, 3.0, 13)])
+    r = np.column_stack([xs, np.zeros(N), np.zeros(N)])
+    ur = np.column_stack([np.diff(xs) / dt, np.zeros(N - 1)])
+    problem = TrackingProblem(
+        model, dt, r, ur, np.diag([10, 10, 1.0]), np.diag([0.1, 0.1]), np.diag([100, 100, 10.0]), r[0] + [0, 0.1, 0]
+    )
+    result = per_waypoint_lqr(problem)
+    assert result.info["undefined_knots"] == [14, 15]
+    assert result.info["fallback"] == "hold_previous_gain"
+    assert "spectral radius" in result.info["undefined_reasons"][14] or "DARE" in result.info["undefined_reasons"][14]
+    np.testing.assert_array_equal(result.gains[14], result.gains[13])
+    np.testing.assert_array_equal(result.gains[15], result.gains[13])
+    assert np.all(np.isfinite(result.states)) and result.metrics["final_position_error"] < 0.05
+    assert_closed_loop_consistent(problem, result)
+
+
+def test_zero_position_weight_makes_per_waypoint_lqr_a_clear_error():
+    problem, _ = _reference_unicycle()
+    blind = TrackingProblem(
+        problem.model, problem.dt, problem.r, problem.ur, np.diag([0, 0, 1.0]), problem.R, problem.Qf, problem.x0
+    )
+    with pytest.raises(LQRUndefinedError, match="undefined at every knot") as info:
+        per_waypoint_lqr(blind)
+    assert info.value.field == "Q"
+    # TVLQR and iLQR remain defined (the terminal weight still sees x and y)
+    assert np.isfinite(tvlqr(blind).cost)
+    assert ilqr(blind, options=ILQROptions(init="best")).status == "converged"
+
+
+@pytest.mark.parametrize(
+    "field, change, message",
+    [
+        ("r", {"r": "nan"}, "NaN"),
+        ("ur", {"ur": "shape"}, "shape"),
+        ("Q", {"Q": "shape"}, "shape"),
+        ("R", {"R": "singular"}, "positive definite"),
+        ("Qf", {"Qf": "asym"}, "symmetric"),
+        ("x0", {"x0": "nan"}, "NaN"),
+        ("dt", {"dt": "neg"}, "positive"),
+    ],
+)
+def test_bad_inputs_name_the_argument(field, change, message):
+    problem, _ = _reference_unicycle()
+    args = dict(
+        model=problem.model,
+        dt=problem.dt,
+        r=problem.r,
+        ur=problem.ur,
+        Q=problem.Q,
+        R=problem.R,
+        Qf=problem.Qf,
+        x0=problem.x0,
+    )
+    kind = change[field]
+    value = np.array(args[field], dtype=float) if field != "dt" else args[field]
+    if kind == "nan":
+        value = value.copy()
+        value.flat[0] = np.nan
+    elif kind == "shape":
+        value = value[:-1]
+    elif kind == "singular":
+        value = np.diag([0.1, 0.0])
+    elif kind == "asym":
+        value = value.copy()
+        value[0, 1] = 1.0
+    elif kind == "neg":
+        value = -0.1
+    args[field] = value
+    with pytest.raises(ProblemError, match=message) as info:
+        TrackingProblem(**args)
+    assert info.value.field == field and str(info.value).startswith(f"{field}:")
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    name=st.sampled_from(["unicycle3", "diffdrive7"]),
+    N=st.integers(3, 40),
+    ddp=st.booleans(),
+)
+def test_ilqr_never_increases_the_cost_and_beats_its_start(seed, name, N, ddp):
+    problem = _small_problem(np.random.default_rng(seed), name, N)
+    result = ilqr(problem, options=ILQROptions(ddp=ddp, max_iterations=50))
+    assert result.status in ("converged", "max_iterations")
+    assert np.all(np.diff(result.cost_history) <= 0.0)
+    assert result.cost <= result.cost_history[0] * (1 + 1e-12)
+    assert np.all(np.isfinite(result.states))
+    assert result.cost <= per_waypoint_lqr(problem).cost * (
+        1 + 1e-12
+    )  # the default start is the better of LQR and nominal
+    assert_closed_loop_consistent(problem, result)
+
+
+def _reference_unicycle():
+    from conftest import load_reference
+
+    return load_reference("bell_unicycle3_N100")
+
+
+def _small_problem(rng, name, N):
+    """A random smooth path, its forward-difference reference, random weights and offset."""
+    model = get_model(name)
+    dt = 0.1
+    speeds = rng.uniform(0.2, 2.0, N - 1)
+    headings = np.cumsum(np.concatenate([[rng.uniform(-np.pi, np.pi)], rng.normal(0, 0.2, N - 1)]))
+    steps = np.column_stack([np.cos(headings[:-1]), np.sin(headings[:-1])]) * speeds[:, None] * dt
+    positions = np.vstack([[0.0, 0.0], np.cumsum(steps, axis=0)])
+    headings[-1] = headings[-2]
+    turn_rates = np.diff(headings) / dt
+    r, ur = model.lift_reference(positions, headings, speeds, turn_rates)
+    q = rng.uniform(0.1, 20, model.n)
+    x0 = r[0].copy()
+    x0[:3] += rng.normal(0, 0.3, 3)
+    return TrackingProblem(model, dt, r, ur, np.diag(q), np.diag(rng.uniform(0.01, 1, model.m)), np.diag(10 * q), x0)
