@@ -1,0 +1,270 @@
+"""The validated config: a flat mapping from parameter keys to values, loaded from and saved to
+`tracktune.yaml`. Every rule comes from `app.params.PARAMS`.
+
+Errors are collected, not raised one at a time: a `ConfigError` lists every bad key with the
+value it got and the range it allows.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from .params import DEFAULTS, FILE_SHAPE, PARAMS, Param
+
+VERSION = 1
+MAX_CONFIG_BYTES = 1_000_000
+IGNORED_SECTIONS = ("results",)  # written on export for people to read, ignored on load
+
+
+class ConfigError(ValueError):
+    """One or more invalid settings; `errors` is a list of `(key, message)`."""
+
+    def __init__(self, errors: list[tuple[str, str]]):
+        self.errors = errors
+        super().__init__("\n".join(f"{key}: {message}" for key, message in errors))
+
+
+def _suggest(key: str) -> str:
+    close = difflib.get_close_matches(key, list(PARAMS) + ["version", *IGNORED_SECTIONS], n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def coerce(param: Param, value: Any) -> Any:
+    """The value converted to the parameter's type, or `ValueError` with the reason."""
+    if value is None:
+        if param.nullable:
+            return None
+        raise ValueError(f"null is not allowed; expected {param.kind} in {param.range_text()}")
+    if param.kind == "bool":
+        if isinstance(value, bool):
+            return value
+        raise ValueError(f"{value!r} is not true or false")
+    if param.kind == "choice":
+        if isinstance(value, str) and value in param.choices:
+            return value
+        close = difflib.get_close_matches(str(value), param.choices, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ValueError(f"{value!r} is not {param.range_text()}{hint}")
+    if param.kind == "text":
+        if isinstance(value, str) and value.strip():
+            return value
+        raise ValueError(f"{value!r} is not a non-empty string")
+    if isinstance(value, bool) or not isinstance(value, int | float | str):
+        raise ValueError(f"{value!r} is not a number; allowed: {param.range_text()}")
+    try:
+        number = float(value)  # YAML 1.1 reads 1e-6 as a string
+    except ValueError:
+        raise ValueError(f"{value!r} is not a number; allowed: {param.range_text()}") from None
+    if not math.isfinite(number):
+        raise ValueError(f"{value!r} is not finite; allowed: {param.range_text()}")
+    if param.kind == "int":
+        if number != int(number):
+            raise ValueError(f"{value!r} is not a whole number; allowed: {param.range_text()}")
+        number = int(number)
+    if not param.min <= number <= param.max:
+        raise ValueError(f"{value!r} is out of range; allowed: {param.range_text()}")
+    return number
+
+
+class Config(Mapping[str, Any]):
+    """An immutable, valid config: `config["cost.Q.x"]`. Build with `Config.from_mapping`,
+    `load_yaml` or `config.replace(...)`; all of them validate."""
+
+    def __init__(self, values: Mapping[str, Any] | None = None):
+        merged = dict(DEFAULTS)
+        errors: list[tuple[str, str]] = []
+        for key, value in (values or {}).items():
+            if key not in PARAMS:
+                errors.append((key, f"unknown setting{_suggest(key)}"))
+                continue
+            try:
+                merged[key] = coerce(PARAMS[key], value)
+            except ValueError as exc:
+                errors.append((key, str(exc)))
+        if not errors and merged["path.shape"] == FILE_SHAPE and merged["path.file"] is None:
+            errors.append(("path.file", "required when path.shape is 'file'"))
+        if not errors and merged["path.shape"] != FILE_SHAPE and merged["path.waypoints"] is None:
+            errors.append(
+                (
+                    "path.waypoints",
+                    f"null is only allowed for path.shape 'file'; allowed: {PARAMS['path.waypoints'].range_text()}",
+                )
+            )
+        if errors:
+            raise ConfigError(errors)
+        self._values = merged
+
+    def __getitem__(self, key: str) -> Any:
+        return self._values[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._values)
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Config) and self._values == other._values
+
+    def __hash__(self) -> int:
+        return hash(tuple(self._values.items()))
+
+    def __repr__(self) -> str:
+        changed = {k: v for k, v in self._values.items() if v != DEFAULTS[k]}
+        return f"Config({changed})"
+
+    def replace(self, updates: Mapping[str, Any]) -> Config:
+        """A new config with `updates` applied (validated together)."""
+        return Config({**self._values, **updates})
+
+    def section(self, prefix: str) -> dict[str, Any]:
+        """`{"x": 10, ...}` for `prefix="cost.Q"`."""
+        start = prefix + "."
+        return {
+            k[len(start) :]: v for k, v in self._values.items() if k.startswith(start) and "." not in k[len(start) :]
+        }
+
+    def nested(self) -> dict[str, Any]:
+        """The YAML document: nested sections, `version` first."""
+        doc: dict[str, Any] = {"version": VERSION}
+        for key, value in self._values.items():
+            node = doc
+            *parents, leaf = key.split(".")
+            for part in parents:
+                node = node.setdefault(part, {})
+            node[leaf] = value
+        return doc
+
+    @classmethod
+    def from_nested(cls, doc: Any) -> Config:
+        """Validate a parsed YAML document; unknown keys, wrong types and ranges are errors."""
+        if doc is None:
+            doc = {}
+        if not isinstance(doc, dict):
+            raise ConfigError([("(top level)", f"expected a mapping of sections, got {type(doc).__name__}")])
+        flat, errors = _flatten(doc)
+        version = doc.get("version", VERSION)
+        if version != VERSION:
+            errors.append(("version", f"{version!r} is not supported; allowed: {VERSION}"))
+        if (doc.get("path") or {}).get("shape") == FILE_SHAPE and "path.waypoints" not in flat:
+            flat["path.waypoints"] = None  # a waypoint file is used as given unless N is set
+        try:
+            config = cls(flat)
+        except ConfigError as exc:
+            errors += exc.errors
+        if errors:
+            raise ConfigError(errors)
+        return config
+
+
+_SECTIONS = {key.rsplit(".", i)[0] for key in PARAMS for i in range(1, key.count(".") + 1)}
+
+
+def _flatten(doc: dict, prefix: str = "") -> tuple[dict[str, Any], list[tuple[str, str]]]:
+    flat: dict[str, Any] = {}
+    errors: list[tuple[str, str]] = []
+    for name, value in doc.items():
+        key = f"{prefix}{name}"
+        if not isinstance(name, str):
+            errors.append((key, "keys must be strings"))
+        elif not prefix and name in ("version", *IGNORED_SECTIONS):
+            continue
+        elif key in PARAMS:
+            if isinstance(value, dict | list):
+                errors.append(
+                    (key, f"expected a single value, got a {type(value).__name__}; allowed: {PARAMS[key].range_text()}")
+                )
+            else:
+                flat[key] = value
+        elif key in _SECTIONS:
+            if isinstance(value, dict):
+                sub_flat, sub_errors = _flatten(value, key + ".")
+                flat.update(sub_flat)
+                errors += sub_errors
+            else:
+                errors.append((key, f"expected a section (mapping), got {value!r:.40}"))
+        else:
+            errors.append((key, f"unknown setting{_suggest(key)}"))
+    return flat, errors
+
+
+class _NoAliasLoader(yaml.SafeLoader):
+    """safe_load without anchors and aliases (no 'billion laughs' expansion)."""
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            event = self.peek_event()
+            raise yaml.composer.ComposerError(None, None, "YAML aliases are not allowed", event.start_mark)
+        return super().compose_node(parent, index)
+
+
+def parse_yaml(data: bytes | str, source: str = "config") -> Config:
+    """A config from YAML text; `ConfigError` for anything unreadable or invalid."""
+    if len(data) > MAX_CONFIG_BYTES:
+        raise ConfigError([(source, f"file is larger than {MAX_CONFIG_BYTES} bytes")])
+    if isinstance(data, bytes):
+        try:
+            data = data.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ConfigError([(source, f"not UTF-8 text (byte {exc.start})")]) from None
+    try:
+        doc = yaml.load(data, Loader=_NoAliasLoader)  # noqa: S506 - a SafeLoader subclass
+    except yaml.YAMLError as exc:
+        raise ConfigError([(source, f"not valid YAML: {exc}")]) from None
+    except RecursionError:
+        raise ConfigError([(source, "nested too deeply")]) from None
+    return Config.from_nested(doc)
+
+
+def load_yaml(path: str | Path) -> Config:
+    """A config from a YAML file."""
+    path = Path(path)
+    try:
+        with path.open("rb") as f:
+            data = f.read(MAX_CONFIG_BYTES + 1)
+    except OSError as exc:
+        raise ConfigError([(str(path), f"cannot read ({exc.strerror or exc})")]) from None
+    return parse_yaml(data, str(path))
+
+
+def dump_yaml(config: Config, results: Mapping[str, Any] | None = None) -> str:
+    """The full resolved config as YAML, with a `results` section when given."""
+    doc = config.nested()
+    if results is not None:
+        doc["results"] = dict(results)
+    return yaml.safe_dump(doc, sort_keys=False, default_flow_style=False)
+
+
+def write_atomically(path: str | Path, text: str, backup: bool = True) -> Path | None:
+    """Write `text` to `path` through a temp file and a rename, so a failed write leaves the
+    old file intact. An existing file is first copied to `<path>.bak` (returned)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        backup_path = None
+        if backup and path.exists():
+            backup_path = path.with_name(path.name + ".bak")
+            shutil.copy2(path, backup_path)
+        os.replace(tmp, path)
+        return backup_path
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_yaml(path: str | Path, config: Config, results: Mapping[str, Any] | None = None) -> Path | None:
+    """Save the config (and results) atomically; returns the backup path if one was made."""
+    return write_atomically(path, dump_yaml(config, results))

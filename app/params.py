@@ -1,0 +1,227 @@
+"""The one parameter table: every tunable setting with its type, default, range, unit and help.
+
+It drives validation, YAML load/save, the CLI's `--set` and the dashboard's controls. Keys are
+dotted paths into the YAML document (`cost.Q.x` is `cost: {Q: {x: ...}}`). Weights are
+declared from the models' state and control names and path parameters from `paths.SHAPES`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from paths import SHAPES, SPACINGS
+from solvers import MODELS
+from solvers.ilqr import INITS
+
+FILE_SHAPE = "file"  # path.shape value that reads path.file instead of a built-in shape
+LQR_MODES = ("per_waypoint", "tvlqr")
+
+
+@dataclass(frozen=True)
+class Param:
+    """One setting. `kind` is float, int, bool, choice or text; `log` asks for a log-scale
+    slider; `nullable` admits null; `group` is the dashboard folder."""
+
+    key: str
+    kind: str
+    default: Any
+    group: str
+    help: str
+    min: float | None = None
+    max: float | None = None
+    step: float | None = None
+    log: bool = False
+    unit: str = ""
+    choices: tuple[str, ...] = ()
+    nullable: bool = False
+
+    @property
+    def label(self) -> str:
+        """Short label: the last part of the key, with its unit."""
+        name = self.key.rsplit(".", 1)[-1]
+        return f"{name} [{self.unit}]" if self.unit else name
+
+    def range_text(self) -> str:
+        if self.kind == "choice":
+            return "one of " + ", ".join(self.choices)
+        if self.kind == "bool":
+            return "true or false"
+        if self.kind == "text":
+            return "a file path" + (" or null" if self.nullable else "")
+        return f"[{self.min:g}, {self.max:g}]" + (" or null" if self.nullable else "")
+
+
+def _state_names() -> list[str]:
+    names: list[str] = []
+    for model in MODELS.values():
+        names += [s for s in model.state_names if s not in names]
+    return names
+
+
+def _control_names() -> list[str]:
+    names: list[str] = []
+    for model in MODELS.values():
+        names += [c for c in model.control_names if c not in names]
+    return names
+
+
+# Weights of the paper's setting (the shared reference problems); states a model lacks are unused.
+_Q = {"x": 10.0, "y": 10.0, "theta": 1.0, "v": 0.5, "omega": 0.5, "dv": 0.1, "domega": 0.1}
+_QF = {"x": 100.0, "y": 100.0, "theta": 10.0, "v": 0.5, "omega": 0.5, "dv": 0.1, "domega": 0.1}
+_R = {"v": 0.1, "omega": 0.1}
+_WEIGHT_UNIT = {"x": "1/m²", "y": "1/m²", "theta": "1/rad²", "v": "s²/m²", "omega": "s²/rad²"}
+
+
+def _build_table() -> list[Param]:
+    table = [
+        Param(
+            "model",
+            "choice",
+            "diffdrive7",
+            "Model",
+            "planning model (diffdrive7: the paper's 7-state)",
+            choices=tuple(MODELS),
+        ),
+        Param("dt", "float", 0.1, "Timing", "time step: one waypoint per dt", 0.01, 1.0, 0.01, unit="s"),
+        Param("path.shape", "choice", "bell", "Path", "reference path shape", choices=(*SHAPES, FILE_SHAPE)),
+        Param(
+            "path.waypoints",
+            "int",
+            100,
+            "Path",
+            "number of waypoints N (null: a file as given)",
+            3,
+            5000,
+            1,
+            nullable=True,
+        ),
+        Param(
+            "path.spacing",
+            "choice",
+            "arc_length",
+            "Path",
+            "waypoints evenly in arc length, or in the shape's own parameter (the paper's bell)",
+            choices=SPACINGS,
+        ),
+        Param(
+            "path.file", "text", None, "Path", "waypoint file (CSV x,y or YAML list) for shape 'file'", nullable=True
+        ),
+    ]
+    for shape_name, shape in SHAPES.items():
+        for name, p in shape.parameters.items():
+            table.append(
+                Param(
+                    f"path.{shape_name}.{name}",
+                    "float",
+                    p.default,
+                    "Path",
+                    p.help,
+                    p.min,
+                    p.max,
+                    (p.max - p.min) / 200,
+                    unit=p.unit,
+                )
+            )
+    table += [
+        Param(
+            "initial_offset.dx",
+            "float",
+            0.3,
+            "Path",
+            "initial x offset from the first reference pose",
+            -5.0,
+            5.0,
+            0.01,
+            unit="m",
+        ),
+        Param("initial_offset.dy", "float", -0.3, "Path", "initial y offset", -5.0, 5.0, 0.01, unit="m"),
+        Param(
+            "initial_offset.dtheta",
+            "float",
+            0.3,
+            "Path",
+            "initial heading offset",
+            -float(np.pi),
+            float(np.pi),
+            0.01,
+            unit="rad",
+        ),
+    ]
+    for matrix, defaults, help_text in (("Q", _Q, "state weight"), ("Qf", _QF, "terminal state weight")):
+        for name in _state_names():
+            table.append(
+                Param(
+                    f"cost.{matrix}.{name}",
+                    "float",
+                    defaults[name],
+                    "Cost",
+                    f"{help_text} on {name}",
+                    0.0,
+                    1e4,
+                    log=True,
+                    unit=_WEIGHT_UNIT.get(name, ""),
+                )
+            )
+    for name in _control_names():
+        table.append(
+            Param(
+                f"cost.R.{name}",
+                "float",
+                _R[name],
+                "Cost",
+                f"control weight on {name} (must be > 0)",
+                1e-4,
+                1e3,
+                log=True,
+                unit=_WEIGHT_UNIT.get(name, ""),
+            )
+        )
+    table += [
+        Param(
+            "lqr.mode",
+            "choice",
+            "per_waypoint",
+            "LQR",
+            "per_waypoint: DARE gain at each reference point (the paper); tvlqr: finite-horizon Riccati",
+            choices=LQR_MODES,
+        ),
+        Param(
+            "ilqr.tolerance",
+            "float",
+            1e-6,
+            "iLQR",
+            "stop when the relative cost change is below this",
+            1e-15,
+            1e-1,
+            log=True,
+        ),
+        Param(
+            "ilqr.gradient_tolerance",
+            "float",
+            1e-6,
+            "iLQR",
+            "stop when max |dJ/du| is below this",
+            1e-15,
+            1e-1,
+            log=True,
+        ),
+        Param("ilqr.max_iterations", "int", 200, "iLQR", "iteration limit", 1, 2000, 1),
+        Param("ilqr.ddp", "bool", False, "iLQR", "add the second-order dynamics terms (DDP)"),
+        Param(
+            "ilqr.init",
+            "choice",
+            "best",
+            "iLQR",
+            "initial guess: best of nominal and LQR, the nominal controls, or the LQR closed loop",
+            choices=INITS,
+        ),
+    ]
+    return table
+
+
+PARAMS: dict[str, Param] = {p.key: p for p in _build_table()}
+DEFAULTS: dict[str, Any] = {key: p.default for key, p in PARAMS.items()}
+GROUPS: tuple[str, ...] = ("Path", "Timing", "Cost", "iLQR", "LQR", "Model")

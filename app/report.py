@@ -1,0 +1,108 @@
+"""Reports of a solution: the side-by-side table and the `tracktune.solve/1` JSON document."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from solvers import ControllerResult
+
+from .session import Solution
+
+SCHEMA = "tracktune.solve/1"
+
+# (label, results key, format); the better value is marked where lower is better.
+TABLE_ROWS = (
+    ("RMS position error [m]", "rms_position_error", "{:.4f}", True),
+    ("max position error [m]", "max_position_error", "{:.4f}", True),
+    ("final position error [m]", "final_position_error", "{:.4f}", True),
+    ("RMS heading error [rad]", "rms_heading_error", "{:.4f}", True),
+    ("control effort [m²/s, rad²/s]", "control_effort", "{:.3f}", False),
+    ("cost J", "cost", "{:.6g}", True),
+    ("iterations", "iterations", "{:d}", False),
+    ("solve time [ms]", "solve_time_s", "{:.1f}", False),
+    ("status", "status", "{}", False),
+)
+
+
+def comparison_rows(solution: Solution) -> list[tuple[str, str, str, str]]:
+    """`(label, lqr, ilqr, better)` rows; `better` names the lower of two comparable values."""
+    results = solution.results()
+    lqr, il = results["lqr"], results["ilqr"]
+    rows = []
+    for label, key, fmt, lower_is_better in TABLE_ROWS:
+        scale = 1e3 if key == "solve_time_s" else 1.0
+
+        def cell(res: dict, key=key, fmt=fmt, scale=scale) -> str:
+            if key not in res:
+                return "-"
+            value = res[key]
+            return fmt.format(value * scale) if isinstance(value, float) else fmt.format(value)
+
+        better = ""
+        if lower_is_better and key in lqr and key in il and cell(lqr) != cell(il):  # differ as shown
+            better = "LQR" if lqr[key] < il[key] else "iLQR"
+        rows.append((label, cell(lqr), cell(il), better))
+    return rows
+
+
+def format_table(solution: Solution) -> str:
+    """The comparison as a plain-text table, with the scenario line above it."""
+    rows = [("", f"LQR ({solution.scenario.config['lqr.mode']})", "iLQR", "better"), *comparison_rows(solution)]
+    widths = [max(len(row[i]) for row in rows) for i in range(4)]
+    lines = [solution.scenario.describe()]
+    if solution.lqr_error:
+        lines.append(f"LQR: {solution.lqr_error}")
+    for i, row in enumerate(rows):
+        lines.append(
+            "  ".join(
+                cell.ljust(w) if j == 0 else cell.rjust(w) for j, (cell, w) in enumerate(zip(row, widths, strict=True))
+            )
+        )
+        if i == 0:
+            lines.append("  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def _controller_json(result: ControllerResult, with_iterations: bool) -> dict[str, Any]:
+    doc = {
+        "states": result.states.tolist(),
+        "controls": result.controls.tolist(),
+        "plan_states": result.plan_states.tolist(),
+        "plan_controls": result.plan_controls.tolist(),
+        "gains": result.gains.tolist(),
+        "cost": float(result.cost),
+        "metrics": {k: float(v) for k, v in result.metrics.items()},
+        "status": result.status,
+    }
+    if result.info.get("undefined_knots"):
+        doc["undefined_knots"] = result.info["undefined_knots"]
+    if with_iterations:
+        doc |= {
+            "iterations": int(result.iterations),
+            "cost_history": [float(c) for c in result.cost_history],
+            "solve_time_s": float(result.solve_time_s),
+        }
+    return doc
+
+
+def solution_json(solution: Solution) -> dict[str, Any]:
+    """The `tracktune.solve/1` document (see the README)."""
+    problem = solution.scenario.problem
+    model = problem.model
+    controllers: dict[str, Any] = {}
+    if solution.lqr is not None:
+        controllers["lqr"] = _controller_json(solution.lqr, with_iterations=False)
+    else:
+        controllers["lqr"] = {"status": "error", "error": solution.lqr_error}
+    controllers["ilqr"] = _controller_json(solution.ilqr, with_iterations=True)
+    return {
+        "schema": SCHEMA,
+        "config": solution.scenario.config.nested(),
+        "model": {"name": model.name, "state": list(model.state_names), "control": list(model.control_names)},
+        "dt": float(problem.dt),
+        "x0": problem.x0.tolist(),
+        "reference": {"states": problem.r.tolist(), "controls": problem.ur.tolist()},
+        "cost": {"Q": problem.Q.tolist(), "R": problem.R.tolist(), "Qf": problem.Qf.tolist()},
+        "plant": {"kind": "model", "noise": False},
+        "controllers": controllers,
+    }

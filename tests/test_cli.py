@@ -1,0 +1,95 @@
+"""`tracktune solve` / `config` through the installed entry point, and the JSON contract."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import yaml
+
+from app.config import Config
+from solvers import get_model
+
+
+def run(*args, **kwargs):
+    exe = shutil.which("tracktune") or sys.executable
+    prefix = [] if exe.endswith("tracktune") else ["-m", "app.cli"]
+    return subprocess.run([exe, *prefix, *args], capture_output=True, text=True, timeout=120, **kwargs)
+
+
+def wrap(a):
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def test_solve_json_satisfies_its_contract(tmp_path):
+    out = tmp_path / "out.json"
+    proc = run("solve", "--set", "cost.Q.theta=2", "--json", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "RMS position error" in proc.stdout and "iLQR" in proc.stdout
+    doc = json.loads(out.read_text())
+    assert doc["schema"] == "tracktune.solve/1"
+    assert doc["config"]["cost"]["Q"]["theta"] == 2
+    assert doc["model"] == {
+        "name": "diffdrive7",
+        "state": list(get_model("diffdrive7").state_names),
+        "control": ["v", "omega"],
+    }
+    assert doc["plant"] == {"kind": "model", "noise": False}
+    model, dt = get_model(doc["model"]["name"]), doc["dt"]
+    r, ur = np.array(doc["reference"]["states"]), np.array(doc["reference"]["controls"])
+    Q, R, Qf = (np.array(doc["cost"][k]) for k in ("Q", "R", "Qf"))
+    N, n = r.shape
+    assert Q[2, 2] == 2 and np.array(doc["x0"]).shape == (n,)
+    for name in ("lqr", "ilqr"):
+        c = doc["controllers"][name]
+        X, U = np.array(c["states"]), np.array(c["controls"])
+        PX, PU, G = np.array(c["plan_states"]), np.array(c["plan_controls"]), np.array(c["gains"])
+        assert X.shape == (N, n) and U.shape == (N - 1, 2) and G.shape == (N - 1, 2, n)
+        np.testing.assert_allclose(X[0], doc["x0"], atol=0)
+        np.testing.assert_allclose(U, PU + np.einsum("kij,kj->ki", G, X[:-1] - PX[:-1]), atol=1e-12)
+        np.testing.assert_allclose(X[1:], model.step(X[:-1], U, dt), atol=1e-12)
+        dX, dU = X - r, U - ur
+        J = 0.5 * (np.einsum("ki,ij,kj", dX[:-1], Q, dX[:-1]) + np.einsum("ki,ij,kj", dU, R, dU) + dX[-1] @ Qf @ dX[-1])
+        assert c["cost"] == pytest.approx(J, rel=1e-12)
+        e = np.hypot(X[:, 0] - r[:, 0], X[:, 1] - r[:, 1])
+        m = c["metrics"]
+        assert m["rms_position_error"] == pytest.approx(np.sqrt(np.mean(e**2)), rel=1e-12)
+        assert m["max_position_error"] == pytest.approx(e.max(), rel=1e-12)
+        assert m["final_position_error"] == pytest.approx(e[-1], rel=1e-12, abs=1e-15)
+        assert m["rms_heading_error"] == pytest.approx(np.sqrt(np.mean(wrap(X[:, 2] - r[:, 2]) ** 2)), rel=1e-12)
+        assert m["control_effort"] == pytest.approx(dt * np.sum(U**2), rel=1e-12)
+    lqr, il = doc["controllers"]["lqr"], doc["controllers"]["ilqr"]
+    np.testing.assert_array_equal(lqr["plan_states"], r)
+    assert il["status"] == "converged" and il["iterations"] == len(il["cost_history"]) - 1
+    assert il["cost"] <= lqr["cost"] and np.all(np.diff(il["cost_history"]) <= 0)
+    assert il["solve_time_s"] > 0
+
+
+def test_bad_input_exits_2_naming_the_field(tmp_path):
+    proc = run("solve", "--set", "cost.R.omega=0", "--set", "ilqr.tolernce=1")
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert "cost.R.omega: 0 is out of range; allowed: [0.0001, 1000]" in proc.stderr
+    assert "did you mean 'ilqr.tolerance'" in proc.stderr
+    bad = tmp_path / "bad.yaml"
+    bad.write_bytes(b"\x00\xff")
+    proc = run("solve", str(bad))
+    assert proc.returncode == 2 and "not UTF-8" in proc.stderr and "Traceback" not in proc.stderr
+    proc = run("solve", str(tmp_path / "missing.yaml"))
+    assert proc.returncode == 2 and "cannot read" in proc.stderr
+
+
+def test_undefined_per_waypoint_lqr_exits_2_naming_Q():
+    proc = run("solve", "--set", "cost.Q.x=0", "--set", "cost.Q.y=0")
+    assert proc.returncode == 2
+    assert "cost.Q: " in proc.stderr and "undefined at every knot" in proc.stderr
+    assert "converged" in proc.stdout, "iLQR still solves and is shown"
+
+
+def test_config_prints_the_defaults_which_load_back():
+    proc = run("config")
+    assert proc.returncode == 0
+    assert Config.from_nested(yaml.safe_load(proc.stdout)) == Config()
+    listing = run("config", "--list").stdout
+    assert "cost.Q.x" in listing and "[0, 10000]" in listing

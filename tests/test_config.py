@@ -1,0 +1,151 @@
+"""The config: one parameter table, validation with named errors, YAML round trips."""
+
+import numpy as np
+import pytest
+import yaml
+from conftest import load_reference
+
+from app.config import Config, ConfigError, dump_yaml, load_yaml, parse_yaml, save_yaml
+from app.params import PARAMS
+from app.session import build_scenario, solve
+
+
+def test_defaults_are_the_papers_setting():
+    """With the bell sampled as in the paper, the default config *is* the reference problem."""
+    scenario = build_scenario(Config({"path.spacing": "parameter"}))
+    problem, data = load_reference("bell_diffdrive7_N100")
+    for name in ("r", "ur", "Q", "R", "Qf", "x0"):
+        np.testing.assert_allclose(getattr(scenario.problem, name), getattr(problem, name), rtol=0, atol=1e-11)
+    assert scenario.problem.dt == problem.dt and scenario.problem.model.name == "diffdrive7"
+    solution = solve(scenario)
+    assert solution.lqr.cost == pytest.approx(data["lqr"]["cost"], rel=1e-10)
+    assert solution.ilqr.cost <= solution.lqr.cost
+    assert solution.ilqr.cost == pytest.approx(data["optimum"]["J"], rel=1e-6)
+
+
+def test_every_parameter_is_declared_with_range_and_help():
+    for p in PARAMS.values():
+        assert p.help and p.group
+        if p.kind in ("float", "int"):
+            assert p.min <= p.default <= p.max, p.key
+        if p.kind == "choice":
+            assert p.default in p.choices
+    assert Config() == Config.from_nested(Config().nested())
+
+
+def test_weights_are_named():
+    doc = Config().nested()
+    assert doc["cost"]["Q"] == {"x": 10, "y": 10, "theta": 1, "v": 0.5, "omega": 0.5, "dv": 0.1, "domega": 0.1}
+    assert doc["cost"]["R"] == {"v": 0.1, "omega": 0.1}
+
+
+def test_several_errors_reported_together_naming_key_value_and_range():
+    text = """
+cost:
+  Q: {x: -1, yy: 3}
+  R: {v: 0}
+ilqr: {tolerance: abc, max_iterations: 2.5, ddp: "yes"}
+dt: .nan
+modle: unicycle3
+path: {shape: circel}
+"""
+    with pytest.raises(ConfigError) as info:
+        parse_yaml(text)
+    errors = dict(info.value.errors)
+    assert errors["cost.Q.x"] == "-1 is out of range; allowed: [0, 10000]"
+    assert "did you mean 'cost.Q.y'" in errors["cost.Q.yy"]
+    assert errors["cost.R.v"] == "0 is out of range; allowed: [0.0001, 1000]"
+    assert "not a number" in errors["ilqr.tolerance"]
+    assert "whole number" in errors["ilqr.max_iterations"]
+    assert "not true or false" in errors["ilqr.ddp"]
+    assert "not finite" in errors["dt"]
+    assert "did you mean 'model'" in errors["modle"]
+    assert "did you mean 'circle'" in errors["path.shape"]
+    assert len(errors) == 9
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("- 1\n- 2\n", "expected a mapping of sections, got list"),
+        ("42", "got int"),
+        ("cost: 3", "cost: expected a section"),
+        ("cost: {Q: [1, 2]}", "cost.Q: expected a section"),
+        ("dt: [0.1]", "dt: expected a single value"),
+        ("a: &x [1]\nb: *x\n", "aliases are not allowed"),
+        ("!!python/object/apply:os.system ['true']", "not valid YAML"),
+        ("dt: [[[[", "not valid YAML"),
+        ("version: 2", "version: 2 is not supported"),
+        ("path: {shape: file}", "path.file: required"),
+        ("path: {waypoints: null}", "path.waypoints: null is only allowed"),
+    ],
+)
+def test_malformed_documents_are_clear_errors(text, message):
+    with pytest.raises(ConfigError, match=message):
+        parse_yaml(text)
+
+
+def test_bytes_and_size_limits():
+    with pytest.raises(ConfigError, match="not UTF-8"):
+        parse_yaml(b"dt: 0.1\n\xff\xfe")
+    with pytest.raises(ConfigError, match="larger than"):
+        parse_yaml(b"#" * 2_000_000)
+    assert parse_yaml(b"") == Config()
+
+
+def test_yaml_11_exponent_strings_are_numbers():
+    assert parse_yaml("ilqr: {tolerance: 1e-8}")["ilqr.tolerance"] == 1e-8
+
+
+def test_save_load_round_trip_gives_the_same_config_and_results(tmp_path):
+    config = Config(
+        {
+            "cost.Q.x": 25.0,
+            "model": "unicycle3",
+            "path.shape": "sine",
+            "path.waypoints": 80,
+            "ilqr.ddp": True,
+            "initial_offset.dtheta": -0.2,
+        }
+    )
+    solution = solve(build_scenario(config))
+    file = tmp_path / "tuned.yaml"
+    assert save_yaml(file, config, solution.results()) is None
+    doc = yaml.safe_load(file.read_text())
+    assert doc["version"] == 1 and doc["results"]["ilqr"]["cost"] == pytest.approx(solution.ilqr.cost)
+    loaded = load_yaml(file)
+    assert loaded == config
+    again = solve(build_scenario(loaded))
+    assert again.results()["ilqr"]["cost"] == solution.results()["ilqr"]["cost"]
+    assert again.results()["lqr"]["rms_position_error"] == solution.results()["lqr"]["rms_position_error"]
+
+
+def test_saving_over_a_file_keeps_a_backup(tmp_path):
+    file = tmp_path / "tuned.yaml"
+    save_yaml(file, Config({"cost.Q.x": 1.0}))
+    backup = save_yaml(file, Config({"cost.Q.x": 2.0}))
+    assert load_yaml(backup)["cost.Q.x"] == 1.0 and load_yaml(file)["cost.Q.x"] == 2.0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tuned.yaml", "tuned.yaml.bak"]
+
+
+def test_waypoint_file_is_used_as_given_unless_N_is_set(tmp_path):
+    (tmp_path / "w.csv").write_text("0,0\n1,0\n2,0.5\n3,1\n4,1\n")
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("path: {shape: file, file: w.csv}\n")
+    config = load_yaml(cfg)
+    assert config["path.waypoints"] is None
+    assert len(build_scenario(config, base_dir=tmp_path).waypoints) == 5
+    resampled = build_scenario(config.replace({"path.waypoints": 9}), base_dir=tmp_path)
+    assert len(resampled.waypoints) == 9
+
+
+def test_missing_path_file_names_the_field(tmp_path):
+    config = Config({"path.shape": "file", "path.file": str(tmp_path / "nope.csv")})
+    with pytest.raises(ConfigError, match="path.file: .*cannot read"):
+        build_scenario(config)
+
+
+def test_dump_is_complete():
+    doc = yaml.safe_load(dump_yaml(Config()))
+    flat = Config.from_nested(doc)
+    assert set(flat) == set(PARAMS)

@@ -1,0 +1,134 @@
+"""Paths: shapes, resampling, files and the forward-difference reference construction."""
+
+import json
+
+import numpy as np
+import pytest
+from conftest import DATA, REFERENCE_NAMES
+
+import paths
+from solvers import MODELS, get_model
+
+
+@pytest.mark.parametrize("name", REFERENCE_NAMES)
+def test_reference_files_waypoints_give_their_reference_arrays(name):
+    data = json.loads((DATA / f"{name}.json").read_text())
+    kin = paths.kinematics(np.array(data["waypoints"]), data["dt"])
+    r, ur = get_model(data["model"]["name"]).lift_reference(kin.positions, kin.headings, kin.speeds, kin.turn_rates)
+    np.testing.assert_allclose(r, data["reference"]["states"], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(ur, data["reference"]["controls"], rtol=0, atol=1e-15)
+    # the paper's bell, sampled evenly in its abscissa, is the file's waypoints
+    bell = paths.waypoints("bell", data["N"], spacing="parameter")
+    np.testing.assert_allclose(bell, data["waypoints"], rtol=0, atol=1e-13)
+
+
+def rollout_from_first(model, r, ur, dt):
+    X = [r[0]]
+    for u in ur:
+        X.append(model.step(X[-1], u, dt))
+    return np.array(X)
+
+
+@pytest.mark.parametrize("shape", sorted(paths.SHAPES))
+@pytest.mark.parametrize("model_name", sorted(MODELS))
+def test_reference_is_reproduced_by_the_model_for_every_shape(shape, model_name):
+    model, dt = get_model(model_name), 0.05
+    points = paths.waypoints(shape, 60)
+    kin = paths.kinematics(points, dt)
+    r, ur = model.lift_reference(kin.positions, kin.headings, kin.speeds, kin.turn_rates)
+    assert r.shape == (60, model.n) and ur.shape == (59, model.m)
+    np.testing.assert_allclose(rollout_from_first(model, r, ur, dt), r, rtol=0, atol=1e-12)
+    assert np.all(np.abs(np.diff(kin.headings)) < np.pi), "headings are unwrapped"
+
+
+@pytest.mark.parametrize("shape", sorted(set(paths.SHAPES) - {"square"}))
+def test_arc_length_resampling_is_even(shape):
+    points = paths.waypoints(shape, 80)
+    chords = np.hypot(*np.diff(points, axis=0).T)
+    assert len(points) == 80
+    np.testing.assert_allclose(chords, chords.mean(), rtol=1e-2)  # chords are shorter than arcs where curved
+    # on a polyline, resampling is exactly even in arc length
+    line = paths.resample(np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 3.0]]), 9)
+    np.testing.assert_allclose(np.hypot(*np.diff(line, axis=0).T), 0.5, rtol=1e-12)
+
+
+def test_square_keeps_sharp_corners_and_perimeter():
+    points = paths.waypoints("square", 41, side=4.0)  # spacing 0.4 m lands on the corners
+    for corner in ([4, 0], [4, 4], [0, 4]):
+        assert np.min(np.hypot(*(points - corner).T)) < 1e-9
+    kin = paths.kinematics(points, 0.1)
+    assert kin.length == pytest.approx(16.0, rel=1e-9)
+    assert np.max(np.abs(kin.turn_rates)) == pytest.approx(np.pi / 2 / 0.1, rel=1e-6)
+
+
+def test_larger_N_at_the_same_dt_is_a_slower_reference():
+    slow, fast = (
+        paths.kinematics(paths.waypoints("bell", 500), 0.1),
+        paths.kinematics(paths.waypoints("bell", 100), 0.1),
+    )
+    assert slow.length == pytest.approx(fast.length, rel=1e-3)
+    assert slow.duration == pytest.approx(49.9) and fast.duration == pytest.approx(9.9)
+    assert slow.mean_speed < fast.mean_speed / 4
+
+
+def test_repeated_waypoints_are_stops_with_heading_held(tmp_path):
+    file = tmp_path / "stops.csv"
+    file.write_text("x,y\n0,0\n1,0\n1,0\n1,0\n1,1\n2,1\n")
+    points = paths.load_waypoints(file)
+    assert points.shape == (6, 2), "used exactly as given"
+    kin = paths.kinematics(points, 0.5)
+    assert kin.stops == [1, 2]
+    np.testing.assert_allclose(kin.speeds, [2, 0, 0, 2, 2])
+    np.testing.assert_allclose(kin.headings, [0, 0, 0, np.pi / 2, 0, 0])
+    for name in MODELS:
+        model = get_model(name)
+        r, ur = model.lift_reference(kin.positions, kin.headings, kin.speeds, kin.turn_rates)
+        np.testing.assert_allclose(rollout_from_first(model, r, ur, 0.5), r, atol=1e-12)
+
+
+def test_leading_stop_takes_the_first_moving_heading():
+    kin = paths.kinematics(np.array([[0, 0], [0, 0], [0, 1], [0, 2]]), 1.0)
+    np.testing.assert_allclose(kin.headings, np.pi / 2)
+
+
+def test_yaml_waypoint_file(tmp_path):
+    file = tmp_path / "w.yaml"
+    file.write_text("- [0, 0]\n- [1, 0.5]\n- [2, 0]\n")
+    np.testing.assert_array_equal(paths.load_waypoints(file), [[0, 0], [1, 0.5], [2, 0]])
+
+
+@pytest.mark.parametrize(
+    "text, suffix, message",
+    [
+        ("0,0\n1,1\n", ".csv", "at least 3 points"),
+        ("0,0\n1,nan\n2,2\n", ".csv", "waypoint 1 is not finite"),
+        ("0,0\n0,0\n0,0\n", ".csv", "no length"),
+        ("0,0\n1,1,1\n2,2\n", ".csv", "line 2: expected 2 values"),
+        ("x,y\n0,0\nfoo,1\n2,2\n", ".csv", "line 3: not a number"),
+        ("{a: 1}", ".yaml", "list of \\[x, y\\] pairs"),
+        ("- [0, 0]\n- [1, true]\n- [2, 2]\n", ".yaml", "must be a number"),
+        ("- [0, 0\n", ".yaml", "not valid YAML"),
+    ],
+)
+def test_bad_paths_say_what_is_wrong(tmp_path, text, suffix, message):
+    file = tmp_path / f"bad{suffix}"
+    file.write_text(text)
+    with pytest.raises(paths.PathError, match=message) as info:
+        paths.load_waypoints(file)
+    assert str(file) in str(info.value)
+
+
+def test_unreadable_files(tmp_path):
+    with pytest.raises(paths.PathError, match="cannot read"):
+        paths.load_waypoints(tmp_path / "missing.csv")
+    binary = tmp_path / "binary.csv"
+    binary.write_bytes(b"\xff\xfe\x00garbage")
+    with pytest.raises(paths.PathError, match="not UTF-8"):
+        paths.load_waypoints(binary)
+
+
+def test_shape_errors_name_the_field():
+    with pytest.raises(paths.PathError, match="path.shape: unknown shape 'blob'"):
+        paths.waypoints("blob", 10)
+    with pytest.raises(paths.PathError, match="path.waypoints: a path needs at least 3"):
+        paths.waypoints("bell", 2)
