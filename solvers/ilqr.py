@@ -53,6 +53,7 @@ class IterationInfo:
     gradient_norm: float
     step_size: float  # 0 when the step was rejected
     mu: float
+    X: np.ndarray  # current states (N, n); do not modify
     U: np.ndarray  # current controls (N-1, m); do not modify
 
 
@@ -189,7 +190,7 @@ def ilqr(
             mu = max(options.mu_min, mu * delta)
             relative_change = np.inf
         if callback is not None:
-            info = IterationInfo(iterations, J, gradient_norm, step_size, mu, U)
+            info = IterationInfo(iterations, J, gradient_norm, step_size, mu, X, U)
             if callback(info) == "stop":
                 status, reason = "stopped", "stopped by callback"
                 break

@@ -1,0 +1,431 @@
+"""The tracktune dashboard: a viser server whose controls are built from the parameter table.
+
+Every accepted change re-solves LQR and iLQR on one background worker (latest change wins,
+stale iLQR solves are stopped through the iteration callback); the last good solution stays on
+screen until a newer one is ready. Invalid input is reported in the status line, names the
+field and its range, and the controls snap back to the last valid config.
+
+    python -m app.dashboard            # or: tracktune serve --port 8080
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import viser
+
+from .config import Config, ConfigError, dump_yaml, load_yaml, parse_yaml, save_yaml
+from .params import FILE_SHAPE, GROUPS, PARAMS, Param
+from .plots import Plots, chart_series
+from .report import comparison_rows
+from .scene import COLORS, TrackScene
+from .session import Solution, build_scenario, solve
+from .worker import LatestWinsWorker
+
+log = logging.getLogger(__name__)
+LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
+PLAYBACK_HZ = 15.0
+MARK_INTERVAL_S = 0.25  # how often playback re-sends the plots' "now" marker
+
+
+def _log_bounds(p: Param) -> tuple[float, float]:
+    """Slider range in log10 units; a zero minimum maps to 7 decades below the maximum."""
+    hi = math.log10(p.max)
+    return (math.log10(p.min) if p.min > 0 else hi - 7.0), hi
+
+
+class Control:
+    """The GUI handles of one parameter (a log slider comes with a number box)."""
+
+    def __init__(self, gui: viser.GuiApi, p: Param, value: Any, on_change):
+        self.param = p
+        hint = f"{p.help}. Allowed: {p.range_text()}"
+        self.handles: list = []
+        if p.kind == "bool":
+            self.main = gui.add_checkbox(p.label, bool(value), hint=hint)
+        elif p.kind == "choice":
+            self.main = gui.add_dropdown(p.label, p.choices, initial_value=value, hint=hint)
+        elif p.kind == "text":
+            self.main = gui.add_text(p.label, value or "", hint=hint)
+        elif p.log:
+            lo, hi = _log_bounds(p)
+            self.log_slider = gui.add_slider(f"{p.label} log₁₀", lo, hi, 0.01, self._to_log(value), hint=hint)
+            self.main = gui.add_number(p.label, float(value), hint=hint)
+            self.log_slider.on_update(lambda e: on_change(p.key, float(f"{10 ** self.log_slider.value:.4g}"), e))
+            self.handles.append(self.log_slider)
+        elif p.kind == "int":
+            self.main = gui.add_slider(p.label, int(p.min), int(p.max), 1, int(value if value is not None else p.min),
+                                       hint=hint)
+        else:
+            self.main = gui.add_slider(p.label, p.min, p.max, p.step, float(value), hint=hint)
+        self.handles.insert(0, self.main)
+        self.main.on_update(lambda e: on_change(p.key, self._from_gui(self.main.value), e))
+
+    def _to_log(self, value: float) -> float:
+        lo, hi = _log_bounds(self.param)
+        return float(np.clip(math.log10(value) if value > 0 else lo, lo, hi))
+
+    def _from_gui(self, value: Any) -> Any:
+        if self.param.kind == "text":
+            return value.strip() or None
+        return value
+
+    def show(self, value: Any) -> None:
+        """Display `value` (the caller suppresses the echo callbacks)."""
+        if self.param.kind == "text":
+            shown = value or ""
+        elif self.param.kind == "int" and value is None:
+            shown = int(self.param.min)
+        else:
+            shown = value
+        if self.main.value != shown:
+            self.main.value = shown
+        if self.param.log:
+            log_value = self._to_log(value)
+            if abs(self.log_slider.value - log_value) > 1e-9:
+                self.log_slider.value = log_value
+
+    @property
+    def visible(self) -> bool:
+        return self.main.visible
+
+    @visible.setter
+    def visible(self, flag: bool) -> None:
+        for handle in self.handles:
+            handle.visible = flag
+
+
+@dataclass
+class SolveRequest:
+    config: Config
+    changed_at: float  # time.perf_counter() when the change arrived (for latency)
+
+
+class Dashboard:
+    """Build the GUI and scene on `server` and keep them in step with the config."""
+
+    def __init__(self, server: viser.ViserServer, config: Config | None = None, base_dir: Path | None = None):
+        self.server = server
+        self.base_dir = base_dir
+        self.config = config or Config()
+        self.solution: Solution | None = None  # the last good solution, on screen
+        self.error: str | None = None  # the message of the last rejected input or failed solve
+        self.latencies: list[float] = []  # change -> scene updated, s
+        self.published = 0
+        self._lock = threading.RLock()
+        self._quiet = threading.local()  # set while the dashboard itself writes to the controls
+        self._last_mark = 0.0
+        self._iterates: list[np.ndarray] = []
+        self._closed = threading.Event()
+
+        server.gui.configure_theme(show_share_button=False, control_width="medium")
+        self.scene = TrackScene(server)
+        gui = server.gui
+        self.status = gui.add_markdown("Starting…")
+        self.progress = gui.add_progress_bar(0.0, animated=True, visible=False)
+        gui.add_html(" ".join(
+            f'<span style="color:#{r:02x}{g:02x}{b:02x};font-weight:bold">━━</span> {label}'
+            for label, (r, g, b) in (("reference", COLORS["reference"]), ("LQR", COLORS["lqr"]),
+                                     ("iLQR (ghost robot)", COLORS["ilqr"]))))
+        with gui.add_folder("Results"):
+            self.results = gui.add_markdown("")
+        with gui.add_folder("Playback"):
+            self.play = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
+            self.time = gui.add_slider("time [s]", 0.0, 1.0, 0.01, 0.0)
+            self.speed = gui.add_slider("speed ×", 0.1, 5.0, 0.1, 1.0)
+            self.show_iterates = gui.add_checkbox("show iLQR iterates", False)
+        self.controls: dict[str, Control] = {}
+        self.derived: list = []
+        for group in GROUPS:
+            with gui.add_folder(group, expand_by_default=group in ("Cost", "Timing")):
+                for p in PARAMS.values():
+                    if p.group == group:
+                        self.controls[p.key] = Control(gui, p, self.config[p.key], self._on_change)
+                        if p.key in ("path.waypoints", "dt"):
+                            self.derived.append(gui.add_markdown(""))
+        with gui.add_folder("File"):
+            self.export = gui.add_button("Export YAML", icon=viser.Icon.DOWNLOAD)
+            self.save_path = gui.add_text("save to (server path)", "tracktune.yaml")
+            self.save = gui.add_button("Save", icon=viser.Icon.DEVICE_FLOPPY)
+            self.upload = gui.add_upload_button("Load YAML", icon=viser.Icon.UPLOAD, mime_type="*/*")
+            self.reset = gui.add_button("Reset to defaults", icon=viser.Icon.REFRESH)
+        with gui.add_folder("Plots"):
+            self.plots = Plots(gui)
+
+        self.play.on_click(lambda _: self._toggle_play())
+        self.time.on_update(lambda _: self._on_time())
+        self.show_iterates.on_update(lambda _: setattr(self.scene.iterates, "visible", self.show_iterates.value))
+        self.export.on_click(self._on_export)
+        self.save.on_click(lambda _: self._on_save())
+        self.upload.on_upload(self._on_upload)
+        self.reset.on_click(lambda _: self._apply_config(Config(), "reset to defaults"))
+        server.on_client_connect(self.scene.frame_camera)
+
+        self._playing = False
+        self._apply_visibility()
+        self.worker: LatestWinsWorker[SolveRequest] = LatestWinsWorker(self._solve_job)
+        self._player = threading.Thread(target=self._playback_loop, name="tracktune-playback", daemon=True)
+        self._player.start()
+        self.worker.submit(SolveRequest(self.config, time.perf_counter()))
+
+    # ---- input -------------------------------------------------------------------------------
+
+    def _on_change(self, key: str, value: Any, _event=None) -> None:
+        """A control moved: validate, then re-solve; on error report and snap back."""
+        if getattr(self._quiet, "on", False):
+            return
+        with self._lock:
+            try:
+                candidate = self.config.replace({key: value})
+            except ConfigError as exc:
+                self._report_error(exc)
+                self._show_config(self.config, [key])
+                return
+            if candidate == self.config:
+                self._show_config(candidate, [key])  # e.g. the log slider's rounding
+                return
+            self.config = candidate
+            self._show_config(candidate, [key])
+            self._apply_visibility()
+            self.worker.submit(SolveRequest(candidate, time.perf_counter()))
+
+    def _apply_config(self, config: Config, what: str) -> None:
+        """Replace the whole config (load, reset) and re-solve."""
+        with self._lock:
+            self.config = config
+            self._show_config(config, list(PARAMS))
+            self._apply_visibility()
+            self.status.content = f"**{what}**; solving…"
+            self.worker.submit(SolveRequest(config, time.perf_counter()))
+
+    def _show_config(self, config: Config, keys: list[str]) -> None:
+        self._quiet.on = True
+        try:
+            for key in keys:
+                if key in self.controls:
+                    self.controls[key].show(config[key])
+        finally:
+            self._quiet.on = False
+
+    def _apply_visibility(self) -> None:
+        """Show only the current shape's parameters and the current model's weights."""
+        from solvers import get_model
+
+        shape, model = self.config["path.shape"], get_model(self.config["model"])
+        for key, control in self.controls.items():
+            parts = key.split(".")
+            if parts[0] == "path" and len(parts) == 3:
+                control.visible = parts[1] == shape
+            elif key == "path.file":
+                control.visible = shape == FILE_SHAPE
+            elif parts[0] == "cost":
+                names = model.control_names if parts[1] == "R" else model.state_names
+                control.visible = parts[2] in names
+
+    def _report_error(self, exc: Exception) -> None:
+        if isinstance(exc, ConfigError):
+            message = "; ".join(f"`{key}`: {msg}" for key, msg in exc.errors)
+        else:
+            message = str(exc)
+        self.error = message
+        kept = " Kept the last good result." if self.solution is not None else ""
+        self.status.content = f"**⚠ Not applied.** {message}.{kept}"
+
+    # ---- solving -----------------------------------------------------------------------------
+
+    def _solve_job(self, request: SolveRequest, generation: int) -> None:
+        stale = lambda: self.worker.is_stale(generation)  # noqa: E731
+        try:
+            scenario = build_scenario(request.config, self.base_dir)
+        except ConfigError as exc:
+            if not stale():
+                self._report_error(exc)
+            return
+        previous = self.solution
+        warm = None
+        if previous is not None and previous.scenario.problem.model is scenario.problem.model:
+            warm = previous.ilqr.plan_controls
+        iterates: list[np.ndarray] = []
+        max_iterations = request.config["ilqr.max_iterations"]
+        self.progress.visible = True
+        self.progress.value = 0.0
+        last_progress = [0.0]
+
+        def callback(info):
+            if stale():
+                return "stop"
+            if info.step_size > 0:
+                iterates.append(np.array(info.X[:, :3]))
+            now = time.perf_counter()
+            if now - last_progress[0] > 0.1:
+                last_progress[0] = now
+                self.progress.value = min(100.0, 100.0 * info.iteration / max_iterations)
+                self.status.content = f"Solving… iLQR iteration {info.iteration}, J = {info.cost:.6g}"
+            return None
+
+        try:
+            solution = solve(scenario, warm_start=warm, callback=callback)
+        except Exception as exc:  # a solver bug must not take the dashboard down
+            log.exception("solve failed")
+            if not stale():
+                self._report_error(RuntimeError(f"solver error: {exc}"))
+            return
+        finally:
+            if not stale():
+                self.progress.visible = False
+        if stale() or solution.ilqr.status == "stopped":
+            return
+        finite = all(np.all(np.isfinite(r.states)) and np.all(np.isfinite(r.controls))
+                     for r in (solution.lqr, solution.ilqr) if r is not None)
+        if solution.ilqr.status == "failed" or not finite:
+            reason = solution.ilqr.info.get("reason", "") if finite else "non-finite rollout"
+            self._report_error(RuntimeError(f"iLQR failed ({reason})"))
+            return
+        self._publish(solution, [X for X in iterates], request.changed_at)
+
+    def _publish(self, solution: Solution, iterates: list[np.ndarray], changed_at: float) -> None:
+        problem = solution.scenario.problem
+        with self._lock:
+            self.solution = solution
+            self._iterates = iterates
+            self.scene.show(problem.r, {"lqr": solution.lqr, "ilqr": solution.ilqr}, iterates, problem.dt)
+            duration = (problem.N - 1) * problem.dt
+            with self.server.atomic():
+                self.time.max = round(duration, 6)
+                self.time.step = problem.dt
+                if self.time.value > duration:
+                    self._quiet.on = True
+                    self.time.value = 0.0
+                    self._quiet.on = False
+            k = self.scene.set_time(self.time.value)
+            self.plots.show(chart_series(problem.r, problem.ur, solution.lqr, solution.ilqr, problem.dt),
+                            problem.dt, solution.ilqr.cost_history, k)
+            self.results.content = self._results_markdown(solution)
+            for md in self.derived:
+                md.content = f"*{solution.scenario.describe()}*"
+            self.latencies.append(time.perf_counter() - changed_at)
+            self.published += 1
+            self.error = None
+            s = solution
+            self.status.content = (
+                f"**Solved** in {1e3 * s.solve_time_s:.0f} ms (LQR {1e3 * s.timings['lqr_s']:.0f} ms, "
+                f"iLQR {1e3 * s.timings['ilqr_s']:.0f} ms, {s.ilqr.iterations} iterations, "
+                f"start: {s.ilqr.info['init']})" + (f"  \n⚠ LQR: {s.lqr_error}" if s.lqr_error else ""))
+
+    @staticmethod
+    def _results_markdown(solution: Solution) -> str:
+        lines = ["| | LQR | iLQR | better |", "|---|---:|---:|:---:|"]
+        lines += [f"| {label} | {a} | {b} | {better} |" for label, a, b, better in comparison_rows(solution)]
+        undefined = solution.lqr.info.get("undefined_knots") if solution.lqr else None
+        if undefined:
+            lines.append(f"\nLQR undefined at knots {undefined} (held the previous gain)")
+        return "\n".join(lines)
+
+    # ---- playback ----------------------------------------------------------------------------
+
+    def _toggle_play(self) -> None:
+        self._playing = not self._playing
+        self.play.label = "Pause" if self._playing else "Play"
+        self.play.icon = viser.Icon.PLAYER_PAUSE if self._playing else viser.Icon.PLAYER_PLAY
+        if self._playing and self.time.value >= self.time.max:
+            self.time.value = 0.0
+
+    def _on_time(self) -> None:
+        with self._lock:
+            k = self.scene.set_time(self.time.value)
+            now = time.perf_counter()
+            if not self._playing or now - self._last_mark > MARK_INTERVAL_S:
+                self._last_mark = now
+                self.plots.mark(k)
+
+    def _playback_loop(self) -> None:
+        period = 1.0 / PLAYBACK_HZ
+        while not self._closed.wait(period):
+            if not self._playing:
+                continue
+            t = self.time.value + period * self.speed.value
+            if t >= self.time.max:
+                t = self.time.max
+                self._toggle_play()
+            self.time.value = t
+
+    # ---- files -------------------------------------------------------------------------------
+
+    def export_text(self) -> str:
+        """The YAML export: the current config, with results when they belong to it."""
+        with self._lock:
+            solution = self.solution
+            results = solution.results() if solution is not None and solution.scenario.config == self.config else None
+            return dump_yaml(self.config, results)
+
+    def _on_export(self, event: viser.GuiEvent) -> None:
+        payload = self.export_text().encode()
+        target = event.client if event.client is not None else self.server
+        target.send_file_download("tracktune.yaml", payload)
+
+    def _on_save(self) -> None:
+        path = Path(self.save_path.value.strip() or "tracktune.yaml")
+        if self.base_dir is not None and not path.is_absolute():
+            path = self.base_dir / path
+        try:
+            with self._lock:
+                solution = self.solution
+                results = solution.results() if solution and solution.scenario.config == self.config else None
+                backup = save_yaml(path, self.config, results)
+        except OSError as exc:
+            self._report_error(RuntimeError(f"save to {path} failed: {exc.strerror or exc}; nothing was written"))
+            return
+        self.status.content = f"**Saved** {path}" + (f" (previous version kept as {backup.name})" if backup else "")
+
+    def _on_upload(self, event: viser.GuiEvent) -> None:
+        file = self.upload.value
+        try:
+            config = parse_yaml(file.content, source=file.name or "upload")
+        except ConfigError as exc:
+            self._report_error(exc)
+            return
+        self._apply_config(config, f"loaded {file.name}")
+
+    # ---- lifetime ----------------------------------------------------------------------------
+
+    def wait_idle(self, timeout: float = 60.0) -> bool:
+        """Block until no solve is queued or running (tests, benchmarks)."""
+        return self.worker.wait_idle(timeout)
+
+    def close(self) -> None:
+        self._closed.set()
+        self.worker.close()
+        self._player.join(2.0)
+
+
+def serve(config_path: str | None = None, host: str = "127.0.0.1", port: int = 8080) -> int:
+    """Run the dashboard until Ctrl-C / SIGTERM. Binds to 127.0.0.1 unless another host is given."""
+    config = load_yaml(config_path) if config_path else Config()
+    base_dir = Path(config_path).resolve().parent if config_path else Path.cwd()
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    server = viser.ViserServer(host=host, port=port, verbose=False)
+    dashboard = Dashboard(server, config, base_dir)
+    shown_host = f"[{host}]" if ":" in host else host
+    print(f"tracktune dashboard: http://{shown_host}:{server.get_port()}  (Ctrl-C to stop)", flush=True)
+    if host not in LOCAL_HOSTS:
+        print(f"warning: listening on {host}: the dashboard has no authentication; anyone who can reach "
+              f"this address can change settings and save files on this machine.", flush=True)
+    stop.wait()
+    print("tracktune: shutting down", flush=True)
+    dashboard.close()
+    server.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(serve())
