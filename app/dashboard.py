@@ -15,6 +15,7 @@ import math
 import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,14 +27,15 @@ from .config import Config, ConfigError, dump_yaml, load_yaml, parse_yaml, save_
 from .params import FILE_SHAPE, GROUPS, PARAMS, Param
 from .plots import Plots, chart_series
 from .report import comparison_rows
-from .scene import COLORS, TrackScene
+from .scene import COLORS, TrackScene, hex_color
 from .session import Solution, build_scenario, solve
 from .worker import LatestWinsWorker
 
 log = logging.getLogger(__name__)
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 PLAYBACK_HZ = 15.0
-MARK_INTERVAL_S = 0.25  # how often playback re-sends the plots' "now" marker
+MARK_INTERVAL_S = 0.25
+LOG_STEP = 0.01  # log10 units per log-slider step  # how often playback re-sends the plots' "now" marker
 
 
 def _log_bounds(p: Param) -> tuple[float, float]:
@@ -57,17 +59,18 @@ class Control:
             self.main = gui.add_text(p.label, value or "", hint=hint)
         elif p.log:
             lo, hi = _log_bounds(p)
-            self.log_slider = gui.add_slider(f"{p.label} log₁₀", lo, hi, 0.01, self._to_log(value), hint=hint)
-            self.main = gui.add_number(p.label, float(value), hint=hint)
-            self.log_slider.on_update(lambda e: on_change(p.key, float(f"{10 ** self.log_slider.value:.4g}"), e))
+            self.log_slider = gui.add_slider(f"{p.label} log₁₀", lo, hi, LOG_STEP, self._to_log(value), hint=hint)
+            self.main = gui.add_number(p.label, float(value), step=10 ** (math.floor(lo) - 1), hint=hint)
+            self.log_slider.on_update(lambda _: on_change(p.key, lambda: float(f"{10**self.log_slider.value:.4g}")))
             self.handles.append(self.log_slider)
         elif p.kind == "int":
-            self.main = gui.add_slider(p.label, int(p.min), int(p.max), 1, int(value if value is not None else p.min),
-                                       hint=hint)
+            self.main = gui.add_slider(
+                p.label, int(p.min), int(p.max), 1, int(value if value is not None else p.min), hint=hint
+            )
         else:
             self.main = gui.add_slider(p.label, p.min, p.max, p.step, float(value), hint=hint)
         self.handles.insert(0, self.main)
-        self.main.on_update(lambda e: on_change(p.key, self._from_gui(self.main.value), e))
+        self.main.on_update(lambda _: on_change(p.key, lambda: self._from_gui(self.main.value)))
 
     def _to_log(self, value: float) -> float:
         lo, hi = _log_bounds(self.param)
@@ -90,7 +93,7 @@ class Control:
             self.main.value = shown
         if self.param.log:
             log_value = self._to_log(value)
-            if abs(self.log_slider.value - log_value) > 1e-9:
+            if abs(self.log_slider.value - log_value) > 0.5 * LOG_STEP:  # leave a dragged slider where it is
                 self.log_slider.value = log_value
 
     @property
@@ -126,15 +129,18 @@ class Dashboard:
         self._iterates: list[np.ndarray] = []
         self._closed = threading.Event()
 
-        server.gui.configure_theme(show_share_button=False, control_width="medium")
+        server.gui.configure_theme(show_share_button=False, control_width="large")
         self.scene = TrackScene(server)
         gui = server.gui
         self.status = gui.add_markdown("Starting…")
         self.progress = gui.add_progress_bar(0.0, animated=True, visible=False)
-        gui.add_html(" ".join(
-            f'<span style="color:#{r:02x}{g:02x}{b:02x};font-weight:bold">━━</span> {label}'
-            for label, (r, g, b) in (("reference", COLORS["reference"]), ("LQR", COLORS["lqr"]),
-                                     ("iLQR (ghost robot)", COLORS["ilqr"]))))
+        legend = (("reference", "reference"), ("LQR", "lqr"), ("iLQR (ghost robot)", "ilqr"))
+        gui.add_html(
+            " ".join(
+                f'<span style="color:{hex_color(COLORS[key])};font-weight:bold">━━</span> {label}'
+                for label, key in legend
+            )
+        )
         with gui.add_folder("Results"):
             self.results = gui.add_markdown("")
         with gui.add_folder("Playback"):
@@ -145,7 +151,7 @@ class Dashboard:
         self.controls: dict[str, Control] = {}
         self.derived: list = []
         for group in GROUPS:
-            with gui.add_folder(group, expand_by_default=group in ("Cost", "Timing")):
+            with gui.add_folder(group):
                 for p in PARAMS.values():
                     if p.group == group:
                         self.controls[p.key] = Control(gui, p, self.config[p.key], self._on_change)
@@ -178,11 +184,16 @@ class Dashboard:
 
     # ---- input -------------------------------------------------------------------------------
 
-    def _on_change(self, key: str, value: Any, _event=None) -> None:
-        """A control moved: validate, then re-solve; on error report and snap back."""
+    def _on_change(self, key: str, read_value: Callable[[], Any]) -> None:
+        """A control moved: validate, then re-solve; on error report and snap back.
+
+        viser runs callbacks concurrently in a thread pool, so the handle is read under the
+        lock: whichever callback runs last applies the newest value.
+        """
         if getattr(self._quiet, "on", False):
             return
         with self._lock:
+            value = read_value()
             try:
                 candidate = self.config.replace({key: value})
             except ConfigError as exc:
@@ -283,8 +294,11 @@ class Dashboard:
                 self.progress.visible = False
         if stale() or solution.ilqr.status == "stopped":
             return
-        finite = all(np.all(np.isfinite(r.states)) and np.all(np.isfinite(r.controls))
-                     for r in (solution.lqr, solution.ilqr) if r is not None)
+        finite = all(
+            np.all(np.isfinite(r.states)) and np.all(np.isfinite(r.controls))
+            for r in (solution.lqr, solution.ilqr)
+            if r is not None
+        )
         if solution.ilqr.status == "failed" or not finite:
             reason = solution.ilqr.info.get("reason", "") if finite else "non-finite rollout"
             self._report_error(RuntimeError(f"iLQR failed ({reason})"))
@@ -306,8 +320,12 @@ class Dashboard:
                     self.time.value = 0.0
                     self._quiet.on = False
             k = self.scene.set_time(self.time.value)
-            self.plots.show(chart_series(problem.r, problem.ur, solution.lqr, solution.ilqr, problem.dt),
-                            problem.dt, solution.ilqr.cost_history, k)
+            self.plots.show(
+                chart_series(problem.r, problem.ur, solution.lqr, solution.ilqr, problem.dt),
+                problem.dt,
+                solution.ilqr.cost_history,
+                k,
+            )
             self.results.content = self._results_markdown(solution)
             for md in self.derived:
                 md.content = f"*{solution.scenario.describe()}*"
@@ -318,7 +336,8 @@ class Dashboard:
             self.status.content = (
                 f"**Solved** in {1e3 * s.solve_time_s:.0f} ms (LQR {1e3 * s.timings['lqr_s']:.0f} ms, "
                 f"iLQR {1e3 * s.timings['ilqr_s']:.0f} ms, {s.ilqr.iterations} iterations, "
-                f"start: {s.ilqr.info['init']})" + (f"  \n⚠ LQR: {s.lqr_error}" if s.lqr_error else ""))
+                f"start: {s.ilqr.info['init']})" + (f"  \n⚠ LQR: {s.lqr_error}" if s.lqr_error else "")
+            )
 
     @staticmethod
     def _results_markdown(solution: Solution) -> str:
@@ -369,7 +388,7 @@ class Dashboard:
     def _on_export(self, event: viser.GuiEvent) -> None:
         payload = self.export_text().encode()
         target = event.client if event.client is not None else self.server
-        target.send_file_download("tracktune.yaml", payload)
+        target.send_file_download("tracktune.yaml", payload, save_immediately=True)
 
     def _on_save(self) -> None:
         path = Path(self.save_path.value.strip() or "tracktune.yaml")
@@ -418,8 +437,11 @@ def serve(config_path: str | None = None, host: str = "127.0.0.1", port: int = 8
     shown_host = f"[{host}]" if ":" in host else host
     print(f"tracktune dashboard: http://{shown_host}:{server.get_port()}  (Ctrl-C to stop)", flush=True)
     if host not in LOCAL_HOSTS:
-        print(f"warning: listening on {host}: the dashboard has no authentication; anyone who can reach "
-              f"this address can change settings and save files on this machine.", flush=True)
+        print(
+            f"warning: listening on {host}: the dashboard has no authentication; anyone who can reach "
+            f"this address can change settings and save files on this machine.",
+            flush=True,
+        )
     stop.wait()
     print("tracktune: shutting down", flush=True)
     dashboard.close()

@@ -11,10 +11,10 @@ import viser
 
 from solvers import ControllerResult, wrap_angle
 
-from .scene import COLORS
+from .scene import COLORS, hex_color
 
 MAX_POINTS = 600
-_HEX = {name: "#%02x%02x%02x" % rgb for name, rgb in COLORS.items()}
+_HEX = {name: hex_color(rgb) for name, rgb in COLORS.items()}
 
 
 def _series(label: str, color: str, dash: bool = False) -> dict:
@@ -32,15 +32,34 @@ _SCALES = {"x": {"time": False}}
 CHARTS = {
     "position_error": ("Position error [m]", (_series("LQR", _HEX["lqr"]), _series("iLQR", _HEX["ilqr"]), _NOW)),
     "heading_error": ("Heading error [rad]", (_series("LQR", _HEX["lqr"]), _series("iLQR", _HEX["ilqr"]), _NOW)),
-    "v": ("v [m/s]", (_series("reference", _HEX["reference"], dash=True), _series("LQR", _HEX["lqr"]),
-                      _series("iLQR", _HEX["ilqr"]), _NOW)),
-    "omega": ("omega [rad/s]", (_series("reference", _HEX["reference"], dash=True), _series("LQR", _HEX["lqr"]),
-                                _series("iLQR", _HEX["ilqr"]), _NOW)),
+    "v": (
+        "v [m/s]",
+        (
+            _series("reference", _HEX["reference"], dash=True),
+            _series("LQR", _HEX["lqr"]),
+            _series("iLQR", _HEX["ilqr"]),
+            _NOW,
+        ),
+    ),
+    "omega": (
+        "omega [rad/s]",
+        (
+            _series("reference", _HEX["reference"], dash=True),
+            _series("LQR", _HEX["lqr"]),
+            _series("iLQR", _HEX["ilqr"]),
+            _NOW,
+        ),
+    ),
 }
 
 
-def chart_series(reference: np.ndarray, reference_controls: np.ndarray, lqr: ControllerResult | None,
-                 ilqr: ControllerResult, dt: float) -> dict[str, list[np.ndarray]]:
+def chart_series(
+    reference: np.ndarray,
+    reference_controls: np.ndarray,
+    lqr: ControllerResult | None,
+    ilqr: ControllerResult,
+    dt: float,
+) -> dict[str, list[np.ndarray]]:
     """The y arrays `(N,)` of every chart (without the time axis and the "now" marker).
 
     Controls `(N-1,)` are padded with NaN at the last knot; a missing LQR is all NaN.
@@ -62,8 +81,7 @@ def chart_series(reference: np.ndarray, reference_controls: np.ndarray, lqr: Con
         "position_error": [position_error(lqr_states) if lqr else nan, position_error(ilqr.states)],
         "heading_error": [heading_error(lqr_states) if lqr else nan, heading_error(ilqr.states)],
         "v": [control(reference_controls, 0), control(lqr.controls, 0) if lqr else nan, control(ilqr.controls, 0)],
-        "omega": [control(reference_controls, 1), control(lqr.controls, 1) if lqr else nan,
-                  control(ilqr.controls, 1)],
+        "omega": [control(reference_controls, 1), control(lqr.controls, 1) if lqr else nan, control(ilqr.controls, 1)],
     }
 
 
@@ -75,10 +93,15 @@ class Plots:
         self.charts = {}
         for key, (title, series) in CHARTS.items():
             self.charts[key] = gui.add_uplot(
-                (np.zeros(2),) * (len(series) + 1), (_TIME, *series), title=title, scales=_SCALES, aspect=1.6)
+                (np.zeros(2),) * (len(series) + 1), (_TIME, *series), title=title, scales=_SCALES, aspect=1.6
+            )
         self.cost = gui.add_uplot(
-            empty, ({"label": "iteration"}, _series("iLQR cost J", _HEX["ilqr"])), title="iLQR cost per iteration",
-            scales={"x": {"time": False}, "y": {"distr": 3}}, aspect=1.6)
+            empty,
+            ({"label": "iteration"}, _series("iLQR cost J", _HEX["ilqr"])),
+            title="iLQR cost per iteration",
+            scales={"x": {"time": False}, "y": {"distr": 3}},
+            aspect=1.6,
+        )
         self._time = np.zeros(2)
         self._ys: dict[str, list[np.ndarray]] = {}
         self._stride = 1

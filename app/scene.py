@@ -17,6 +17,11 @@ LINE_PX = 3.0
 MAX_ITERATES = 12
 
 
+def hex_color(rgb: tuple[int, int, int]) -> str:
+    """`(31, 119, 180)` -> `"#1f77b4"`."""
+    return "#{:02x}{:02x}{:02x}".format(*rgb)
+
+
 def polyline_segments(xy: np.ndarray, z: float) -> np.ndarray:
     """Line segments `(N-1, 2, 3)` joining the points `xy: (N, 2)` at height `z` (m)."""
     p = np.column_stack([xy, np.full(len(xy), z)]).astype(np.float32)
@@ -35,11 +40,11 @@ def _add_robot(scene: viser.SceneApi, name: str, color: tuple[int, int, int], op
     scene.add_box(f"{name}/body", color, (0.32, 0.24, 0.10), position=(0.0, 0.0, 0.09), opacity=opacity)
     wheel_axis = (np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0)  # cylinder axis z -> robot y
     for side, y in (("left", 0.15), ("right", -0.15)):
-        scene.add_cylinder(f"{name}/wheel_{side}", 0.065, 0.04, dark, position=(0.04, y, 0.065),
-                           wxyz=wheel_axis, opacity=opacity)
+        scene.add_cylinder(
+            f"{name}/wheel_{side}", 0.065, 0.04, dark, position=(0.04, y, 0.065), wxyz=wheel_axis, opacity=opacity
+        )
     scene.add_icosphere(f"{name}/caster", 0.03, dark, position=(-0.12, 0.0, 0.03), opacity=opacity)
-    scene.add_box(f"{name}/heading", (250, 250, 250), (0.14, 0.035, 0.02), position=(0.12, 0.0, 0.15),
-                  opacity=opacity)
+    scene.add_box(f"{name}/heading", (250, 250, 250), (0.14, 0.035, 0.02), position=(0.12, 0.0, 0.15), opacity=opacity)
     return root
 
 
@@ -55,26 +60,37 @@ class TrackScene:
         empty = np.zeros((1, 2, 3), np.float32)
         self.grid = scene.add_grid("/grid", 20.0, 20.0, cell_size=0.5, section_size=1.0, shadow_opacity=0.0)
         self.reference = scene.add_line_segments(
-            "/reference/path", empty, COLORS["reference"], thickness=2.0, thickness_units="screen")
+            "/reference/path", empty, COLORS["reference"], thickness=2.0, thickness_units="screen"
+        )
         self.waypoints = scene.add_point_cloud(
-            "/reference/waypoints", np.zeros((1, 3), np.float32), COLORS["reference"], point_size=0.05,
-            point_shape="circle", precision="float32")
+            "/reference/waypoints",
+            np.zeros((1, 3), np.float32),
+            COLORS["reference"],
+            point_size=0.05,
+            point_shape="circle",
+            precision="float32",
+        )
         self.rollouts = {
-            name: scene.add_line_segments(f"/{name}/rollout", empty, COLORS[name], thickness=LINE_PX,
-                                          thickness_units="screen")
+            name: scene.add_line_segments(
+                f"/{name}/rollout", empty, COLORS[name], thickness=LINE_PX, thickness_units="screen"
+            )
             for name in ("lqr", "ilqr")
         }
         self.iterates = scene.add_line_segments(
-            "/ilqr/iterates", empty, ITERATE_COLOR, thickness=1.0, thickness_units="screen", visible=False)
-        self.robots = {"lqr": _add_robot(scene, "/robots/lqr", COLORS["lqr"], None),
-                       "ilqr": _add_robot(scene, "/robots/ilqr", COLORS["ilqr"], 0.45)}
+            "/ilqr/iterates", empty, ITERATE_COLOR, thickness=1.0, thickness_units="screen", visible=False
+        )
+        self.robots = {
+            "lqr": _add_robot(scene, "/robots/lqr", COLORS["lqr"], None),
+            "ilqr": _add_robot(scene, "/robots/ilqr", COLORS["ilqr"], 0.45),
+        }
         self.reference_pose = scene.add_frame("/robots/reference", axes_length=0.3, axes_radius=0.012)
         self._states: dict[str, np.ndarray] = {}
         self._reference: np.ndarray | None = None
         self.dt = 0.1
 
-    def show(self, reference: np.ndarray, results: dict[str, ControllerResult | None],
-             iterates: list[np.ndarray], dt: float) -> None:
+    def show(
+        self, reference: np.ndarray, results: dict[str, ControllerResult | None], iterates: list[np.ndarray], dt: float
+    ) -> None:
         """Draw a solution: `reference: (N, n)` states, each controller's closed loop, and the
         iLQR iterates (a list of `(N, n)` state arrays)."""
         self._reference, self.dt = reference, dt
@@ -118,6 +134,7 @@ class TrackScene:
         xy = self._reference[:, :2]
         center = (xy.min(axis=0) + xy.max(axis=0)) / 2
         extent = float(max(xy.max(axis=0) - xy.min(axis=0)) + 1.0)
-        client.camera.position = (float(center[0]), float(center[1] - 0.9 * extent), 0.9 * extent)
-        client.camera.look_at = (float(center[0]), float(center[1]), 0.0)
+        aim_x = float(center[0] + 0.25 * extent)  # the control panel covers the right of the view
+        client.camera.position = (aim_x, float(center[1] - 0.9 * extent), 0.9 * extent)
+        client.camera.look_at = (aim_x, float(center[1]), 0.0)
         client.camera.up_direction = (0.0, 0.0, 1.0)

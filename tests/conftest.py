@@ -34,3 +34,31 @@ def load_reference(name: str) -> tuple[TrackingProblem, dict]:
 @pytest.fixture(params=REFERENCE_NAMES)
 def reference(request) -> tuple[TrackingProblem, dict]:
     return load_reference(request.param)
+
+
+@pytest.fixture
+def dashboard():
+    """A dashboard on a fresh viser server (port 0), its first solve finished."""
+    import viser
+
+    from app.dashboard import Dashboard
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    dash = Dashboard(server)
+    assert dash.wait_idle(60) and dash.published == 1
+    yield dash
+    dash.close()
+    server.stop()
+
+
+def wait_until(condition, timeout=30.0, interval=0.02, message="condition"):
+    """Poll `condition()` until it is truthy; fail after `timeout` seconds."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(interval)
+    raise AssertionError(f"timed out after {timeout} s waiting for {message}")

@@ -1,0 +1,156 @@
+"""The dashboard on a real viser server, driven from Python: handles in, solutions and scene out."""
+
+import numpy as np
+import pytest
+import yaml
+from conftest import wait_until
+
+from app.config import Config, parse_yaml
+from app.params import PARAMS
+from app.plots import chart_series
+from app.scene import polyline_segments
+
+
+def scene_matches(dash):
+    s = dash.solution
+    for name, result in (("lqr", s.lqr), ("ilqr", s.ilqr)):
+        expected = polyline_segments(result.states[:, :2], 0.0)
+        shown = dash.scene.rollouts[name].points
+        np.testing.assert_allclose(shown[..., :2], expected[..., :2], atol=1e-5)
+    np.testing.assert_allclose(dash.scene.waypoints.points[:, :2], s.scenario.problem.r[:, :2], atol=1e-5)
+
+
+def test_initial_solve_is_on_screen(dashboard):
+    d = dashboard
+    assert d.solution.scenario.config == Config()
+    scene_matches(d)
+    assert "Solved" in d.status.content and "| cost J |" in d.results.content
+    p = d.solution.scenario.problem
+    series = chart_series(p.r, p.ur, d.solution.lqr, d.solution.ilqr, p.dt)
+    data = d.plots.data("position_error")
+    np.testing.assert_allclose(data[0], np.arange(p.N) * p.dt)
+    np.testing.assert_allclose(data[1], series["position_error"][0])
+    np.testing.assert_allclose(data[2], series["position_error"][1])
+    np.testing.assert_allclose(d.plots.data("cost")[1], d.solution.ilqr.cost_history)
+    assert "nominal speed 1.232 m/s" in d.derived[0].content
+    assert d.time.max == pytest.approx(9.9)
+
+
+def test_every_parameter_has_a_control_in_its_folder(dashboard):
+    assert set(dashboard.controls) == set(PARAMS)
+    assert dashboard.controls["cost.Q.x"].log_slider is not None
+    # the unicycle hides the weights of the states it lacks
+    dashboard.controls["model"].main.value = "unicycle3"
+    assert not dashboard.controls["cost.Q.dv"].visible and dashboard.controls["cost.Q.theta"].visible
+    assert dashboard.controls["path.bell.height"].visible and not dashboard.controls["path.circle.radius"].visible
+
+
+def test_a_slider_change_resolves_and_redraws(dashboard):
+    d = dashboard
+    before = d.scene.rollouts["ilqr"].points.copy()
+    d.controls["cost.Q.x"].main.value = 200.0
+    assert d.wait_idle(60)
+    assert d.published == 2 and d.solution.scenario.config["cost.Q.x"] == 200.0
+    assert d.solution.scenario.problem.Q[0, 0] == 200.0
+    assert d.controls["cost.Q.x"].log_slider.value == pytest.approx(np.log10(200.0))
+    assert not np.allclose(before, d.scene.rollouts["ilqr"].points)
+    scene_matches(d)
+    assert d.latencies[-1] > 0
+
+
+def test_warm_start_after_a_weight_change(dashboard):
+    d = dashboard
+    d.controls["ilqr.tolerance"].main.value = 1e-9
+    assert d.wait_idle(60)
+    assert d.solution.ilqr.info["init"] in ("warm start", "lqr (better than the warm start)")
+    assert d.solution.ilqr.cost <= d.solution.lqr.cost
+
+
+def test_fifty_rapid_changes_coalesce_to_the_last(dashboard):
+    d = dashboard
+    started = d.worker.started
+    values = np.linspace(1.0, 60.0, 50)
+    for value in values:
+        d.controls["cost.Q.y"].main.value = float(value)
+    assert d.wait_idle(60)
+    assert d.solution.scenario.config["cost.Q.y"] == values[-1]
+    assert d.solution.scenario.problem.Q[1, 1] == values[-1]
+    assert d.worker.started - started <= 5, f"{d.worker.started - started} solves for 50 changes"
+    scene_matches(d)
+
+
+def test_invalid_value_is_reported_and_changes_nothing(dashboard):
+    d = dashboard
+    solution, points = d.solution, d.scene.rollouts["ilqr"].points.copy()
+    d.controls["cost.R.v"].main.value = 0.0
+    assert d.wait_idle(10)
+    assert "cost.R.v" in d.status.content and "[0.0001, 1000]" in d.status.content
+    assert "Kept the last good result" in d.status.content
+    assert d.solution is solution and d.config["cost.R.v"] == 0.1
+    assert d.controls["cost.R.v"].main.value == 0.1, "the control snaps back"
+    np.testing.assert_array_equal(points, d.scene.rollouts["ilqr"].points)
+
+
+def test_a_failing_scenario_keeps_the_last_good_result(dashboard, tmp_path):
+    d = dashboard
+    solution = d.solution
+    d.controls["path.file"].main.value = str(tmp_path / "missing.csv")
+    d.controls["path.shape"].main.value = "file"
+    assert d.wait_idle(10)
+    assert "path.file" in d.status.content and "cannot read" in d.status.content
+    assert d.solution is solution
+    (tmp_path / "w.csv").write_text("x,y\n0,0\n1,0\n2,1\n3,1\n4,1\n5,0\n")
+    d.controls["path.file"].main.value = str(tmp_path / "w.csv")
+    assert d.wait_idle(30) and d.solution is not solution
+    assert d.solution.scenario.problem.N == 100, "the waypoint count resamples the file"
+
+
+def test_export_loads_back_with_results(dashboard):
+    d = dashboard
+    d.controls["cost.Qf.theta"].main.value = 33.0
+    assert d.wait_idle(30)
+    text = d.export_text()
+    assert parse_yaml(text) == d.config
+    doc = yaml.safe_load(text)
+    assert doc["results"]["ilqr"]["cost"] == pytest.approx(d.solution.ilqr.cost)
+
+
+def test_save_to_the_server_is_atomic_with_backup(dashboard, tmp_path):
+    d = dashboard
+    target = tmp_path / "tuned.yaml"
+    d.save_path.value = str(target)
+    d.save.value = True  # a button press from Python runs its on_click
+    assert parse_yaml(target.read_bytes()) == d.config and "Saved" in d.status.content
+    d.save.value = True
+    assert (tmp_path / "tuned.yaml.bak").exists() and "previous version kept" in d.status.content
+    d.save_path.value = str(tmp_path / "no" / "such" / "dir.yaml")
+    d.save.value = True
+    assert "save to" in d.status.content and "failed" in d.status.content and "nothing was written" in d.status.content
+
+
+def test_playback_moves_the_robots_along_the_rollouts(dashboard):
+    d = dashboard
+    d.time.value = 5.0
+    k = 50
+    for name in ("lqr", "ilqr"):
+        np.testing.assert_allclose(
+            d.scene.robots[name].position[:2], getattr(d.solution, name).states[k, :2], atol=1e-6
+        )
+    marker = d.plots.data("position_error")[-1]
+    assert np.flatnonzero(np.isfinite(marker)).tolist() == [k]
+    d.play.value = True
+    assert d.play.label == "Pause"
+    wait_until(lambda: d.time.value > 5.2, timeout=10, message="playback to advance")
+    d.play.value = True
+    assert d.play.label == "Play"
+
+
+def test_reset_restores_the_defaults(dashboard):
+    d = dashboard
+    d.controls["cost.Q.x"].main.value = 500.0
+    d.controls["dt"].main.value = 0.2
+    assert d.wait_idle(30)
+    d.reset.value = True
+    assert d.wait_idle(30)
+    assert d.config == Config() and d.solution.scenario.config == Config()
+    assert d.controls["cost.Q.x"].main.value == 10.0 and d.controls["dt"].main.value == pytest.approx(0.1)
