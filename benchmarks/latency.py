@@ -1,0 +1,67 @@
+"""Slider change -> scene update latency of the dashboard, measured on the server.
+
+For each waypoint count: build the dashboard on a local viser server (port 0, no browser),
+then change a Q weight back and forth; each change waits until the new solution is on the
+scene. Latency = time from the change callback to the end of the scene update (server-side
+`time.perf_counter` stamps). Prints a table; ratios are against the first row.
+
+    python benchmarks/latency.py [--changes 15] [--waypoints 100 500 2000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+import viser  # noqa: E402
+
+from app.config import Config  # noqa: E402
+from app.dashboard import Dashboard  # noqa: E402
+
+
+def measure(waypoints: int, changes: int) -> dict[str, float]:
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        start = time.perf_counter()
+        dash = Dashboard(server, Config({"path.waypoints": waypoints}))
+        assert dash.wait_idle(600), "first solve did not finish"
+        cold = time.perf_counter() - start
+        control = dash.controls["cost.Q.x"].main
+        iterations = []
+        for i in range(changes):
+            published = dash.published
+            control.value = 10.0 * (1.5 if i % 2 == 0 else 1.0) + 0.01 * i
+            assert dash.wait_idle(600)
+            assert dash.published == published + 1, dash.status.content
+            iterations.append(dash.solution.ilqr.iterations)
+            print(f"  N={waypoints}: change {i + 1}/{changes}: {1e3 * dash.latencies[-1]:.0f} ms", file=sys.stderr)
+        latencies = np.array(dash.latencies[1:]) * 1e3
+        dash.close()
+        return {"cold_ms": cold * 1e3, "median_ms": float(np.median(latencies)),
+                "p95_ms": float(np.percentile(latencies, 95)), "iterations": statistics.mean(iterations)}
+    finally:
+        server.stop()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--changes", type=int, default=15)
+    parser.add_argument("--waypoints", type=int, nargs="+", default=[100, 500, 2000])
+    args = parser.parse_args()
+    rows = [(n, measure(n, args.changes)) for n in args.waypoints]
+    base = rows[0][1]["median_ms"]
+    print(f"\nslider change -> scene updated (server-side), {args.changes} changes of cost.Q.x each")
+    print(f"{'waypoints':>9}  {'first solve ms':>14}  {'median ms':>9}  {'p95 ms':>8}  {'iLQR its':>8}  {'x N=' + str(rows[0][0]):>8}")
+    for n, r in rows:
+        print(f"{n:>9}  {r['cold_ms']:>14.0f}  {r['median_ms']:>9.1f}  {r['p95_ms']:>8.1f}  {r['iterations']:>8.1f}"
+              f"  {r['median_ms'] / base:>8.1f}")
+
+
+if __name__ == "__main__":
+    main()
