@@ -43,8 +43,12 @@ def measure(waypoints: int, changes: int) -> dict[str, float]:
             print(f"  N={waypoints}: change {i + 1}/{changes}: {1e3 * dash.latencies[-1]:.0f} ms", file=sys.stderr)
         latencies = np.array(dash.latencies[1:]) * 1e3
         dash.close()
-        return {"cold_ms": cold * 1e3, "median_ms": float(np.median(latencies)),
-                "p95_ms": float(np.percentile(latencies, 95)), "iterations": statistics.mean(iterations)}
+        return {
+            "cold_ms": cold * 1e3,
+            "median_ms": float(np.median(latencies)),
+            "p95_ms": float(np.percentile(latencies, 95)),
+            "iterations": statistics.mean(iterations),
+        }
     finally:
         server.stop()
 
@@ -57,10 +61,13 @@ def main() -> None:
     rows = [(n, measure(n, args.changes)) for n in args.waypoints]
     base = rows[0][1]["median_ms"]
     print(f"\nslider change -> scene updated (server-side), {args.changes} changes of cost.Q.x each")
-    print(f"{'waypoints':>9}  {'first solve ms':>14}  {'median ms':>9}  {'p95 ms':>8}  {'iLQR its':>8}  {'x N=' + str(rows[0][0]):>8}")
+    ratio = "x N=" + str(rows[0][0])
+    print(f"{'waypoints':>9}  {'first solve ms':>14}  {'median ms':>9}  {'p95 ms':>8}  {'iLQR its':>8}  {ratio:>8}")
     for n, r in rows:
-        print(f"{n:>9}  {r['cold_ms']:>14.0f}  {r['median_ms']:>9.1f}  {r['p95_ms']:>8.1f}  {r['iterations']:>8.1f}"
-              f"  {r['median_ms'] / base:>8.1f}")
+        print(
+            f"{n:>9}  {r['cold_ms']:>14.0f}  {r['median_ms']:>9.1f}  {r['p95_ms']:>8.1f}  {r['iterations']:>8.1f}"
+            f"  {r['median_ms'] / base:>8.1f}"
+        )
 
 
 if __name__ == "__main__":

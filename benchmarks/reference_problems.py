@@ -26,9 +26,12 @@ from solvers import ILQROptions, TrackingProblem, cost_gradient, get_model, ilqr
 
 TIGHT = {"tolerance": 0.0, "max_iterations": 2000}
 VARIANTS = {
-    "iLQR (nominal start)": lambda p, lqr: ilqr(p, options=ILQROptions(gradient_tolerance=1e-7, init="nominal", **TIGHT)),
-    "DDP (nominal start)": lambda p, lqr: ilqr(p, options=ILQROptions(gradient_tolerance=1e-9, init="nominal", ddp=True,
-                                                                       **TIGHT)),
+    "iLQR (nominal start)": lambda p, lqr: ilqr(
+        p, options=ILQROptions(gradient_tolerance=1e-7, init="nominal", **TIGHT)
+    ),
+    "DDP (nominal start)": lambda p, lqr: ilqr(
+        p, options=ILQROptions(gradient_tolerance=1e-9, init="nominal", ddp=True, **TIGHT)
+    ),
     "iLQR (default start)": lambda p, lqr: ilqr(p, options=ILQROptions(gradient_tolerance=1e-7, **TIGHT), lqr=lqr),
     "per-waypoint LQR": lambda p, lqr: per_waypoint_lqr(p),
     "TVLQR": lambda p, lqr: tvlqr(p),
@@ -37,9 +40,17 @@ VARIANTS = {
 
 def load(path: Path) -> tuple[TrackingProblem, dict]:
     d = json.loads(path.read_text())
-    arrays = {k: np.array(v) for k, v in (("r", d["reference"]["states"]), ("ur", d["reference"]["controls"]),
-                                          ("Q", d["cost"]["Q"]), ("R", d["cost"]["R"]), ("Qf", d["cost"]["Qf"]),
-                                          ("x0", d["x0"]))}
+    arrays = {
+        k: np.array(v)
+        for k, v in (
+            ("r", d["reference"]["states"]),
+            ("ur", d["reference"]["controls"]),
+            ("Q", d["cost"]["Q"]),
+            ("R", d["cost"]["R"]),
+            ("Qf", d["cost"]["Qf"]),
+            ("x0", d["x0"]),
+        )
+    }
     return TrackingProblem(get_model(d["model"]["name"]), d["dt"], **arrays), d
 
 
@@ -65,8 +76,10 @@ def main() -> None:
             is_plan = name.startswith(("iLQR", "DDP"))
             grad = np.abs(cost_gradient(problem, result.plan_controls if is_plan else result.controls)).max()
             iters = str(result.iterations) if is_plan else "-"
-            print(f"| {path.stem} | {name} | {J:.10f} | {J_star:.10f} | {(J - J_star) / J_star:+.1e} | {iters} | "
-                  f"{grad:.1e} | {1e3 * statistics.median(times):.1f} |")
+            print(
+                f"| {path.stem} | {name} | {J:.10f} | {J_star:.10f} | {(J - J_star) / J_star:+.1e} | {iters} | "
+                f"{grad:.1e} | {1e3 * statistics.median(times):.1f} |"
+            )
 
 
 if __name__ == "__main__":

@@ -3,7 +3,8 @@
 Each iteration: linearize along the current rollout (vectorized over the horizon), one
 backward pass for `k, K`, then a forward pass that tries all line-search step sizes at once
 (one batched rollout) and accepts the lowest-cost step whose actual reduction is at least
-`armijo` times the expected one. The Levenberg-Marquardt term `mu` on `Quu` becomes bolder
+`armijo` times the expected one. The recursions run in numpy, or compiled by numba when the
+optional extra is installed (`solvers.fast`). The Levenberg-Marquardt term `mu` on `Quu` becomes bolder
 (smaller) after an accepted step and more careful (larger) after a rejected one (Tassa,
 Erez & Todorov 2012); past `mu_max` the solve has failed.
 """
@@ -16,9 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import fast
 from .lqr import LQRUndefinedError, linearize, per_waypoint_lqr, tvlqr
 from .problem import ControllerResult, Plant, TrackingProblem, evaluate_controller, rollout
-from .riccati import backward_pass
+from .riccati import BackwardPass, backward_pass
 
 
 @dataclass(frozen=True)
@@ -28,7 +30,10 @@ class ILQROptions:
     `tolerance`: stop when the relative cost change of an accepted step is below it.
     `gradient_tolerance`: stop when `max |dJ/dU|` is below it. `ddp`: add the second-order
     dynamics terms. `init`: `"best"` (the better of nominal and LQR), `"nominal"` (`U = ur`)
-    or `"lqr"` (the LQR closed-loop controls); a given `U_init` overrides it.
+    or `"lqr"` (the LQR closed-loop controls); a given `U_init` overrides it. The line search
+    takes the largest step size whose actual reduction is at least `armijo` times the expected
+    one, and of those the one that reduces the cost most. `backend`: where the recursions run
+    (`"auto"`: numba when installed).
     """
 
     tolerance: float = 1e-6
@@ -42,6 +47,7 @@ class ILQROptions:
     mu_min: float = 1e-6
     mu_max: float = 1e10
     mu_factor: float = 2.0
+    backend: str = "auto"  # "numpy", "numba" (the optional compiled kernels) or "auto"
 
 
 @dataclass(frozen=True)
@@ -115,6 +121,88 @@ def forward_pass(
     return Xs, Us, costs
 
 
+class NumpyBackend:
+    """The recursions in numpy: `riccati.backward_pass`, and all step sizes rolled out at once."""
+
+    name = "numpy"
+
+    def backward(self, problem, X, U, A, B, mu, ddp):
+        hessians = problem.model.hessians(X[:-1], U, problem.dt) if ddp else None
+        return backward_pass(problem, X, U, A, B, mu, hessians)
+
+    def line_search(self, problem, X, U, bp, alphas, armijo):
+        """The accepted step with the largest reduction: `(alpha index or None, X, U, reduction)`."""
+        Xs, Us, costs = forward_pass(problem, X, U, bp.k, bp.K, alphas)
+        with np.errstate(all="ignore"):
+            reduction = np.where(np.isfinite(costs), -problem.cost_change(X, U, Xs, Us), -np.inf)
+        accepted = _acceptable(reduction, alphas, bp.dV, armijo)
+        if not accepted.any():
+            return None, X, U, 0.0
+        i = int(np.argmax(np.where(accepted, reduction, -np.inf)))
+        return i, Xs[i], Us[i], float(reduction[i])
+
+
+class NumbaBackend:
+    """The same recursions as compiled loops (`solvers.fast`)."""
+
+    name = "numba"
+
+    def backward(self, problem, X, U, A, B, mu, ddp):
+        T, m, n = U.shape[0], problem.model.m, problem.model.n
+        none = np.zeros((1, 1, 1, 1))
+        fxx, fxu, fuu = problem.model.hessians(X[:-1], U, problem.dt) if ddp else (none, none, none)
+        k, K, gradient = np.empty((T, m)), np.empty((T, m, n)), np.empty((T, m))
+        ok, dV1, dV2 = fast.backward_kernel(
+            A,
+            B,
+            X - problem.r,
+            U - problem.ur,
+            problem.Q,
+            problem.R,
+            problem.Qf,
+            float(mu),
+            fxx,
+            fxu,
+            fuu,
+            ddp,
+            k,
+            K,
+            gradient,
+        )
+        return BackwardPass(k, K, (dV1, dV2), gradient) if ok else None
+
+    def line_search(self, problem, X, U, bp, alphas, armijo):
+        step = problem.model.compiled_step
+        Xs, Us = np.empty((len(alphas), *X.shape)), np.empty((len(alphas), *U.shape))
+        reduction = np.full(len(alphas), -np.inf)
+        for i, alpha in enumerate(alphas):
+            if fast.rollout_kernel(step, problem.x0, X, U, bp.k, bp.K, float(alpha), problem.dt, Xs[i], Us[i]):
+                reduction[i] = -fast.cost_change_kernel(
+                    X, U, Xs[i], Us[i], problem.r, problem.ur, problem.Q, problem.R, problem.Qf
+                )
+        accepted = _acceptable(reduction, alphas, bp.dV, armijo)
+        if not accepted.any():
+            return None, X, U, 0.0
+        i = int(np.argmax(np.where(accepted, reduction, -np.inf)))
+        return i, Xs[i], Us[i], float(reduction[i])
+
+
+def _acceptable(reduction: np.ndarray, alphas: np.ndarray, dV: tuple[float, float], armijo: float) -> np.ndarray:
+    """Armijo test of actual against expected reduction `-(alpha dV[0] + alpha^2 dV[1])`."""
+    expected = -(alphas * dV[0] + alphas**2 * dV[1])
+    return (reduction > 0.0) & (reduction >= armijo * np.maximum(expected, 0.0))
+
+
+def get_backend(name: str) -> NumpyBackend | NumbaBackend:
+    if name == "numba" or (name == "auto" and fast.AVAILABLE):
+        if not fast.AVAILABLE:
+            raise ValueError("ilqr.backend: 'numba' needs the optional extra: pip install -e '.[fast]'")
+        return NumbaBackend()
+    if name in ("numpy", "auto"):
+        return NumpyBackend()
+    raise ValueError(f"ilqr.backend: unknown backend {name!r}; allowed: auto, numpy, numba")
+
+
 def ilqr(
     problem: TrackingProblem,
     U_init: np.ndarray | None = None,
@@ -141,22 +229,20 @@ def ilqr(
     if not np.isfinite(J):
         raise ValueError("U_init: the initial rollout is not finite")
     alphas = np.array(options.step_sizes)
-    model, dt = problem.model, problem.dt
+    backend = get_backend(options.backend)
     mu, delta = options.mu_init, 1.0
     history = [J]
     status, reason, gradient_norm = "max_iterations", "reached max_iterations", np.inf
     iterations = 0
-    bp = None
     while True:
         A, B = linearize(problem, X, U)
-        hessians = model.hessians(X[:-1], U, dt) if options.ddp else None
-        bp = backward_pass(problem, X, U, A, B, mu, hessians)
+        bp = backend.backward(problem, X, U, A, B, mu, options.ddp)
         while bp is None:  # Quu not positive definite: more careful
             delta = max(options.mu_factor, delta * options.mu_factor)
             mu = max(options.mu_min, mu * delta)
             if mu > options.mu_max:
                 break
-            bp = backward_pass(problem, X, U, A, B, mu, hessians)
+            bp = backend.backward(problem, X, U, A, B, mu, options.ddp)
         if bp is None:
             status, reason = "failed", f"regularization exceeded mu_max={options.mu_max:g} (Quu not positive definite)"
             break
@@ -167,23 +253,19 @@ def ilqr(
         if iterations >= options.max_iterations:
             break
         iterations += 1
-        Xs, Us, costs = forward_pass(problem, X, U, bp.k, bp.K, alphas)
-        with np.errstate(all="ignore"):
-            reduction = np.where(np.isfinite(costs), -problem.cost_change(X, U, Xs, Us), -np.inf)
-        expected = -(alphas * bp.dV[0] + alphas**2 * bp.dV[1])
-        accepted = (reduction > 0.0) & (reduction >= options.armijo * np.maximum(expected, 0.0))
+        index, X_new, U_new, reduction = backend.line_search(problem, X, U, bp, alphas, options.armijo)
         step_size = 0.0
-        if accepted.any():
-            best = int(np.argmax(np.where(accepted, reduction, -np.inf)))
-            step_size = float(alphas[best])
-            J_old, J = J, J - float(reduction[best])
-            X, U = Xs[best], Us[best]
+        expected_full = -(bp.dV[0] + bp.dV[1])
+        if index is not None:
+            step_size = float(alphas[index])
+            J_old, J = J, J - reduction
+            X, U = X_new, U_new
             history.append(J)
             delta = min(1.0 / options.mu_factor, delta / options.mu_factor)
             mu = mu * delta if mu * delta >= options.mu_min else 0.0
             relative_change = (J_old - J) / max(abs(J_old), 1e-300)
-        elif expected[0] <= ROUNDOFF * abs(J):
-            status, reason = "converged", f"expected cost change {expected[0]:.1e} below round-off"
+        elif expected_full <= ROUNDOFF * abs(J):
+            status, reason = "converged", f"expected cost change {expected_full:.1e} below round-off"
             break
         else:
             delta = max(options.mu_factor, delta * options.mu_factor)
@@ -202,7 +284,7 @@ def ilqr(
             break
     # Feedback for the final plan: the Gauss-Newton (TVLQR) gains along it.
     A, B = linearize(problem, X, U)
-    final = backward_pass(problem, X, U, A, B)
+    final = backend.backward(problem, X, U, A, B, 0.0, False)
     if final is not None:
         gradient_norm = float(np.abs(final.gradient).max())
     gains = final.K if final is not None else np.zeros((U.shape[0], U.shape[1], X.shape[1]))
@@ -218,5 +300,12 @@ def ilqr(
         iterations=iterations,
         cost_history=history,
         solve_time_s=elapsed,
-        info={"init": init_name, "gradient_norm": gradient_norm, "mu": mu, "reason": reason, "ddp": options.ddp},
+        info={
+            "init": init_name,
+            "gradient_norm": gradient_norm,
+            "mu": mu,
+            "reason": reason,
+            "ddp": options.ddp,
+            "backend": backend.name,
+        },
     )

@@ -41,22 +41,69 @@ def dare_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.
     return K
 
 
-def per_waypoint_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, dict[int, str]]:
-    """`K: (N, m, n)` with `K[k] = dare_gain(A[k], B[k], Q, R)`, and the knots where that is
-    undefined with the reason.
+def dare_batch(
+    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, max_iterations: int = 15, tolerance: float = 1e-8
+) -> tuple[np.ndarray, np.ndarray]:
+    """Stabilizing DARE solutions `S: (N, n, n)` of `(A[k], B[k], Q, R)` for all k at once, by
+    the structured doubling algorithm vectorized over k, and the mask `(N,)` of knots where it
+    converged.
 
-    Fallback at an undefined knot: the gain of the nearest earlier defined knot (the robot
-    keeps the gain it had), or of the first defined knot before any. Raises
-    `LQRUndefinedError` when no knot is defined.
+    SDA converges quadratically to the stabilizing solution when one exists (the error squares
+    each step), so a relative step below `tolerance` leaves an error near its square. Knots
+    not converged within `max_iterations` (a closed-loop mode at or near the unit circle) are
+    left to `dare_gain`.
+    """
+    N, n, _ = A.shape
+    G = B @ np.linalg.solve(R, B.transpose(0, 2, 1))  # B R^-1 B'
+    H = np.broadcast_to(Q, (N, n, n)).copy()
+    Ak = A.copy()
+    S = np.zeros((N, n, n))
+    active = np.arange(N)
+    eye = np.eye(n)
+    with np.errstate(all="ignore"):
+        for _ in range(max_iterations):
+            g, h, a = G[active], H[active], Ak[active]
+            W_inv = np.linalg.inv(eye + g @ h)
+            aT = a.transpose(0, 2, 1)
+            W_inv_a = W_inv @ a
+            h_next = h + aT @ h @ W_inv_a
+            step = np.abs(h_next - h).max(axis=(1, 2))
+            done = step <= tolerance * np.abs(h_next).max(axis=(1, 2))
+            S[active[done]] = h_next[done]
+            keep = ~done
+            active = active[keep]
+            if active.size == 0:
+                break
+            G[active] = (g + a @ W_inv @ g @ aT)[keep]
+            Ak[active] = (a @ W_inv_a)[keep]
+            H[active] = h_next[keep]
+    converged = np.ones(N, dtype=bool)
+    converged[active] = False
+    return 0.5 * (S + S.transpose(0, 2, 1)), converged
+
+
+def per_waypoint_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, dict[int, str]]:
+    """`K: (N, m, n)` with `K[k]` the DARE gain of `(A[k], B[k], Q, R)` (as `dare_gain`), and the
+    knots where that is undefined with the reason.
+
+    All knots are solved together by `dare_batch`; those it cannot settle, or whose closed loop
+    `A - B K` is not stable, go to scipy through `dare_gain`. Fallback at an undefined knot:
+    the gain of the nearest earlier defined knot (the robot keeps the gain it had), or of the
+    first defined knot before any. Raises `LQRUndefinedError` when no knot is defined.
     """
     N, n, m = B.shape
-    K = np.empty((N, m, n))
+    S, converged = dare_batch(A, B, Q, R)
+    BtS = B.transpose(0, 2, 1) @ S
+    K = np.linalg.solve(R + BtS @ B, BtS @ A)
+    with np.errstate(all="ignore"):
+        radius = np.abs(np.linalg.eigvals(A - B @ K)).max(axis=1)
+    settled = converged & (radius < STABLE_RADIUS)  # SDA also converges where Q does not see a mode
     undefined: dict[int, str] = {}
-    for k in range(N):
+    for k in np.flatnonzero(~settled):
         try:
             K[k] = dare_gain(A[k], B[k], Q, R)
         except np.linalg.LinAlgError as exc:
-            undefined[k] = str(exc)
+            undefined[int(k)] = str(exc)
     if len(undefined) == N:
         raise LQRUndefinedError(
             "Q",

@@ -9,9 +9,13 @@ Units: positions in m, heading in rad, v in m/s, omega in rad/s, `dt` in s.
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
+from functools import cached_property
 
 import numpy as np
+
+from . import fast
 
 POSE = slice(0, 3)  # x, y, theta: the first three entries of every model's state
 
@@ -34,6 +38,17 @@ class Model(ABC):
     @abstractmethod
     def step(self, X: np.ndarray, U: np.ndarray, dt: float) -> np.ndarray:
         """Next states. `X: (..., n)`, `U: (..., m)` -> `(..., n)`."""
+
+    @staticmethod
+    @abstractmethod
+    def step_into(x: np.ndarray, u: np.ndarray, dt: float, out: np.ndarray) -> None:
+        """`step` for one state `(n,)` written with scalar operations, so that numba can compile
+        it for the optional fast backend; writes the next state into `out`."""
+
+    @cached_property
+    def compiled_step(self):
+        """`step_into` compiled by numba (None without numba)."""
+        return fast.compile_step(self.step_into) if fast.AVAILABLE else None
 
     @abstractmethod
     def jacobians(self, X: np.ndarray, U: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -70,6 +85,13 @@ class Unicycle3(Model):
             [X[..., 0] + v * np.cos(theta) * dt, X[..., 1] + v * np.sin(theta) * dt, theta + omega * dt],
             axis=-1,
         )
+
+    @staticmethod
+    def step_into(x, u, dt, out):
+        c, s = math.cos(x[2]), math.sin(x[2])
+        out[0] = x[0] + u[0] * c * dt
+        out[1] = x[1] + u[0] * s * dt
+        out[2] = x[2] + u[1] * dt
 
     def jacobians(self, X, U, dt):
         N = X.shape[0]
@@ -126,6 +148,17 @@ class DiffDrive7(Model):
             ],
             axis=-1,
         )
+
+    @staticmethod
+    def step_into(x, u, dt, out):
+        c, s = math.cos(x[2]), math.sin(x[2])
+        out[0] = x[0] + x[3] * c * dt
+        out[1] = x[1] + x[3] * s * dt
+        out[2] = x[2] + x[4] * dt
+        out[3] = u[0]
+        out[4] = u[1]
+        out[5] = u[0] - x[3]
+        out[6] = u[1] - x[4]
 
     def jacobians(self, X, U, dt):
         N = X.shape[0]

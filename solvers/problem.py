@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import fast
 from .models import Model
 
 Plant = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -130,9 +131,17 @@ class TrackingProblem:
 def rollout(problem: TrackingProblem, U: np.ndarray, x0: np.ndarray | None = None) -> np.ndarray:
     """Open-loop states `(N, n)` of the model driven by `U: (N-1, m)` from `x0` (default the
     problem's)."""
-    X = np.empty((U.shape[0] + 1, problem.model.n))
-    X[0] = problem.x0 if x0 is None else x0
-    for k in range(U.shape[0]):
+    T, n, m = U.shape[0], problem.model.n, problem.model.m
+    X = np.empty((T + 1, n))
+    start = problem.x0 if x0 is None else np.asarray(x0, dtype=float)
+    if fast.AVAILABLE:  # the open loop is the closed loop with zero gains
+        zeros = np.zeros((T, m))
+        fast.rollout_kernel(
+            problem.model.compiled_step, start, X, U, zeros, np.zeros((T, m, n)), 0.0, problem.dt, X, np.empty((T, m))
+        )
+        return X
+    X[0] = start
+    for k in range(T):
         X[k + 1] = problem.step(X[k], U[k])
     return X
 
@@ -162,10 +171,16 @@ def closed_loop(
     `plan_states: (N, n)`, `plan_controls: (N-1, m)`, `gains: (N-1, m, n)`; `plant` defaults
     to the model itself. Returns the states `(N, n)` and applied controls `(N-1, m)`.
     """
-    step = plant if plant is not None else problem.step
     N = plan_states.shape[0]
     X = np.empty((N, problem.model.n))
     U = np.empty((N - 1, problem.model.m))
+    if plant is None and fast.AVAILABLE:
+        k_zero = np.zeros_like(plan_controls)
+        fast.rollout_kernel(
+            problem.model.compiled_step, problem.x0, plan_states, plan_controls, k_zero, gains, 0.0, problem.dt, X, U
+        )
+        return X, U
+    step = plant if plant is not None else problem.step
     X[0] = problem.x0
     for k in range(N - 1):
         U[k] = plan_controls[k] + gains[k] @ (X[k] - plan_states[k])

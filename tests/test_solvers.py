@@ -1,6 +1,8 @@
 """Solvers against independent results: the CasADi + IPOPT optima and LQR costs of the
 reference problems, scipy's DARE, finite differences, and the problem's own equations."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -45,10 +47,11 @@ def test_reference_is_dynamically_consistent(reference):
     assert np.abs(X - problem.r).max() < 1e-12
 
 
+@pytest.mark.parametrize("backend", ["numpy", "auto"])
 @pytest.mark.parametrize("ddp", [False, True], ids=["ilqr", "ddp"])
-def test_ilqr_reaches_the_ipopt_optimum_from_the_nominal_start(reference, ddp):
+def test_ilqr_reaches_the_ipopt_optimum_from_the_nominal_start(reference, ddp, backend):
     problem, data = reference
-    result = ilqr(problem, options=TIGHT[ddp])
+    result = ilqr(problem, options=replace(TIGHT[ddp], backend=backend))
     J_star = data["optimum"]["J"]
     assert result.status == "converged", result.info["reason"]
     assert abs(result.cost - J_star) <= 1e-8 * J_star

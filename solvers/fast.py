@@ -1,0 +1,199 @@
+"""Optional compiled kernels (numba, `pip install -e '.[fast]'`) for iLQR's sequential recursions.
+
+The same mathematics as `riccati.backward_pass` and `ilqr.forward_pass` with explicit loops;
+`ilqr` uses them when numba is importable (`ILQROptions.backend`), and the tests check both
+backends agree to 1e-10. Models provide the scalar dynamics as `Model.step_into`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:
+    import numba
+except ImportError:  # the core install: numpy only
+    numba = None
+
+AVAILABLE = numba is not None
+
+
+def _backward(A, B, dX, dU, Q, R, Qf, mu, fxx, fxu, fuu, ddp, k_ff, K_fb, gradient):
+    """Fill `k_ff (N-1, m)`, `K_fb (N-1, m, n)`, `gradient (N-1, m)`; return (ok, dV1, dV2).
+
+    `fxx, fxu, fuu` (as `Model.hessians`) add the DDP terms when `ddp`."""
+    T, n, m = B.shape
+    nz = n + m
+    Vx = Qf @ dX[T]
+    Vxx = Qf.copy()
+    lam = Vx.copy()
+    lam_new = np.empty(n)
+    H = np.empty((nz, nz))
+    g = np.empty(nz)
+    VxxAB = np.empty((n, nz))
+    Quu = np.empty((m, m))
+    Quu_inv = np.empty((m, m))
+    dV1 = 0.0
+    dV2 = 0.0
+    for t in range(T - 1, -1, -1):
+        # VxxAB = Vxx [A B]
+        for i in range(n):
+            for j in range(nz):
+                s = 0.0
+                for l in range(n):
+                    s += Vxx[i, l] * (A[t, l, j] if j < n else B[t, l, j - n])
+                VxxAB[i, j] = s
+        # H = blockdiag(Q, R) + [A B]' Vxx [A B];  g = l + [A B]' Vx;  adjoint lam
+        for i in range(nz):
+            s_g = 0.0
+            s_l = 0.0
+            for l in range(n):
+                c = A[t, l, i] if i < n else B[t, l, i - n]
+                s_g += c * Vx[l]
+                s_l += c * lam[l]
+            if i < n:
+                li = 0.0
+                for l in range(n):
+                    li += Q[i, l] * dX[t, l]
+            else:
+                li = 0.0
+                for l in range(m):
+                    li += R[i - n, l] * dU[t, l]
+            g[i] = li + s_g
+            if i >= n:
+                gradient[t, i - n] = li + s_l
+            for j in range(i, nz):
+                s = 0.0
+                for l in range(n):
+                    s += (A[t, l, i] if i < n else B[t, l, i - n]) * VxxAB[l, j]
+                if i < n and j < n:
+                    s += Q[i, j]
+                elif i >= n and j >= n:
+                    s += R[i - n, j - n]
+                if ddp:
+                    for l in range(n):
+                        if j < n:
+                            s += Vx[l] * fxx[t, l, i, j]
+                        elif i < n:
+                            s += Vx[l] * fxu[t, l, i, j - n]
+                        else:
+                            s += Vx[l] * fuu[t, l, i - n, j - n]
+                H[i, j] = s
+                H[j, i] = s
+        for i in range(n):  # lam = lx + A' lam (the gradient above used the old lam)
+            s = 0.0
+            for l in range(n):
+                s += Q[i, l] * dX[t, l] + A[t, l, i] * lam[l]
+            lam_new[i] = s
+        lam[:] = lam_new
+        for i in range(m):
+            for j in range(m):
+                Quu[i, j] = H[n + i, n + j] + (mu if i == j else 0.0)
+        if m == 2:
+            det = Quu[0, 0] * Quu[1, 1] - Quu[0, 1] * Quu[1, 0]
+            if Quu[0, 0] <= 0.0 or det <= 0.0:
+                return False, 0.0, 0.0
+            Quu_inv[0, 0] = Quu[1, 1] / det
+            Quu_inv[1, 1] = Quu[0, 0] / det
+            Quu_inv[0, 1] = -Quu[0, 1] / det
+            Quu_inv[1, 0] = -Quu[1, 0] / det
+        else:
+            if np.linalg.eigvalsh(Quu).min() <= 0.0:
+                return False, 0.0, 0.0
+            Quu_inv[:, :] = np.linalg.inv(Quu)
+        for i in range(m):
+            s = 0.0
+            for j in range(m):
+                s += Quu_inv[i, j] * g[n + j]
+            k_ff[t, i] = -s
+            for c in range(n):
+                s = 0.0
+                for j in range(m):
+                    s += Quu_inv[i, j] * H[n + j, c]
+                K_fb[t, i, c] = -s
+        # Vx = Qx + K' Quu k + K' Qu + Qux' k;  Vxx = Qxx + K' Quu K + K' Qux + Qux' K  (Quu unregularized)
+        for i in range(n):
+            s = g[i]
+            for a in range(m):
+                qk = 0.0
+                for b in range(m):
+                    qk += H[n + a, n + b] * k_ff[t, b]
+                s += K_fb[t, a, i] * (qk + g[n + a]) + H[n + a, i] * k_ff[t, a]
+            Vx[i] = s
+        for i in range(n):
+            for j in range(i, n):
+                s = H[i, j]
+                for a in range(m):
+                    qK = 0.0
+                    for b in range(m):
+                        qK += H[n + a, n + b] * K_fb[t, b, j]
+                    s += K_fb[t, a, i] * (qK + H[n + a, j]) + H[n + a, i] * K_fb[t, a, j]
+                Vxx[i, j] = s
+                Vxx[j, i] = s
+        for a in range(m):
+            s1 = 0.0
+            for b in range(m):
+                s1 += H[n + a, n + b] * k_ff[t, b]
+            dV1 += k_ff[t, a] * g[n + a]
+            dV2 += 0.5 * k_ff[t, a] * s1
+    return True, dV1, dV2
+
+
+def _rollout(step, x0, X, U, k_ff, K_fb, alpha, dt, X_new, U_new):
+    """Closed-loop rollout `u = U + alpha k + K (x - X)`; False if it left the finite numbers."""
+    T, m = U.shape
+    n = x0.shape[0]
+    x = x0.copy()
+    u = np.empty(m)
+    nxt = np.empty(n)
+    for t in range(T):
+        for i in range(n):
+            X_new[t, i] = x[i]
+        for a in range(m):
+            s = U[t, a] + alpha * k_ff[t, a]
+            for j in range(n):
+                s += K_fb[t, a, j] * (x[j] - X[t, j])
+            u[a] = s
+            U_new[t, a] = s
+        step(x, u, dt, nxt)
+        for i in range(n):
+            if not np.isfinite(nxt[i]):
+                return False
+            x[i] = nxt[i]
+    for i in range(n):
+        X_new[T, i] = x[i]
+    return True
+
+
+def _cost_change(X, U, X_new, U_new, r, ur, Q, R, Qf):
+    """J(X_new, U_new) - J(X, U), term by term as (a - b)' W (a + b - 2 ref)."""
+    T, m = U.shape
+    n = X.shape[1]
+    total = 0.0
+    for t in range(T + 1):
+        W = Qf if t == T else Q
+        for i in range(n):
+            d = X_new[t, i] - X[t, i]
+            if d == 0.0:
+                continue
+            s = 0.0
+            for j in range(n):
+                s += W[i, j] * (X_new[t, j] + X[t, j] - 2.0 * r[t, j])
+            total += d * s
+        if t < T:
+            for a in range(m):
+                d = U_new[t, a] - U[t, a]
+                s = 0.0
+                for b in range(m):
+                    s += R[a, b] * (U_new[t, b] + U[t, b] - 2.0 * ur[t, b])
+                total += d * s
+    return 0.5 * total
+
+
+if AVAILABLE:
+    jit = numba.njit(cache=True, fastmath=False)
+    backward_kernel = jit(_backward)
+    rollout_kernel = jit(_rollout)
+    cost_change_kernel = jit(_cost_change)
+    compile_step = jit
+else:  # pragma: no cover - exercised only without numba
+    backward_kernel = rollout_kernel = cost_change_kernel = compile_step = None

@@ -1,0 +1,59 @@
+"""The optional numba backend computes what the numpy backend computes (to 1e-10).
+
+In CI (CI=true) a missing numba fails these tests instead of skipping them."""
+
+import os
+
+import numpy as np
+import pytest
+from conftest import REFERENCE_NAMES, load_reference
+
+from solvers import MODELS, ILQROptions, backward_pass, fast, get_model, ilqr, linearize, rollout
+from solvers.ilqr import NumbaBackend, NumpyBackend
+
+if not fast.AVAILABLE:
+    if os.environ.get("CI"):
+        pytest.fail("numba is not installed: pip install -e '.[fast]'", pytrace=False)
+    pytest.skip("numba is not installed", allow_module_level=True)
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_scalar_step_is_the_vectorized_step(name):
+    model = get_model(name)
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        x, u = rng.normal(size=model.n) * 3, rng.normal(size=model.m)
+        out = np.empty(model.n)
+        model.compiled_step(x, u, 0.1, out)
+        np.testing.assert_allclose(out, model.step(x, u, 0.1), rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("ddp", [False, True])
+@pytest.mark.parametrize("mu", [0.0, 0.3])
+def test_backward_kernel_matches_numpy(ddp, mu):
+    problem, data = load_reference("bell_diffdrive7_N100")
+    U = np.array(data["optimum"]["controls"]) + 0.05 * np.random.default_rng(1).normal(size=problem.ur.shape)
+    X = rollout(problem, U)
+    A, B = linearize(problem, X, U)
+    expected = NumpyBackend().backward(problem, X, U, A, B, mu, ddp)
+    got = NumbaBackend().backward(problem, X, U, A, B, mu, ddp)
+    assert expected is not None and got is not None
+    for field in ("k", "K", "gradient"):
+        np.testing.assert_allclose(getattr(got, field), getattr(expected, field), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(got.dV, expected.dV, rtol=1e-10)
+    np.testing.assert_allclose(got.gradient, backward_pass(problem, X, U, A, B).gradient, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", REFERENCE_NAMES)
+@pytest.mark.parametrize("ddp", [False, True])
+def test_both_backends_give_the_same_solve(name, ddp):
+    problem, _ = load_reference(name)
+    options = ILQROptions(tolerance=0.0, gradient_tolerance=1e-6, max_iterations=500, init="nominal", ddp=ddp)
+    a = ilqr(problem, options=ILQROptions(**{**options.__dict__, "backend": "numpy"}))
+    b = ilqr(problem, options=ILQROptions(**{**options.__dict__, "backend": "numba"}))
+    assert (a.info["backend"], b.info["backend"]) == ("numpy", "numba")
+    assert a.iterations == b.iterations and a.status == b.status == "converged"
+    np.testing.assert_allclose(b.cost_history, a.cost_history, rtol=1e-10)
+    np.testing.assert_allclose(b.plan_controls, a.plan_controls, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(b.gains, a.gains, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(b.states, a.states, rtol=0, atol=1e-10)
