@@ -222,6 +222,8 @@ def parse_yaml(data: bytes | str, source: str = "config") -> Config:
         raise ConfigError([(source, f"not valid YAML: {exc}")]) from None
     except RecursionError:
         raise ConfigError([(source, "nested too deeply")]) from None
+    if doc is None:
+        raise ConfigError([(source, "is empty: no settings (an empty config is not applied)")])
     return Config.from_nested(doc)
 
 

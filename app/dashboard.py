@@ -28,7 +28,7 @@ from .params import FILE_SHAPE, GROUPS, PARAMS, Param
 from .plots import Plots, chart_series
 from .report import comparison_rows
 from .scene import COLORS, TrackScene, hex_color
-from .session import Solution, build_scenario, solve
+from .session import Solution, build_scenario, config_waypoints, solve
 from .worker import LatestWinsWorker
 
 log = logging.getLogger(__name__)
@@ -121,6 +121,7 @@ class Dashboard:
         self.config = config or Config()
         self.solution: Solution | None = None  # the last good solution, on screen
         self.error: str | None = None  # the message of the last rejected input or failed solve
+        self._error_at = 0.0  # time.perf_counter() of that message
         self.latencies: list[float] = []  # change -> scene updated, s
         self.published = 0
         self._lock = threading.RLock()
@@ -203,14 +204,31 @@ class Dashboard:
             if candidate == self.config:
                 self._show_config(candidate, [key])  # e.g. the log slider's rounding
                 return
+            try:
+                self._check_path(candidate)
+            except ConfigError as exc:
+                self._report_error(exc)
+                self._show_config(self.config, [key])
+                return
             self.config = candidate
             self._show_config(candidate, [key])
             self._apply_visibility()
             self.worker.submit(SolveRequest(candidate, time.perf_counter()))
 
+    def _check_path(self, config: Config) -> None:
+        """Reject a config whose waypoint file cannot be read or used, before it is applied."""
+        if config["path.shape"] == FILE_SHAPE:
+            config_waypoints(config, self.base_dir)
+
     def _apply_config(self, config: Config, what: str) -> None:
-        """Replace the whole config (load, reset) and re-solve."""
+        """Replace the whole config (load, reset) and re-solve; a config whose path file cannot
+        be used is refused and nothing changes."""
         with self._lock:
+            try:
+                self._check_path(config)
+            except ConfigError as exc:
+                self._report_error(exc)
+                return
             self.config = config
             self._show_config(config, list(PARAMS))
             self._apply_visibility()
@@ -246,7 +264,7 @@ class Dashboard:
             message = "; ".join(f"`{key}`: {msg}" for key, msg in exc.errors)
         else:
             message = str(exc)
-        self.error = message
+        self.error, self._error_at = message, time.perf_counter()
         kept = " Kept the last good result." if self.solution is not None else ""
         self.status.content = f"**⚠ Not applied.** {message}.{kept}"
 
@@ -331,12 +349,15 @@ class Dashboard:
                 md.content = f"*{solution.scenario.describe()}*"
             self.latencies.append(time.perf_counter() - changed_at)
             self.published += 1
-            self.error = None
+            # an input refused after this solve was requested stays visible
+            refused = f"  \n⚠ Not applied: {self.error}" if self.error and self._error_at > changed_at else ""
+            if not refused:
+                self.error = None
             s = solution
             self.status.content = (
                 f"**Solved** in {1e3 * s.solve_time_s:.0f} ms (LQR {1e3 * s.timings['lqr_s']:.0f} ms, "
                 f"iLQR {1e3 * s.timings['ilqr_s']:.0f} ms, {s.ilqr.iterations} iterations, "
-                f"start: {s.ilqr.info['init']})" + (f"  \n⚠ LQR: {s.lqr_error}" if s.lqr_error else "")
+                f"start: {s.ilqr.info['init']})" + (f"  \n⚠ LQR: {s.lqr_error}" if s.lqr_error else "") + refused
             )
 
     @staticmethod

@@ -5,7 +5,9 @@ then change a Q weight back and forth; each change waits until the new solution 
 scene. Latency = time from the change callback to the end of the scene update (server-side
 `time.perf_counter` stamps). Prints a table; ratios are against the first row.
 
-    python benchmarks/latency.py [--changes 15] [--waypoints 100 500 2000]
+    python benchmarks/latency.py [--changes 15] [--waypoints 100 500 2000] [--core]
+
+`--core` runs without the optional numba kernels even when installed (the core install).
 """
 
 from __future__ import annotations
@@ -57,10 +59,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--changes", type=int, default=15)
     parser.add_argument("--waypoints", type=int, nargs="+", default=[100, 500, 2000])
+    parser.add_argument("--core", action="store_true", help="numpy only, as with the core install")
     args = parser.parse_args()
+    import solvers.fast
+
+    if args.core:
+        solvers.fast.AVAILABLE = False
+    backend = "numba" if solvers.fast.AVAILABLE else "numpy (core install)"
     rows = [(n, measure(n, args.changes)) for n in args.waypoints]
     base = rows[0][1]["median_ms"]
-    print(f"\nslider change -> scene updated (server-side), {args.changes} changes of cost.Q.x each")
+    print(
+        f"\nslider change -> scene updated (server-side), {args.changes} changes of cost.Q.x each, "
+        f"iLQR backend: {backend}"
+    )
     ratio = "x N=" + str(rows[0][0])
     print(f"{'waypoints':>9}  {'first solve ms':>14}  {'median ms':>9}  {'p95 ms':>8}  {'iLQR its':>8}  {ratio:>8}")
     for n, r in rows:

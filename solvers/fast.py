@@ -34,55 +34,66 @@ def _backward(A, B, dX, dU, Q, R, Qf, mu, fxx, fxu, fuu, ddp, k_ff, K_fb, gradie
     Quu_inv = np.empty((m, m))
     dV1 = 0.0
     dV2 = 0.0
+    Z = np.empty((n, nz))  # [A_t B_t]
+    lz = np.empty(nz)  # [Q dx_t; R du_t]
     for t in range(T - 1, -1, -1):
-        # VxxAB = Vxx [A B]
         for i in range(n):
+            for j in range(n):
+                Z[i, j] = A[t, i, j]
+            for j in range(m):
+                Z[i, n + j] = B[t, i, j]
+        for i in range(n):
+            s = 0.0
+            for l in range(n):
+                s += Q[i, l] * dX[t, l]
+            lz[i] = s
+        for i in range(m):
+            s = 0.0
+            for l in range(m):
+                s += R[i, l] * dU[t, l]
+            lz[n + i] = s
+        for i in range(n):  # VxxAB = Vxx Z
             for j in range(nz):
                 s = 0.0
                 for l in range(n):
-                    s += Vxx[i, l] * (A[t, l, j] if j < n else B[t, l, j - n])
+                    s += Vxx[i, l] * Z[l, j]
                 VxxAB[i, j] = s
-        # H = blockdiag(Q, R) + [A B]' Vxx [A B];  g = l + [A B]' Vx;  adjoint lam
+        # H = blockdiag(Q, R) + Z' Vxx Z (+ Vx . f_zz);  g = lz + Z' Vx;  gradient = lu + B' lam
         for i in range(nz):
             s_g = 0.0
             s_l = 0.0
             for l in range(n):
-                c = A[t, l, i] if i < n else B[t, l, i - n]
-                s_g += c * Vx[l]
-                s_l += c * lam[l]
-            if i < n:
-                li = 0.0
-                for l in range(n):
-                    li += Q[i, l] * dX[t, l]
-            else:
-                li = 0.0
-                for l in range(m):
-                    li += R[i - n, l] * dU[t, l]
-            g[i] = li + s_g
+                s_g += Z[l, i] * Vx[l]
+                s_l += Z[l, i] * lam[l]
+            g[i] = lz[i] + s_g
             if i >= n:
-                gradient[t, i - n] = li + s_l
+                gradient[t, i - n] = lz[i] + s_l
             for j in range(i, nz):
                 s = 0.0
                 for l in range(n):
-                    s += (A[t, l, i] if i < n else B[t, l, i - n]) * VxxAB[l, j]
+                    s += Z[l, i] * VxxAB[l, j]
                 if i < n and j < n:
                     s += Q[i, j]
                 elif i >= n and j >= n:
                     s += R[i - n, j - n]
-                if ddp:
-                    for l in range(n):
-                        if j < n:
-                            s += Vx[l] * fxx[t, l, i, j]
-                        elif i < n:
-                            s += Vx[l] * fxu[t, l, i, j - n]
-                        else:
-                            s += Vx[l] * fuu[t, l, i - n, j - n]
                 H[i, j] = s
-                H[j, i] = s
-        for i in range(n):  # lam = lx + A' lam (the gradient above used the old lam)
-            s = 0.0
+        if ddp:
             for l in range(n):
-                s += Q[i, l] * dX[t, l] + A[t, l, i] * lam[l]
+                for i in range(nz):
+                    for j in range(i, nz):
+                        if j < n:
+                            H[i, j] += Vx[l] * fxx[t, l, i, j]
+                        elif i < n:
+                            H[i, j] += Vx[l] * fxu[t, l, i, j - n]
+                        else:
+                            H[i, j] += Vx[l] * fuu[t, l, i - n, j - n]
+        for i in range(nz):
+            for j in range(i + 1, nz):
+                H[j, i] = H[i, j]
+        for i in range(n):  # lam = lx + A' lam (the gradient above used the old lam)
+            s = lz[i]
+            for l in range(n):
+                s += A[t, l, i] * lam[l]
             lam_new[i] = s
         lam[:] = lam_new
         for i in range(m):

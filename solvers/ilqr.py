@@ -31,9 +31,9 @@ class ILQROptions:
     `gradient_tolerance`: stop when `max |dJ/dU|` is below it. `ddp`: add the second-order
     dynamics terms. `init`: `"best"` (the better of nominal and LQR), `"nominal"` (`U = ur`)
     or `"lqr"` (the LQR closed-loop controls); a given `U_init` overrides it. The line search
-    takes the largest step size whose actual reduction is at least `armijo` times the expected
-    one, and of those the one that reduces the cost most. `backend`: where the recursions run
-    (`"auto"`: numba when installed).
+    accepts a step size whose actual reduction is at least `armijo` times the expected one:
+    the largest such (`"backtracking"`), or the one that reduces the cost most (`"best"`).
+    `backend`: where the recursions run (`"auto"`: numba when installed).
     """
 
     tolerance: float = 1e-6
@@ -48,6 +48,7 @@ class ILQROptions:
     mu_max: float = 1e10
     mu_factor: float = 2.0
     backend: str = "auto"  # "numpy", "numba" (the optional compiled kernels) or "auto"
+    line_search: str = "backtracking"  # or "best": of all accepted step sizes, the lowest cost
 
 
 @dataclass(frozen=True)
@@ -130,16 +131,13 @@ class NumpyBackend:
         hessians = problem.model.hessians(X[:-1], U, problem.dt) if ddp else None
         return backward_pass(problem, X, U, A, B, mu, hessians)
 
-    def line_search(self, problem, X, U, bp, alphas, armijo):
-        """The accepted step with the largest reduction: `(alpha index or None, X, U, reduction)`."""
+    def line_search(self, problem, X, U, bp, alphas, armijo, best):
+        """The accepted step (`best`: the one with the largest reduction; else the largest step
+        size): `(alpha index or None, X, U, reduction)`."""
         Xs, Us, costs = forward_pass(problem, X, U, bp.k, bp.K, alphas)
         with np.errstate(all="ignore"):
             reduction = np.where(np.isfinite(costs), -problem.cost_change(X, U, Xs, Us), -np.inf)
-        accepted = _acceptable(reduction, alphas, bp.dV, armijo)
-        if not accepted.any():
-            return None, X, U, 0.0
-        i = int(np.argmax(np.where(accepted, reduction, -np.inf)))
-        return i, Xs[i], Us[i], float(reduction[i])
+        return _choose(reduction, alphas, bp.dV, armijo, best, Xs, Us, X, U)
 
 
 class NumbaBackend:
@@ -171,7 +169,8 @@ class NumbaBackend:
         )
         return BackwardPass(k, K, (dV1, dV2), gradient) if ok else None
 
-    def line_search(self, problem, X, U, bp, alphas, armijo):
+    def line_search(self, problem, X, U, bp, alphas, armijo, best):
+        """As `NumpyBackend.line_search`; backtracking stops at the first accepted step size."""
         step = problem.model.compiled_step
         Xs, Us = np.empty((len(alphas), *X.shape)), np.empty((len(alphas), *U.shape))
         reduction = np.full(len(alphas), -np.inf)
@@ -180,11 +179,18 @@ class NumbaBackend:
                 reduction[i] = -fast.cost_change_kernel(
                     X, U, Xs[i], Us[i], problem.r, problem.ur, problem.Q, problem.R, problem.Qf
                 )
-        accepted = _acceptable(reduction, alphas, bp.dV, armijo)
-        if not accepted.any():
-            return None, X, U, 0.0
-        i = int(np.argmax(np.where(accepted, reduction, -np.inf)))
-        return i, Xs[i], Us[i], float(reduction[i])
+                expected = -(alpha * bp.dV[0] + alpha * alpha * bp.dV[1])
+                if not best and reduction[i] > 0.0 and reduction[i] >= armijo * max(expected, 0.0):
+                    break  # the same test as `_acceptable`, on one step size
+        return _choose(reduction, alphas, bp.dV, armijo, best, Xs, Us, X, U)
+
+
+def _choose(reduction, alphas, dV, armijo, best, Xs, Us, X, U):
+    accepted = _acceptable(reduction, alphas, dV, armijo)
+    if not accepted.any():
+        return None, X, U, 0.0
+    i = int(np.argmax(np.where(accepted, reduction, -np.inf))) if best else int(np.argmax(accepted))
+    return i, Xs[i], Us[i], float(reduction[i])
 
 
 def _acceptable(reduction: np.ndarray, alphas: np.ndarray, dV: tuple[float, float], armijo: float) -> np.ndarray:
@@ -253,7 +259,9 @@ def ilqr(
         if iterations >= options.max_iterations:
             break
         iterations += 1
-        index, X_new, U_new, reduction = backend.line_search(problem, X, U, bp, alphas, options.armijo)
+        index, X_new, U_new, reduction = backend.line_search(
+            problem, X, U, bp, alphas, options.armijo, options.line_search == "best"
+        )
         step_size = 0.0
         expected_full = -(bp.dV[0] + bp.dV[1])
         if index is not None:

@@ -58,27 +58,27 @@ def dare_batch(
     H = np.broadcast_to(Q, (N, n, n)).copy()
     Ak = A.copy()
     S = np.zeros((N, n, n))
-    active = np.arange(N)
+    active = np.arange(N)  # knots still iterating; compacted once half of them are done
+    pending = np.ones(N, dtype=bool)  # not yet converged, indexed like `active`
     eye = np.eye(n)
     with np.errstate(all="ignore"):
         for _ in range(max_iterations):
-            g, h, a = G[active], H[active], Ak[active]
-            W_inv = np.linalg.inv(eye + g @ h)
-            aT = a.transpose(0, 2, 1)
-            W_inv_a = W_inv @ a
-            h_next = h + aT @ h @ W_inv_a
-            step = np.abs(h_next - h).max(axis=(1, 2))
-            done = step <= tolerance * np.abs(h_next).max(axis=(1, 2))
-            S[active[done]] = h_next[done]
-            keep = ~done
-            active = active[keep]
-            if active.size == 0:
+            W_inv = np.linalg.inv(eye + G @ H)
+            AkT = Ak.transpose(0, 2, 1)
+            W_inv_A = W_inv @ Ak
+            H_next = H + AkT @ H @ W_inv_A
+            G = G + Ak @ W_inv @ G @ AkT
+            Ak = Ak @ W_inv_A
+            done = pending & (np.abs(H_next - H).max(axis=(1, 2)) <= tolerance * np.abs(H_next).max(axis=(1, 2)))
+            S[active[done]] = H_next[done]
+            pending &= ~done
+            H = H_next
+            if not pending.any():
                 break
-            G[active] = (g + a @ W_inv @ g @ aT)[keep]
-            Ak[active] = (a @ W_inv_a)[keep]
-            H[active] = h_next[keep]
+            if pending.sum() < len(active) // 2:
+                active, G, H, Ak, pending = active[pending], G[pending], H[pending], Ak[pending], pending[pending]
     converged = np.ones(N, dtype=bool)
-    converged[active] = False
+    converged[active[pending]] = False
     return 0.5 * (S + S.transpose(0, 2, 1)), converged
 
 
@@ -86,8 +86,9 @@ def per_waypoint_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarra
     """`K: (N, m, n)` with `K[k]` the DARE gain of `(A[k], B[k], Q, R)` (as `dare_gain`), and the
     knots where that is undefined with the reason.
 
-    All knots are solved together by `dare_batch`; those it cannot settle, or whose closed loop
-    `A - B K` is not stable, go to scipy through `dare_gain`. Fallback at an undefined knot:
+    All knots are solved together by `dare_batch`; those it cannot settle, or (when Q is only
+    semidefinite, so a mode may be unseen) whose closed loop `A - B K` is not stable, go to
+    scipy through `dare_gain`. Fallback at an undefined knot:
     the gain of the nearest earlier defined knot (the robot keeps the gain it had), or of the
     first defined knot before any. Raises `LQRUndefinedError` when no knot is defined.
     """
@@ -95,9 +96,11 @@ def per_waypoint_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarra
     S, converged = dare_batch(A, B, Q, R)
     BtS = B.transpose(0, 2, 1) @ S
     K = np.linalg.solve(R + BtS @ B, BtS @ A)
-    with np.errstate(all="ignore"):
-        radius = np.abs(np.linalg.eigvals(A - B @ K)).max(axis=1)
-    settled = converged & (radius < STABLE_RADIUS)  # SDA also converges where Q does not see a mode
+    settled = converged
+    if np.linalg.eigvalsh(Q).min() <= 0.0:  # SDA also converges where Q does not see a mode
+        with np.errstate(all="ignore"):
+            radius = np.abs(np.linalg.eigvals(A - B @ K)).max(axis=1)
+        settled = converged & (radius < STABLE_RADIUS)
     undefined: dict[int, str] = {}
     for k in np.flatnonzero(~settled):
         try:

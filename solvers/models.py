@@ -96,7 +96,8 @@ class Unicycle3(Model):
     def jacobians(self, X, U, dt):
         N = X.shape[0]
         cos, sin, v = np.cos(X[:, 2]), np.sin(X[:, 2]), U[:, 0]
-        A = np.broadcast_to(np.eye(3), (N, 3, 3)).copy()
+        A = np.zeros((N, 3, 3))
+        A[:, 0, 0] = A[:, 1, 1] = A[:, 2, 2] = 1.0
         A[:, 0, 2] = -v * sin * dt
         A[:, 1, 2] = v * cos * dt
         B = np.zeros((N, 3, 2))

@@ -90,7 +90,8 @@ def test_bytes_and_size_limits():
         parse_yaml(b"dt: 0.1\n\xff\xfe")
     with pytest.raises(ConfigError, match="larger than"):
         parse_yaml(b"#" * 2_000_000)
-    assert parse_yaml(b"") == Config()
+    with pytest.raises(ConfigError, match="is empty"):
+        parse_yaml(b"  \n# only a comment\n")
 
 
 def test_yaml_11_exponent_strings_are_numbers():

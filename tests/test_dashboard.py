@@ -91,18 +91,22 @@ def test_invalid_value_is_reported_and_changes_nothing(dashboard):
     np.testing.assert_array_equal(points, d.scene.rollouts["ilqr"].points)
 
 
-def test_a_failing_scenario_keeps_the_last_good_result(dashboard, tmp_path):
+def test_an_unusable_path_file_is_refused_and_keeps_the_last_good_result(dashboard, tmp_path):
     d = dashboard
     solution = d.solution
     d.controls["path.file"].main.value = str(tmp_path / "missing.csv")
     d.controls["path.shape"].main.value = "file"
     assert d.wait_idle(10)
     assert "path.file" in d.status.content and "cannot read" in d.status.content
-    assert d.solution is solution
+    assert d.config["path.shape"] == "bell" and d.controls["path.shape"].main.value == "bell"
+    assert d.solution.scenario.config["path.shape"] == "bell"
     (tmp_path / "w.csv").write_text("x,y\n0,0\n1,0\n2,1\n3,1\n4,1\n5,0\n")
     d.controls["path.file"].main.value = str(tmp_path / "w.csv")
+    d.controls["path.shape"].main.value = "file"
     assert d.wait_idle(30) and d.solution is not solution
+    assert d.solution.scenario.config["path.shape"] == "file"
     assert d.solution.scenario.problem.N == 100, "the waypoint count resamples the file"
+    np.testing.assert_allclose(d.solution.scenario.waypoints[[0, -1]], [[0, 0], [5, 0]], atol=1e-12)
 
 
 def test_export_loads_back_with_results(dashboard):

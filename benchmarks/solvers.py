@@ -1,0 +1,236 @@
+"""tracktune's solvers against CasADi + IPOPT and crocoddyl, interleaved in one process.
+
+Tracking: the inclined bell (evenly spaced in its abscissa, as the shared reference problems),
+dt 0.1 s, initial offset (0.3, -0.3, 0.3), the reference weights, started from the nominal
+controls, both models, N = 100, 500, 1000, 2000. Every method runs to a local optimum
+(tracktune: max |dJ/dU| <= 1e-6; IPOPT: tol 1e-8, exact Hessian, multiple shooting);
+the table checks they reach the same cost. Regulation: crocoddyl's own `ActionModelUnicycle`
+problem (x0 = [-1, -1, 1], cost weights [10, 1], dt 0.1) against tracktune on the identical
+problem (checked to reach the same cost to 1e-8; crocoddyl's SolverDDP is compared with
+both tracktune variants). Per-waypoint LQR: the batched doubling
+DARE against scipy's DARE one waypoint at a time.
+
+Times are medians of --repeat runs after a warm-up; "x IPOPT" / "x crocoddyl" / "x scipy"
+are ratios to the baseline measured in the same run (below 1 is faster).
+
+    pip install -e '.[fast,bench]' && python benchmarks/solvers.py [--repeat 5] [--sizes 100 500 1000 2000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import paths  # noqa: E402
+from solvers import ILQROptions, TrackingProblem, cost_gradient, fast, get_model, ilqr, linearize  # noqa: E402
+from solvers.lqr import per_waypoint_gains  # noqa: E402
+
+WEIGHTS = {
+    "unicycle3": ([10, 10, 1], [0.1, 0.1], [100, 100, 10]),
+    "diffdrive7": ([10, 10, 1, 0.5, 0.5, 0.1, 0.1], [0.1, 0.1], [100, 100, 10, 0.5, 0.5, 0.1, 0.1]),
+}
+
+
+def tracking_problem(model_name: str, N: int) -> TrackingProblem:
+    model = get_model(model_name)
+    kin = paths.kinematics(paths.waypoints("bell", N, spacing="parameter"), 0.1)
+    r, ur = model.lift_reference(kin.positions, kin.headings, kin.speeds, kin.turn_rates)
+    x0 = r[0].copy()
+    x0[:3] += [0.3, -0.3, 0.3]
+    q, rr, qf = WEIGHTS[model_name]
+    return TrackingProblem(model, 0.1, r, ur, np.diag(q), np.diag(rr), np.diag(qf), x0)
+
+
+def regulation_problem(T: int) -> TrackingProblem:
+    """crocoddyl's unicycle regulation: cost 1/2 |10 x|^2 + 1/2 |u|^2 per node, 1/2 |10 x|^2 at the end."""
+    model = get_model("unicycle3")
+    return TrackingProblem(
+        model,
+        0.1,
+        np.zeros((T + 1, 3)),
+        np.zeros((T, 2)),
+        100 * np.eye(3),
+        np.eye(2),
+        100 * np.eye(3),
+        np.array([-1.0, -1.0, 1.0]),
+    )
+
+
+def timed(run, repeat: int):
+    run()  # warm-up (and numba compilation)
+    times, out = [], None
+    for _ in range(repeat):
+        start = time.perf_counter()
+        out = run()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times), out
+
+
+# ---- baselines ----------------------------------------------------------------------------------
+
+
+def ipopt_solver(problem: TrackingProblem):
+    """A CasADi multiple-shooting NLP of the identical problem; returns run() -> (J, iterations)."""
+    import casadi as ca
+
+    n, m, N, dt = problem.model.n, problem.model.m, problem.N, problem.dt
+    X, U = ca.SX.sym("X", n, N), ca.SX.sym("U", m, N - 1)
+
+    def f(x, u):
+        v, w = (x[3], x[4]) if n == 7 else (u[0], u[1])
+        nxt = [x[0] + v * ca.cos(x[2]) * dt, x[1] + v * ca.sin(x[2]) * dt, x[2] + w * dt]
+        if n == 7:
+            nxt += [u[0], u[1], u[0] - x[3], u[1] - x[4]]
+        return ca.vertcat(*nxt)
+
+    Q, R, Qf = (ca.DM(W) for W in (problem.Q, problem.R, problem.Qf))
+    J = 0
+    constraints = [X[:, 0] - ca.DM(problem.x0)]
+    for k in range(N - 1):
+        dx, du = X[:, k] - ca.DM(problem.r[k]), U[:, k] - ca.DM(problem.ur[k])
+        J += 0.5 * (ca.mtimes([dx.T, Q, dx]) + ca.mtimes([du.T, R, du]))
+        constraints.append(X[:, k + 1] - f(X[:, k], U[:, k]))
+    dx = X[:, N - 1] - ca.DM(problem.r[-1])
+    J += 0.5 * ca.mtimes([dx.T, Qf, dx])
+    nlp = {"x": ca.vertcat(ca.vec(X), ca.vec(U)), "f": J, "g": ca.vertcat(*constraints)}
+    solver = ca.nlpsol(
+        "ipopt", "ipopt", nlp, {"ipopt.print_level": 0, "print_time": 0, "ipopt.tol": 1e-8, "ipopt.sb": "yes"}
+    )
+    from solvers import rollout
+
+    X0 = rollout(problem, problem.ur)
+    guess = np.concatenate([X0.T.ravel(order="F"), problem.ur.T.ravel(order="F")])
+    zero = np.zeros(n * N)
+
+    def run():
+        sol = solver(x0=guess, lbg=zero, ubg=zero)
+        return float(sol["f"]), int(solver.stats()["iter_count"])
+
+    return run
+
+
+def crocoddyl_regulation(T: int):
+    import crocoddyl
+
+    model = crocoddyl.ActionModelUnicycle()
+    problem = crocoddyl.ShootingProblem(np.array([-1.0, -1.0, 1.0]), [model] * T, model)
+
+    def run():
+        solver = crocoddyl.SolverDDP(problem)
+        solver.solve([], [], 500)
+        return float(solver.cost), int(solver.iter)
+
+    return run
+
+
+# ---- the table ----------------------------------------------------------------------------------
+
+
+def row(case: str, method: str, seconds: float, J: float, iterations, baseline: float | None, note: str = ""):
+    ratio = f"{seconds / baseline:.2f}" if baseline else "1.00" if baseline is None else "-"
+    print(f"| {case} | {method} | {iterations} | {1e3 * seconds:.2f} | {ratio} | {J:.10g} | {note} |", flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--sizes", type=int, nargs="+", default=[100, 500, 1000, 2000])
+    parser.add_argument("--regulation", type=int, nargs="+", default=[100, 1000, 5000])
+    args = parser.parse_args()
+    try:
+        import casadi  # noqa: F401
+    except ImportError:
+        sys.exit("casadi is needed: pip install -e '.[bench]'")
+    try:
+        import crocoddyl  # noqa: F401
+
+        have_crocoddyl = True
+    except ImportError:
+        have_crocoddyl = False
+    backends = ["numba", "numpy"] if fast.AVAILABLE else ["numpy"]
+    print(
+        f"numba backend: {'yes' if fast.AVAILABLE else 'no (pip install -e .[fast])'}; "
+        f"crocoddyl: {'yes' if have_crocoddyl else 'no'}\n"
+    )
+    print("| case | method | iterations | time ms | x baseline | J | note |")
+    print("|---|---|---:|---:|---:|---:|---|")
+    for model_name in ("unicycle3", "diffdrive7"):
+        for N in args.sizes:
+            problem = tracking_problem(model_name, N)
+            case = f"track {model_name} N={N}"
+            t_ipopt, (J_ipopt, it_ipopt) = timed(ipopt_solver(problem), args.repeat)
+            row(case, "CasADi+IPOPT (baseline)", t_ipopt, J_ipopt, it_ipopt, None)
+            for backend in backends:
+                for ddp in (True, False):
+                    if backend == "numpy" and (N > 500 or not ddp):
+                        continue  # minutes per run; the numba rows are the same algorithm (tests/test_fast.py)
+                    options = ILQROptions(
+                        tolerance=0.0,
+                        gradient_tolerance=1e-6,
+                        max_iterations=3000,
+                        init="nominal",
+                        ddp=ddp,
+                        backend=backend,
+                    )
+                    seconds, result = timed(
+                        lambda o=options, p=problem: ilqr(p, options=o), args.repeat if backend == "numba" else 1
+                    )
+                    gradient = np.abs(cost_gradient(problem, result.plan_controls)).max()
+                    same = "same optimum" if abs(result.cost - J_ipopt) <= 1e-6 * J_ipopt else "OTHER optimum"
+                    row(
+                        case,
+                        f"tracktune {'DDP' if ddp else 'iLQR'} ({backend})",
+                        seconds,
+                        result.cost,
+                        result.iterations,
+                        t_ipopt,
+                        f"max abs dJ/dU {gradient:.1e}, {same}",
+                    )
+    for T in args.regulation:
+        problem = regulation_problem(T)
+        case = f"regulation unicycle T={T}"
+        baseline = None
+        if have_crocoddyl:
+            baseline, (J_c, it_c) = timed(crocoddyl_regulation(T), args.repeat)
+            row(case, "crocoddyl DDP, C++ (baseline)", baseline, J_c, it_c, None)
+        for backend in backends:
+            for ddp in (False, True):
+                if backend == "numpy" and (T > 1000 or ddp):
+                    continue
+                options = ILQROptions(
+                    tolerance=0.0, gradient_tolerance=1e-6, max_iterations=500, init="nominal", ddp=ddp, backend=backend
+                )
+                seconds, result = timed(lambda o=options, p=problem: ilqr(p, options=o), args.repeat)
+                note = f"(J - J_crocoddyl)/J = {(result.cost - J_c) / J_c:.1e}" if have_crocoddyl else ""
+                row(
+                    case,
+                    f"tracktune {'DDP' if ddp else 'iLQR'} ({backend})",
+                    seconds,
+                    result.cost,
+                    result.iterations,
+                    baseline,
+                    note,
+                )
+    for N in args.sizes[:1] + [1000] + args.sizes[-1:]:
+        problem = tracking_problem("diffdrive7", N)
+        A, B = linearize(problem, problem.r, problem.ur)
+        case = f"per-waypoint LQR gains diffdrive7 N={N}"
+        t_scipy, _ = timed(
+            lambda A=A, B=B, p=problem: [scipy.linalg.solve_discrete_are(A[k], B[k], p.Q, p.R) for k in range(len(A))],
+            max(1, args.repeat // 2),
+        )
+        row(case, "scipy DARE one by one (baseline)", t_scipy, float("nan"), "-", None)
+        t_batch, (K, undefined) = timed(lambda A=A, B=B, p=problem: per_waypoint_gains(A, B, p.Q, p.R), args.repeat)
+        row(case, "tracktune batched doubling", t_batch, float("nan"), "-", t_scipy, f"{len(undefined)} undefined")
+
+
+if __name__ == "__main__":
+    main()
