@@ -34,8 +34,9 @@ from .worker import LatestWinsWorker
 log = logging.getLogger(__name__)
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 PLAYBACK_HZ = 15.0
-MARK_INTERVAL_S = 0.25
-LOG_STEP = 0.01  # log10 units per log-slider step  # how often playback re-sends the plots' "now" marker
+MARK_INTERVAL_S = 0.25  # how often playback re-sends the plots' "now" marker
+LOG_STEP = 0.01  # log10 units per log-slider step
+SCIENTIFIC_BELOW = 1e-5  # log parameters whose range reaches below this get a text box (1e-09)
 
 
 def _log_bounds(p: Param) -> tuple[float, float]:
@@ -45,7 +46,8 @@ def _log_bounds(p: Param) -> tuple[float, float]:
 
 
 class Control:
-    """The GUI handles of one parameter (a log slider comes with a number box)."""
+    """The GUI handles of one parameter (a log slider comes with a number box, or a text box
+    in scientific notation for tolerances)."""
 
     def __init__(self, gui: viser.GuiApi, p: Param, value: Any, on_change):
         self.param = p
@@ -60,7 +62,10 @@ class Control:
         elif p.log:
             lo, hi = _log_bounds(p)
             self.log_slider = gui.add_slider(f"{p.label} log₁₀", lo, hi, LOG_STEP, self._to_log(value), hint=hint)
-            self.main = gui.add_number(p.label, float(value), step=10 ** (math.floor(lo) - 1), hint=hint)
+            if self._scientific:  # a number box rounds to fixed decimals: show 1e-09 as text
+                self.main = gui.add_text(p.label, f"{value:.4g}", hint=hint)
+            else:
+                self.main = gui.add_number(p.label, float(value), step=10 ** (math.floor(lo) - 1), hint=hint)
             self.log_slider.on_update(lambda _: on_change(p.key, lambda: float(f"{10**self.log_slider.value:.4g}")))
             self.handles.append(self.log_slider)
         elif p.kind == "int":
@@ -72,6 +77,10 @@ class Control:
         self.handles.insert(0, self.main)
         self.main.on_update(lambda _: on_change(p.key, lambda: self._from_gui(self.main.value)))
 
+    @property
+    def _scientific(self) -> bool:
+        return self.param.log and self.param.min > 0 and self.param.min < SCIENTIFIC_BELOW
+
     def _to_log(self, value: float) -> float:
         lo, hi = _log_bounds(self.param)
         return float(np.clip(math.log10(value) if value > 0 else lo, lo, hi))
@@ -79,7 +88,7 @@ class Control:
     def _from_gui(self, value: Any) -> Any:
         if self.param.kind == "text":
             return value.strip() or None
-        return value
+        return value  # a scientific text box gives a string: the config parses and checks it
 
     def show(self, value: Any) -> None:
         """Display `value` (the caller suppresses the echo callbacks)."""
@@ -87,6 +96,8 @@ class Control:
             shown = value or ""
         elif self.param.kind == "int" and value is None:
             shown = int(self.param.min)
+        elif self._scientific:
+            shown = f"{value:.4g}"
         else:
             shown = value
         if self.main.value != shown:
@@ -450,6 +461,8 @@ def serve(config_path: str | None = None, host: str = "127.0.0.1", port: int = 8
     """Run the dashboard until Ctrl-C / SIGTERM. Binds to 127.0.0.1 unless another host is given."""
     config = load_yaml(config_path) if config_path else Config()
     base_dir = Path(config_path).resolve().parent if config_path else Path.cwd()
+    if config["path.shape"] == FILE_SHAPE:
+        config_waypoints(config, base_dir)  # a missing or broken path file: refuse before serving
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -3,11 +3,12 @@
 import numpy as np
 import pytest
 import yaml
-from conftest import load_reference
 
 from app.config import Config, ConfigError, dump_yaml, load_yaml, parse_yaml, save_yaml
 from app.params import PARAMS
 from app.session import build_scenario, solve
+
+from conftest import load_reference
 
 
 def test_defaults_are_the_papers_setting():

@@ -3,12 +3,13 @@
 import numpy as np
 import pytest
 import yaml
-from conftest import wait_until
 
 from app.config import Config, parse_yaml
 from app.params import PARAMS
 from app.plots import chart_series
 from app.scene import polyline_segments
+
+from conftest import wait_until
 
 
 def scene_matches(dash):

@@ -6,10 +6,11 @@ import os
 
 import numpy as np
 import pytest
-from conftest import REFERENCE_NAMES, load_reference
 
 from solvers import MODELS, ILQROptions, backward_pass, fast, get_model, ilqr, linearize, rollout
 from solvers.ilqr import NumbaBackend, NumpyBackend
+
+from conftest import REFERENCE_NAMES, load_reference
 
 if not fast.AVAILABLE:
     if os.environ.get("CI"):

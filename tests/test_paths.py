@@ -4,10 +4,11 @@ import json
 
 import numpy as np
 import pytest
-from conftest import DATA, REFERENCE_NAMES
 
 import paths
 from solvers import MODELS, get_model
+
+from conftest import DATA, REFERENCE_NAMES
 
 
 @pytest.mark.parametrize("name", REFERENCE_NAMES)
