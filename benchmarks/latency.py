@@ -43,6 +43,7 @@ def measure(waypoints: int, changes: int) -> dict[str, float]:
             assert dash.published == published + 1, dash.status.content
             iterations.append(dash.solution.ilqr.iterations)
             print(f"  N={waypoints}: change {i + 1}/{changes}: {1e3 * dash.latencies[-1]:.0f} ms", file=sys.stderr)
+        assert dash.published == changes + 1
         latencies = np.array(dash.latencies[1:]) * 1e3
         dash.close()
         return {

@@ -28,6 +28,7 @@ import numpy as np
 import scipy.linalg
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import paths  # noqa: E402
 from solvers import ILQROptions, TrackingProblem, cost_gradient, fast, get_model, ilqr, linearize  # noqa: E402
@@ -144,6 +145,13 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--sizes", type=int, nargs="+", default=[100, 500, 1000, 2000])
     parser.add_argument("--regulation", type=int, nargs="+", default=[100, 1000, 5000])
+    parser.add_argument(
+        "--latency",
+        type=int,
+        nargs="*",
+        default=[500, 2000],
+        help="waypoint counts for the dashboard's change-to-scene latency (none: skip)",
+    )
     args = parser.parse_args()
     try:
         import casadi  # noqa: F401
@@ -230,6 +238,23 @@ def main() -> None:
         row(case, "scipy DARE one by one (baseline)", t_scipy, float("nan"), "-", None)
         t_batch, (K, undefined) = timed(lambda A=A, B=B, p=problem: per_waypoint_gains(A, B, p.Q, p.R), args.repeat)
         row(case, "tracktune batched doubling", t_batch, float("nan"), "-", t_scipy, f"{len(undefined)} undefined")
+
+    if args.latency:
+        from latency import measure  # benchmarks/latency.py: a dashboard on a local viser server
+
+        base = None
+        for N in args.latency:
+            r = measure(N, changes=10)
+            base = base or r["median_ms"] / 1e3
+            row(
+                f"dashboard slider change -> scene, N={N}",
+                f"p95 {r['p95_ms']:.1f} ms, {r['iterations']:.0f} its",
+                r["median_ms"] / 1e3,
+                float("nan"),
+                "-",
+                base if N != args.latency[0] else None,
+                "median; x first row",
+            )
 
 
 if __name__ == "__main__":
