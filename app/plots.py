@@ -28,28 +28,18 @@ _NOW = {"label": "now", "stroke": "#222222", "width": 0, "points": {"show": True
 _TIME = {"label": "t [s]"}
 _SCALES = {"x": {"time": False}}
 
-# chart key -> (title, y label, series after the time axis)
+
+def _lines(with_reference: bool) -> tuple[dict, ...]:
+    reference = (_series("reference", _HEX["reference"], dash=True),) if with_reference else ()
+    return (*reference, _series("LQR", _HEX["lqr"]), _series("iLQR", _HEX["ilqr"]), _NOW)
+
+
+# chart key -> (title, the series after the time axis)
 CHARTS = {
-    "position_error": ("Position error [m]", (_series("LQR", _HEX["lqr"]), _series("iLQR", _HEX["ilqr"]), _NOW)),
-    "heading_error": ("Heading error [rad]", (_series("LQR", _HEX["lqr"]), _series("iLQR", _HEX["ilqr"]), _NOW)),
-    "v": (
-        "v [m/s]",
-        (
-            _series("reference", _HEX["reference"], dash=True),
-            _series("LQR", _HEX["lqr"]),
-            _series("iLQR", _HEX["ilqr"]),
-            _NOW,
-        ),
-    ),
-    "omega": (
-        "omega [rad/s]",
-        (
-            _series("reference", _HEX["reference"], dash=True),
-            _series("LQR", _HEX["lqr"]),
-            _series("iLQR", _HEX["ilqr"]),
-            _NOW,
-        ),
-    ),
+    "position_error": ("Position error [m]", _lines(False)),
+    "heading_error": ("Heading error [rad]", _lines(False)),
+    "v": ("v [m/s]", _lines(True)),
+    "omega": ("omega [rad/s]", _lines(True)),
 }
 
 

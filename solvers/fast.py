@@ -1,20 +1,49 @@
 """Optional compiled kernels (numba, `pip install -e '.[fast]'`) for iLQR's sequential recursions.
 
 The same mathematics as `riccati.backward_pass` and `ilqr.forward_pass` with explicit loops;
-`ilqr` uses them when numba is importable (`ILQROptions.backend`), and the tests check both
-backends agree to 1e-10. Models provide the scalar dynamics as `Model.step_into`.
+`ilqr` uses them when numba is installed and the horizon is long enough to pay for loading
+them (`wanted`); the tests check both backends agree to 1e-10. Models provide their scalar
+dynamics as `Model.step_into`. numba is imported only when a kernel is first needed.
 """
 
 from __future__ import annotations
 
+import importlib.util
+from types import SimpleNamespace
+
 import numpy as np
 
-try:
-    import numba
-except ImportError:  # the core install: numpy only
-    numba = None
+AVAILABLE = importlib.util.find_spec("numba") is not None
+MIN_KNOTS = 200  # shorter horizons stay in numpy under "auto": loading the kernels costs ~0.5 s
 
-AVAILABLE = numba is not None
+
+def wanted(knots: int) -> bool:
+    """Whether the "auto" backend uses the compiled kernels for a horizon of `knots`."""
+    return AVAILABLE and knots >= MIN_KNOTS
+
+
+_kernels: SimpleNamespace | None = None
+_steps: dict = {}
+
+
+def kernels() -> SimpleNamespace:
+    """`backward`, `rollout` and `cost_change`, compiled (or loaded from numba's cache) on first use."""
+    global _kernels
+    if _kernels is None:
+        import numba
+
+        jit = numba.njit(cache=True)
+        _kernels = SimpleNamespace(backward=jit(_backward), rollout=jit(_rollout), cost_change=jit(_cost_change))
+    return _kernels
+
+
+def compiled_step(model):
+    """The model's `step_into`, compiled."""
+    if model.name not in _steps:
+        import numba
+
+        _steps[model.name] = numba.njit(cache=True)(model.step_into)
+    return _steps[model.name]
 
 
 def _backward(A, B, dX, dU, Q, R, Qf, mu, fxx, fxu, fuu, ddp, k_ff, K_fb, gradient):
@@ -198,13 +227,3 @@ def _cost_change(X, U, X_new, U_new, r, ur, Q, R, Qf):
                     s += R[a, b] * (U_new[t, b] + U[t, b] - 2.0 * ur[t, b])
                 total += d * s
     return 0.5 * total
-
-
-if AVAILABLE:
-    jit = numba.njit(cache=True, fastmath=False)
-    backward_kernel = jit(_backward)
-    rollout_kernel = jit(_rollout)
-    cost_change_kernel = jit(_cost_change)
-    compile_step = jit
-else:  # pragma: no cover - exercised only without numba
-    backward_kernel = rollout_kernel = cost_change_kernel = compile_step = None

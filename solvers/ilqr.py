@@ -1,12 +1,15 @@
 """iLQR and DDP for the tracking problem.
 
 Each iteration: linearize along the current rollout (vectorized over the horizon), one
-backward pass for `k, K`, then a forward pass that tries all line-search step sizes at once
-(one batched rollout) and accepts the lowest-cost step whose actual reduction is at least
-`armijo` times the expected one. The recursions run in numpy, or compiled by numba when the
-optional extra is installed (`solvers.fast`). The Levenberg-Marquardt term `mu` on `Quu` becomes bolder
-(smaller) after an accepted step and more careful (larger) after a rejected one (Tassa,
-Erez & Todorov 2012); past `mu_max` the solve has failed.
+backward pass for `k, K` (with the adjoint gradient `dJ/dU` on the way), then a line search
+over the step sizes that accepts a step whose actual cost reduction is at least `armijo`
+times the expected one (the largest such step, or the best of all). The Levenberg-Marquardt
+term `mu` on `Quu` becomes bolder (smaller) after an accepted step and more careful (larger)
+after a rejected one (Tassa, Erez & Todorov 2012); past `mu_max` the solve has failed.
+
+The recursions run in numpy (`NumpyBackend`: all step sizes rolled out at once) or, with the
+optional extra installed, as compiled loops (`NumbaBackend`, `solvers.fast`); both compute
+the same iterates.
 """
 
 from __future__ import annotations
@@ -47,7 +50,7 @@ class ILQROptions:
     mu_min: float = 1e-6
     mu_max: float = 1e10
     mu_factor: float = 2.0
-    backend: str = "auto"  # "numpy", "numba" (the optional compiled kernels) or "auto"
+    backend: str = "auto"  # "numpy", "numba" (the optional compiled kernels) or "auto" (see fast.wanted)
     line_search: str = "backtracking"  # or "best": of all accepted step sizes, the lowest cost
 
 
@@ -150,7 +153,7 @@ class NumbaBackend:
         none = np.zeros((1, 1, 1, 1))
         fxx, fxu, fuu = problem.model.hessians(X[:-1], U, problem.dt) if ddp else (none, none, none)
         k, K, gradient = np.empty((T, m)), np.empty((T, m, n)), np.empty((T, m))
-        ok, dV1, dV2 = fast.backward_kernel(
+        ok, dV1, dV2 = fast.kernels().backward(
             A,
             B,
             X - problem.r,
@@ -171,12 +174,12 @@ class NumbaBackend:
 
     def line_search(self, problem, X, U, bp, alphas, armijo, best):
         """As `NumpyBackend.line_search`; backtracking stops at the first accepted step size."""
-        step = problem.model.compiled_step
+        step, kernels = fast.compiled_step(problem.model), fast.kernels()
         Xs, Us = np.empty((len(alphas), *X.shape)), np.empty((len(alphas), *U.shape))
         reduction = np.full(len(alphas), -np.inf)
         for i, alpha in enumerate(alphas):
-            if fast.rollout_kernel(step, problem.x0, X, U, bp.k, bp.K, float(alpha), problem.dt, Xs[i], Us[i]):
-                reduction[i] = -fast.cost_change_kernel(
+            if kernels.rollout(step, problem.x0, X, U, bp.k, bp.K, float(alpha), problem.dt, Xs[i], Us[i]):
+                reduction[i] = -kernels.cost_change(
                     X, U, Xs[i], Us[i], problem.r, problem.ur, problem.Q, problem.R, problem.Qf
                 )
                 expected = -(alpha * bp.dV[0] + alpha * alpha * bp.dV[1])
@@ -199,8 +202,9 @@ def _acceptable(reduction: np.ndarray, alphas: np.ndarray, dV: tuple[float, floa
     return (reduction > 0.0) & (reduction >= armijo * np.maximum(expected, 0.0))
 
 
-def get_backend(name: str) -> NumpyBackend | NumbaBackend:
-    if name == "numba" or (name == "auto" and fast.AVAILABLE):
+def get_backend(name: str, knots: int) -> NumpyBackend | NumbaBackend:
+    """The backend called `name`; "auto" is numba where `fast.wanted(knots)`."""
+    if name == "numba" or (name == "auto" and fast.wanted(knots)):
         if not fast.AVAILABLE:
             raise ValueError("ilqr.backend: 'numba' needs the optional extra: pip install -e '.[fast]'")
         return NumbaBackend()
@@ -235,7 +239,7 @@ def ilqr(
     if not np.isfinite(J):
         raise ValueError("U_init: the initial rollout is not finite")
     alphas = np.array(options.step_sizes)
-    backend = get_backend(options.backend)
+    backend = get_backend(options.backend, problem.N)
     mu, delta = options.mu_init, 1.0
     history = [J]
     status, reason, gradient_norm = "max_iterations", "reached max_iterations", np.inf

@@ -11,11 +11,8 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from functools import cached_property
 
 import numpy as np
-
-from . import fast
 
 POSE = slice(0, 3)  # x, y, theta: the first three entries of every model's state
 
@@ -43,12 +40,7 @@ class Model(ABC):
     @abstractmethod
     def step_into(x: np.ndarray, u: np.ndarray, dt: float, out: np.ndarray) -> None:
         """`step` for one state `(n,)` written with scalar operations, so that numba can compile
-        it for the optional fast backend; writes the next state into `out`."""
-
-    @cached_property
-    def compiled_step(self):
-        """`step_into` compiled by numba (None without numba)."""
-        return fast.compile_step(self.step_into) if fast.AVAILABLE else None
+        it for the optional fast backend (`solvers.fast`); writes the next state into `out`."""
 
     @abstractmethod
     def jacobians(self, X: np.ndarray, U: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:

@@ -134,10 +134,19 @@ def rollout(problem: TrackingProblem, U: np.ndarray, x0: np.ndarray | None = Non
     T, n, m = U.shape[0], problem.model.n, problem.model.m
     X = np.empty((T + 1, n))
     start = problem.x0 if x0 is None else np.asarray(x0, dtype=float)
-    if fast.AVAILABLE:  # the open loop is the closed loop with zero gains
+    if fast.wanted(T + 1):  # the open loop is the closed loop with zero gains
         zeros = np.zeros((T, m))
-        fast.rollout_kernel(
-            problem.model.compiled_step, start, X, U, zeros, np.zeros((T, m, n)), 0.0, problem.dt, X, np.empty((T, m))
+        fast.kernels().rollout(
+            fast.compiled_step(problem.model),
+            start,
+            X,
+            U,
+            zeros,
+            np.zeros((T, m, n)),
+            0.0,
+            problem.dt,
+            X,
+            np.empty((T, m)),
         )
         return X
     X[0] = start
@@ -174,10 +183,19 @@ def closed_loop(
     N = plan_states.shape[0]
     X = np.empty((N, problem.model.n))
     U = np.empty((N - 1, problem.model.m))
-    if plant is None and fast.AVAILABLE:
+    if plant is None and fast.wanted(N):
         k_zero = np.zeros_like(plan_controls)
-        fast.rollout_kernel(
-            problem.model.compiled_step, problem.x0, plan_states, plan_controls, k_zero, gains, 0.0, problem.dt, X, U
+        fast.kernels().rollout(
+            fast.compiled_step(problem.model),
+            problem.x0,
+            plan_states,
+            plan_controls,
+            k_zero,
+            gains,
+            0.0,
+            problem.dt,
+            X,
+            U,
         )
         return X, U
     step = plant if plant is not None else problem.step

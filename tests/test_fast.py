@@ -25,7 +25,7 @@ def test_scalar_step_is_the_vectorized_step(name):
     for _ in range(20):
         x, u = rng.normal(size=model.n) * 3, rng.normal(size=model.m)
         out = np.empty(model.n)
-        model.compiled_step(x, u, 0.1, out)
+        fast.compiled_step(model)(x, u, 0.1, out)
         np.testing.assert_allclose(out, model.step(x, u, 0.1), rtol=0, atol=1e-15)
 
 

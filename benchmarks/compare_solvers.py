@@ -13,7 +13,7 @@ DARE against scipy's DARE one waypoint at a time.
 Times are medians of --repeat runs after a warm-up; "x IPOPT" / "x crocoddyl" / "x scipy"
 are ratios to the baseline measured in the same run (below 1 is faster).
 
-    pip install -e '.[fast,bench]' && python benchmarks/solvers.py [--repeat 5] [--sizes 100 500 1000 2000]
+    pip install -e '.[fast,bench]' && python benchmarks/compare_solvers.py [--repeat 5] [--sizes 100 500 1000 2000]
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import numpy as np
 import scipy.linalg
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.append(str(Path(__file__).resolve().parent))  # latency.py
 
 import paths  # noqa: E402
 from solvers import ILQROptions, TrackingProblem, cost_gradient, fast, get_model, ilqr, linearize  # noqa: E402
