@@ -93,3 +93,37 @@ def test_config_prints_the_defaults_which_load_back():
     assert Config.from_nested(yaml.safe_load(proc.stdout)) == Config()
     listing = run("config", "--list").stdout
     assert "cost.Q.x" in listing and "[0, 10000]" in listing
+
+
+@pytest.mark.parametrize("host, warns", [("127.0.0.1", False), ("127.0.0.2", True)])
+def test_serve_prints_its_url_serves_the_page_and_stops_on_sigterm(host, warns):
+    import re
+    import signal
+    import time
+    import urllib.request
+
+    exe = shutil.which("tracktune")
+    args = [exe] if exe else [sys.executable, "-m", "app.cli"]
+    proc = subprocess.Popen(
+        [*args, "serve", "--host", host, "--port", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        lines = []
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            lines.append(line)
+            if "tracktune dashboard:" in line:
+                break
+        match = re.search(r"http://([\d.]+):(\d+)", "".join(lines))
+        assert match and match.group(1) == host, lines
+        page = urllib.request.urlopen(f"http://{host}:{match.group(2)}/", timeout=30).read().decode()
+        assert "<html" in page.lower()
+        warning = proc.stdout.readline() if warns else ""
+        assert ("no authentication" in warning) == warns
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 0
+        assert "shutting down" in proc.stdout.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
