@@ -82,18 +82,49 @@ def dare_batch(
     return 0.5 * (S + S.transpose(0, 2, 1)), converged
 
 
+def dare_reduced(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`dare_batch`, with states that feed no other state (zero columns of every `A[k]`, and
+    not coupled to the rest by Q) taken out first: their cost-to-go is their Q block.
+
+    For the remaining states `r` and the output-only ones `o` (next `x_o = A_or x_r + B_o u`)
+    the DARE on `r` has the extra stage cost `|A_or x_r + B_o u|^2_{Q_oo}`, a cross weight,
+    which the substitution `u = v - R'^-1 N' x_r` removes. diffdrive7's `dv, domega` are such
+    states: 7 -> 5, and the batched 5x5 inverses cost a third of the 7x7 ones.
+    """
+    N, n, m = B.shape
+    out = np.all(A == 0.0, axis=(0, 1))  # states no next state depends on
+    rest = ~out
+    if not out.any() or np.any(Q[np.ix_(rest, out)] != 0.0):
+        return dare_batch(A, B, Q, R)
+    Arr, Aor = A[:, rest][:, :, rest], A[:, out][:, :, rest]
+    Br, Bo = B[:, rest], B[:, out]
+    Qoo = Q[np.ix_(out, out)]
+    AorT, BoT = Aor.transpose(0, 2, 1), Bo.transpose(0, 2, 1)
+    Q1 = Q[np.ix_(rest, rest)] + AorT @ Qoo @ Aor
+    R1 = R + BoT @ Qoo @ Bo
+    N1 = AorT @ Qoo @ Bo  # cross weight x_r' N1 u
+    R1_inv_N1T = np.linalg.solve(R1, N1.transpose(0, 2, 1))
+    if not np.allclose(R1, R1[:1]):
+        return dare_batch(A, B, Q, R)  # the batched SDA takes one R
+    S_rest, converged = dare_batch(Arr - Br @ R1_inv_N1T, Br, Q1 - N1 @ R1_inv_N1T, R1[0])
+    S = np.zeros((N, n, n))
+    S[:, rest[:, None] & rest[None, :]] = S_rest.reshape(N, -1)
+    S[:, out[:, None] & out[None, :]] = Qoo.ravel()
+    return S, converged
+
+
 def per_waypoint_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, dict[int, str]]:
     """`K: (N, m, n)` with `K[k]` the DARE gain of `(A[k], B[k], Q, R)` (as `dare_gain`), and the
     knots where that is undefined with the reason.
 
-    All knots are solved together by `dare_batch`; those it cannot settle, or (when Q is only
+    All knots are solved together by `dare_reduced`; those it cannot settle, or (when Q is only
     semidefinite, so a mode may be unseen) whose closed loop `A - B K` is not stable, go to
     scipy through `dare_gain`. Fallback at an undefined knot:
     the gain of the nearest earlier defined knot (the robot keeps the gain it had), or of the
     first defined knot before any. Raises `LQRUndefinedError` when no knot is defined.
     """
     N, n, m = B.shape
-    S, converged = dare_batch(A, B, Q, R)
+    S, converged = dare_reduced(A, B, Q, R)
     BtS = B.transpose(0, 2, 1) @ S
     K = np.linalg.solve(R + BtS @ B, BtS @ A)
     settled = converged

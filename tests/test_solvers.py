@@ -23,6 +23,7 @@ from solvers import (
     rollout,
     tvlqr,
 )
+from solvers.lqr import dare_reduced
 
 TIGHT = {
     False: ILQROptions(tolerance=0.0, gradient_tolerance=1e-7, max_iterations=2000, init="nominal"),
@@ -70,10 +71,13 @@ def test_per_waypoint_lqr_matches_scipy_dare_and_reference_cost(reference):
     problem, data = reference
     result = per_waypoint_lqr(problem)
     A, B = linearize(problem, problem.r, problem.ur)
+    S_batch, converged = dare_reduced(A, B, problem.Q, problem.R)
+    assert converged.all()
     for k in range(0, problem.N - 1, 7):
         S = scipy.linalg.solve_discrete_are(A[k], B[k], problem.Q, problem.R)
         K = np.linalg.solve(problem.R + B[k].T @ S @ B[k], B[k].T @ S @ A[k])
         np.testing.assert_allclose(result.gains[k], -K, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(S_batch[k], S, rtol=1e-10, atol=1e-12)
     assert result.info["undefined_knots"] == data["lqr"]["undefined_knots"] == []
     assert result.cost == pytest.approx(data["lqr"]["cost"], rel=1e-10)
     np.testing.assert_array_equal(result.plan_states, problem.r)
