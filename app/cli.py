@@ -61,6 +61,13 @@ def build_parser() -> argparse.ArgumentParser:
     solve.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=_set_help())
     solve.add_argument("--json", metavar="OUT", help="write the full result as tracktune.solve/1 JSON")
     solve.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    compare = sub.add_parser("compare", help="Monte Carlo: many noisy closed-loop runs of both controllers")
+    compare.add_argument("config", nargs="?", help="YAML config (set plant.process_noise etc. there or with --set)")
+    compare.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=_set_help())
+    compare.add_argument("--runs", type=int, default=200, help="number of runs (seeds plant.seed ... + runs-1)")
+    compare.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
+    compare.add_argument("--json", metavar="OUT", help="write the per-run metrics and the summary as JSON")
+    compare.add_argument("--quiet", action="store_true", help="no progress bar")
     config = sub.add_parser("config", help="print the resolved config as YAML (the defaults with no arguments)")
     config.add_argument("config", nargs="?", help="YAML config to resolve")
     config.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=_set_help())
@@ -91,11 +98,65 @@ def cmd_solve(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_compare(args: argparse.Namespace) -> int:
+    from solvers.montecarlo import monte_carlo, summarize
+
+    from .session import build_scenario, plant_spec, solve
+
+    config, base_dir = resolve_config(args.config, args.set)
+    if args.runs < 1:
+        raise ConfigError([("--runs", f"{args.runs} is out of range; allowed: 1 or more")])
+    solution = solve(build_scenario(config, base_dir))
+    controllers = {"lqr": solution.lqr, "ilqr": solution.ilqr} if solution.lqr else {"ilqr": solution.ilqr}
+
+    def progress(done: int, runs: int) -> None:
+        if not args.quiet:
+            bar = "#" * (30 * done // runs)
+            print(f"\r  runs [{bar:<30}] {done}/{runs}", end="", file=sys.stderr, flush=True)
+
+    try:
+        values = monte_carlo(solution.scenario.problem, controllers, plant_spec(config), args.runs, args.jobs, progress)
+    except KeyboardInterrupt:
+        print("\ntracktune: cancelled", file=sys.stderr)
+        return 130
+    if not args.quiet:
+        print(file=sys.stderr)
+    summary = {name: summarize(v) for name, v in values.items()}
+    spec = plant_spec(config)
+    print(
+        f"{args.runs} runs on the {spec.kind} plant (noise: {'yes' if spec.noisy else 'no'}, seeds {spec.seed}.."
+        f"{spec.seed + args.runs - 1}); {solution.scenario.describe()}"
+    )
+    names = list(summary)
+    header = ["metric"] + [
+        f"{n.upper() if n == 'lqr' else 'iLQR'} {s}" for n in names for s in ("mean", "p95", "worst")
+    ]
+    rows = [
+        [key] + [f"{summary[n][key][s]:.4g}" for n in names for s in ("mean", "p95", "worst")]
+        for key in summary[names[0]]
+    ]
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+    for r in [header, *rows]:
+        print("  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True))))
+    if args.json:
+        doc = {
+            "schema": "tracktune.compare/1",
+            "config": config.nested(),
+            "runs": args.runs,
+            "summary": summary,
+            "values": {n: {k: v.tolist() for k, v in vals.items()} for n, vals in values.items()},
+        }
+        write_atomically(args.json, json.dumps(doc), backup=False)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         if args.command == "solve":
             return cmd_solve(args)
+        if args.command == "compare":
+            return cmd_compare(args)
         if args.command == "config":
             if args.list:
                 print(_list_params())

@@ -15,6 +15,7 @@ import numpy as np
 from paths import SHAPES, SPACINGS
 from solvers import MODELS
 from solvers.ilqr import INITS
+from solvers.plants import PLANT_KINDS
 
 FILE_SHAPE = "file"  # path.shape value that reads path.file instead of a built-in shape
 LQR_MODES = ("per_waypoint", "tvlqr")
@@ -219,9 +220,72 @@ def _build_table() -> list[Param]:
             choices=INITS,
         ),
     ]
+    table += [
+        Param(
+            "plant.kind",
+            "choice",
+            "model",
+            "Plant",
+            "what the closed loop runs on: the planning model, or the continuous robot (RK4, zero-order hold)",
+            choices=PLANT_KINDS,
+        ),
+        Param("plant.substeps", "int", 10, "Plant", "RK4 steps per control period (continuous plant)", 1, 200, 1),
+        *[
+            Param(
+                f"plant.process_noise.{name}",
+                "float",
+                0.0,
+                "Plant",
+                f"std of the {name} noise added each step",
+                0.0,
+                1.0,
+                0.001,
+                unit=unit,
+            )
+            for name, unit in (("x", "m"), ("y", "m"), ("theta", "rad"))
+        ],
+        *[
+            Param(
+                f"plant.actuator_noise.{name}",
+                "float",
+                0.0,
+                "Plant",
+                f"std of the noise on the applied {name}",
+                0.0,
+                2.0,
+                0.001,
+                unit=unit,
+            )
+            for name, unit in (("v", "m/s"), ("omega", "rad/s"))
+        ],
+        Param(
+            "plant.mismatch.v_scale",
+            "float",
+            1.0,
+            "Plant",
+            "true/assumed wheel radius: scales the applied v",
+            0.5,
+            1.5,
+            0.01,
+        ),
+        Param(
+            "plant.mismatch.omega_scale",
+            "float",
+            1.0,
+            "Plant",
+            "assumed/true track width: scales the applied omega",
+            0.5,
+            1.5,
+            0.01,
+        ),
+        Param("plant.limits.enabled", "bool", False, "Plant", "saturate the applied controls"),
+        Param("plant.limits.v_max", "float", 2.0, "Plant", "|v| limit", 0.05, 20.0, 0.05, unit="m/s"),
+        Param("plant.limits.omega_max", "float", 2.0, "Plant", "|omega| limit", 0.05, 20.0, 0.05, unit="rad/s"),
+        Param("plant.seed", "int", 0, "Plant", "seed of the noise (Monte Carlo run i uses seed + i)", 0, 2**31 - 1, 1),
+    ]
     return table
 
 
 PARAMS: dict[str, Param] = {p.key: p for p in _build_table()}
 DEFAULTS: dict[str, Any] = {key: p.default for key, p in PARAMS.items()}
-GROUPS: tuple[str, ...] = ("Path", "Timing", "Cost", "iLQR", "LQR", "Model")
+GROUPS: tuple[str, ...] = ("Path", "Timing", "Cost", "iLQR", "LQR", "Model", "Plant")

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
 from solvers import ControllerResult
 
-from .session import Solution
+from .session import Solution, plant_spec
 
 SCHEMA = "tracktune.solve/1"
 
@@ -85,6 +87,22 @@ def _controller_json(result: ControllerResult, with_iterations: bool) -> dict[st
     return doc
 
 
+def plant_json(solution: Solution) -> dict[str, Any]:
+    """What the closed loops ran on."""
+    spec = plant_spec(solution.scenario.config)
+    doc: dict[str, Any] = {"kind": spec.kind, "noise": spec.noisy}
+    if not spec.exact:
+        doc |= {
+            "substeps": spec.substeps,
+            "process_noise": list(spec.process_noise),
+            "actuator_noise": list(spec.actuator_noise),
+            "mismatch": list(spec.mismatch),
+            "limits": None if np.isinf(spec.limits[0]) else list(spec.limits),
+            "seed": spec.seed,
+        }
+    return doc
+
+
 def solution_json(solution: Solution) -> dict[str, Any]:
     """The `tracktune.solve/1` document (see the README)."""
     problem = solution.scenario.problem
@@ -103,6 +121,6 @@ def solution_json(solution: Solution) -> dict[str, Any]:
         "x0": problem.x0.tolist(),
         "reference": {"states": problem.r.tolist(), "controls": problem.ur.tolist()},
         "cost": {"Q": problem.Q.tolist(), "R": problem.R.tolist(), "Qf": problem.Qf.tolist()},
-        "plant": {"kind": "model", "noise": False},
+        "plant": plant_json(solution),
         "controllers": controllers,
     }

@@ -25,6 +25,8 @@ from solvers import (
     tvlqr,
 )
 from solvers.ilqr import Callback
+from solvers.plants import Plant, PlantSpec
+from solvers.problem import evaluate_controller
 
 from .config import Config, ConfigError
 from .params import FILE_SHAPE
@@ -88,6 +90,26 @@ def build_scenario(config: Config, base_dir: Path | None = None, waypoints: np.n
     return Scenario(config, points, kin, problem)
 
 
+def plant_spec(config: Config, seed_offset: int = 0) -> PlantSpec:
+    """The config's plant; Monte Carlo run i uses `seed_offset=i`."""
+    limits = (config["plant.limits.v_max"], config["plant.limits.omega_max"])
+    return PlantSpec(
+        kind=config["plant.kind"],
+        substeps=config["plant.substeps"],
+        process_noise=tuple(config.section("plant.process_noise").values()),
+        actuator_noise=tuple(config.section("plant.actuator_noise").values()),
+        mismatch=(config["plant.mismatch.v_scale"], config["plant.mismatch.omega_scale"]),
+        limits=limits if config["plant.limits.enabled"] else (np.inf, np.inf),
+        seed=config["plant.seed"] + seed_offset,
+    )
+
+
+def make_plant(scenario: Scenario, seed_offset: int = 0) -> Plant | None:
+    """A fresh plant for one closed loop (None: the model itself, the exact fast path)."""
+    spec = plant_spec(scenario.config, seed_offset)
+    return None if spec.exact else Plant(scenario.problem.model, scenario.problem.dt, spec)
+
+
 def ilqr_options(config: Config) -> ILQROptions:
     return ILQROptions(
         tolerance=config["ilqr.tolerance"],
@@ -96,6 +118,21 @@ def ilqr_options(config: Config) -> ILQROptions:
         ddp=config["ilqr.ddp"],
         init=config["ilqr.init"],
     )
+
+
+def rerun_on_plant(scenario: Scenario, result: ControllerResult, seed_offset: int = 0) -> ControllerResult:
+    """The same controller (plan and gains) closed on a fresh plant of the scenario."""
+    closed = evaluate_controller(
+        scenario.problem,
+        result.name,
+        result.plan_states,
+        result.plan_controls,
+        result.gains,
+        make_plant(scenario, seed_offset),
+    )
+    for name in ("status", "iterations", "cost_history", "solve_time_s", "info"):
+        setattr(closed, name, getattr(result, name))
+    return closed
 
 
 @dataclass
@@ -138,6 +175,9 @@ def solve(scenario: Scenario, warm_start: np.ndarray | None = None, callback: Ca
     except LQRUndefinedError as exc:
         lqr_error = f"cost.Q: {exc}"
     lqr_time = time.perf_counter() - start
+    # the plans come from the model; each controller's closed loop then runs on its own plant
+    # (same seed: both see the same noise)
+    on_plant = not plant_spec(config).exact
     init_note = None
     if warm_start is not None and warm_start.shape == problem.ur.shape:
         # never start worse than the LQR closed loop: iLQR's cost then stays <= LQR's
@@ -148,5 +188,8 @@ def solve(scenario: Scenario, warm_start: np.ndarray | None = None, callback: Ca
     result = ilqr(problem, U_init=warm_start, options=ilqr_options(config), callback=callback, lqr=lqr)
     if warm_start is not None:
         result.info["init"] = init_note or "warm start"
+    if on_plant:
+        result = rerun_on_plant(scenario, result)
+        lqr = rerun_on_plant(scenario, lqr) if lqr is not None else None
     total = time.perf_counter() - start
     return Solution(scenario, lqr, result, lqr_error, total, {"lqr_s": lqr_time, "ilqr_s": total - lqr_time})

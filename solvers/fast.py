@@ -18,8 +18,9 @@ MIN_KNOTS = 200  # shorter horizons stay in numpy under "auto": loading the kern
 
 
 def wanted(knots: int) -> bool:
-    """Whether the "auto" backend uses the compiled kernels for a horizon of `knots`."""
-    return AVAILABLE and knots >= MIN_KNOTS
+    """Whether "auto" uses the compiled kernels for a horizon of `knots`: when it pays for
+    loading them, or once they are loaded anyway."""
+    return AVAILABLE and (knots >= MIN_KNOTS or _kernels is not None)
 
 
 _kernels: SimpleNamespace | None = None

@@ -127,3 +127,28 @@ def test_serve_prints_its_url_serves_the_page_and_stops_on_sigterm(host, warns):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_compare_runs_monte_carlo_with_a_summary(tmp_path):
+    out = tmp_path / "mc.json"
+    proc = run(
+        "compare",
+        "--runs",
+        "8",
+        "--jobs",
+        "2",
+        "--set",
+        "plant.process_noise.x=0.01",
+        "--set",
+        "plant.kind=continuous",
+        "--json",
+        str(out),
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "8 runs on the continuous plant (noise: yes" in proc.stdout and "rms_position_error" in proc.stdout
+    assert "8/8" in proc.stderr, "a progress bar"
+    doc = json.loads(out.read_text())
+    assert doc["schema"] == "tracktune.compare/1" and len(doc["values"]["ilqr"]["cost"]) == 8
+    worst = max(doc["values"]["lqr"]["max_position_error"])
+    assert doc["summary"]["lqr"]["max_position_error"]["worst"] == pytest.approx(worst)
+    assert run("compare", "--runs", "0").returncode == 2
