@@ -111,12 +111,17 @@ def make_plant(scenario: Scenario, seed_offset: int = 0) -> Plant | None:
 
 
 def ilqr_options(config: Config) -> ILQROptions:
+    """iLQR's options; with the plant's limits on, iLQR plans within them (box-QP backward pass)."""
+    limits = (
+        (config["plant.limits.v_max"], config["plant.limits.omega_max"]) if config["plant.limits.enabled"] else None
+    )
     return ILQROptions(
         tolerance=config["ilqr.tolerance"],
         gradient_tolerance=config["ilqr.gradient_tolerance"],
         max_iterations=config["ilqr.max_iterations"],
         ddp=config["ilqr.ddp"],
         init=config["ilqr.init"],
+        control_limits=limits,
     )
 
 

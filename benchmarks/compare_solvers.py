@@ -78,8 +78,9 @@ def timed(run, repeat: int):
 # ---- baselines ----------------------------------------------------------------------------------
 
 
-def ipopt_solver(problem: TrackingProblem):
-    """A CasADi multiple-shooting NLP of the identical problem; returns run() -> (J, iterations)."""
+def ipopt_solver(problem: TrackingProblem, control_limits: np.ndarray | None = None):
+    """A CasADi multiple-shooting NLP of the identical problem (with `|u| <= control_limits`
+    as bounds when given); returns run() -> (J, iterations)."""
     import casadi as ca
 
     n, m, N, dt = problem.model.n, problem.model.m, problem.N, problem.dt
@@ -107,12 +108,16 @@ def ipopt_solver(problem: TrackingProblem):
     )
     from solvers import rollout
 
-    X0 = rollout(problem, problem.ur)
-    guess = np.concatenate([X0.T.ravel(order="F"), problem.ur.T.ravel(order="F")])
+    U0 = problem.ur if control_limits is None else np.clip(problem.ur, -control_limits, control_limits)
+    X0 = rollout(problem, U0)
+    guess = np.concatenate([X0.ravel(), U0.ravel()])
     zero = np.zeros(n * N)
+    bound = np.full(m, np.inf) if control_limits is None else np.asarray(control_limits, dtype=float)
+    lbx = np.concatenate([np.full(n * N, -np.inf), np.tile(-bound, N - 1)])
+    ubx = np.concatenate([np.full(n * N, np.inf), np.tile(bound, N - 1)])
 
     def run():
-        sol = solver(x0=guess, lbg=zero, ubg=zero)
+        sol = solver(x0=guess, lbg=zero, ubg=zero, lbx=lbx, ubx=ubx)
         return float(sol["f"]), int(solver.stats()["iter_count"])
 
     return run
@@ -144,7 +149,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--sizes", type=int, nargs="+", default=[100, 500, 1000, 2000])
-    parser.add_argument("--regulation", type=int, nargs="+", default=[100, 1000, 5000])
+    parser.add_argument("--regulation", type=int, nargs="*", default=[100, 1000, 5000])
     parser.add_argument(
         "--latency",
         type=int,
@@ -202,6 +207,33 @@ def main() -> None:
                         t_ipopt,
                         f"max abs dJ/dU {gradient:.1e}, {same}",
                     )
+    for model_name in ("unicycle3", "diffdrive7"):
+        for N in args.sizes[:2]:
+            problem = tracking_problem(model_name, N)
+            limits = np.array([1.05 * problem.ur[:, 0].max(), 0.6 * np.abs(problem.ur[:, 1]).max()])
+            case = f"track {model_name} N={N}, |v| <= {limits[0]:.3g}, |omega| <= {limits[1]:.3g}"
+            t_ipopt, (J_ipopt, it_ipopt) = timed(ipopt_solver(problem, limits), args.repeat)
+            row(case, "CasADi+IPOPT, bounds (baseline)", t_ipopt, J_ipopt, it_ipopt, None)
+            for ddp in (True, False):
+                options = ILQROptions(
+                    tolerance=0.0,
+                    gradient_tolerance=1e-6,
+                    max_iterations=3000,
+                    init="nominal",
+                    ddp=ddp,
+                    control_limits=tuple(limits),
+                )
+                seconds, result = timed(lambda o=options, p=problem: ilqr(p, options=o), max(1, args.repeat // 2))
+                same = "same optimum" if abs(result.cost - J_ipopt) <= 1e-6 * J_ipopt else "OTHER optimum"
+                row(
+                    case,
+                    f"tracktune box-{'DDP' if ddp else 'iLQR'} (numpy)",
+                    seconds,
+                    result.cost,
+                    result.iterations,
+                    t_ipopt,
+                    f"projected gradient {result.info['gradient_norm']:.1e}, {same}",
+                )
     for T in args.regulation:
         problem = regulation_problem(T)
         case = f"regulation unicycle T={T}"

@@ -36,7 +36,9 @@ class ILQROptions:
     or `"lqr"` (the LQR closed-loop controls); a given `U_init` overrides it. The line search
     accepts a step size whose actual reduction is at least `armijo` times the expected one:
     the largest such (`"backtracking"`), or the one that reduces the cost most (`"best"`).
-    `backend`: where the recursions run (`"auto"`: numba when installed).
+    `backend`: where the recursions run (`"auto"`: numba when installed). `control_limits`
+    plans within `|u_i| <= control_limits[i]` (control-limited DDP; numpy backend); the
+    gradient test then uses the projected gradient.
     """
 
     tolerance: float = 1e-6
@@ -52,6 +54,7 @@ class ILQROptions:
     mu_factor: float = 2.0
     backend: str = "auto"  # "numpy", "numba" (the optional compiled kernels) or "auto" (see fast.wanted)
     line_search: str = "backtracking"  # or "best": of all accepted step sizes, the lowest cost
+    control_limits: tuple[float, ...] | None = None  # |u_i| <= limit_i in the plan (box-QP backward pass)
 
 
 @dataclass(frozen=True)
@@ -101,9 +104,16 @@ def initial_controls(
 
 
 def forward_pass(
-    problem: TrackingProblem, X: np.ndarray, U: np.ndarray, k: np.ndarray, K: np.ndarray, alphas: np.ndarray
+    problem: TrackingProblem,
+    X: np.ndarray,
+    U: np.ndarray,
+    k: np.ndarray,
+    K: np.ndarray,
+    alphas: np.ndarray,
+    limits: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rollouts of `u = U + alpha k + K (x - X)` for every step size at once.
+    """Rollouts of `u = U + alpha k + K (x - X)` (clipped to `|u| <= limits`) for every step
+    size at once.
 
     `alphas: (L,)` -> states `(L, N, n)`, controls `(L, N-1, m)` and costs `(L,)` (inf where
     the rollout is not finite).
@@ -117,6 +127,8 @@ def forward_pass(
         for i in range(N - 1):
             Xs[:, i] = x
             u = U[i] + alpha_col * k[i] + (x - X[i]) @ K[i].T
+            if limits is not None:
+                u = np.clip(u, -limits, limits)
             Us[:, i] = u
             x = problem.step(x, u)
         Xs[:, -1] = x
@@ -130,14 +142,17 @@ class NumpyBackend:
 
     name = "numpy"
 
+    def __init__(self, limits: np.ndarray | None = None):
+        self.limits = limits
+
     def backward(self, problem, X, U, A, B, mu, ddp):
         hessians = problem.model.hessians(X[:-1], U, problem.dt) if ddp else None
-        return backward_pass(problem, X, U, A, B, mu, hessians)
+        return backward_pass(problem, X, U, A, B, mu, hessians, self.limits)
 
     def line_search(self, problem, X, U, bp, alphas, armijo, best):
         """The accepted step (`best`: the one with the largest reduction; else the largest step
         size): `(alpha index or None, X, U, reduction)`."""
-        Xs, Us, costs = forward_pass(problem, X, U, bp.k, bp.K, alphas)
+        Xs, Us, costs = forward_pass(problem, X, U, bp.k, bp.K, alphas, self.limits)
         with np.errstate(all="ignore"):
             reduction = np.where(np.isfinite(costs), -problem.cost_change(X, U, Xs, Us), -np.inf)
         return _choose(reduction, alphas, bp.dV, armijo, best, Xs, Us, X, U)
@@ -188,6 +203,13 @@ class NumbaBackend:
         return _choose(reduction, alphas, bp.dV, armijo, best, Xs, Us, X, U)
 
 
+def _gradient_norm(gradient: np.ndarray, U: np.ndarray, limits: np.ndarray | None) -> float:
+    """`max |dJ/dU|`, projected on the box where there are limits (zero at a KKT point)."""
+    if limits is None:
+        return float(np.abs(gradient).max())
+    return float(np.abs(np.clip(U - gradient, -limits, limits) - U).max())
+
+
 def _choose(reduction, alphas, dV, armijo, best, Xs, Us, X, U):
     accepted = _acceptable(reduction, alphas, dV, armijo)
     if not accepted.any():
@@ -202,8 +224,10 @@ def _acceptable(reduction: np.ndarray, alphas: np.ndarray, dV: tuple[float, floa
     return (reduction > 0.0) & (reduction >= armijo * np.maximum(expected, 0.0))
 
 
-def get_backend(name: str, knots: int) -> NumpyBackend | NumbaBackend:
-    """The backend called `name`; "auto" is numba where `fast.wanted(knots)`."""
+def get_backend(name: str, knots: int, limits: np.ndarray | None = None) -> NumpyBackend | NumbaBackend:
+    """The backend called `name`; "auto" is numba where `fast.wanted(knots)` (numpy with limits)."""
+    if limits is not None:
+        return NumpyBackend(limits)
     if name == "numba" or (name == "auto" and fast.wanted(knots)):
         if not fast.AVAILABLE:
             raise ValueError("ilqr.backend: 'numba' needs the optional extra: pip install -e '.[fast]'")
@@ -234,12 +258,15 @@ def ilqr(
         U, init_name = np.array(U_init, dtype=float), "given"
         if U.shape != problem.ur.shape or not np.all(np.isfinite(U)):
             raise ValueError(f"U_init: expected finite values of shape {problem.ur.shape}, got {U.shape}")
+    limits = None if options.control_limits is None else np.asarray(options.control_limits, dtype=float)
+    if limits is not None:
+        U = np.clip(U, -limits, limits)  # start feasible
     X = rollout(problem, U)
     J = float(problem.cost(X, U))
     if not np.isfinite(J):
         raise ValueError("U_init: the initial rollout is not finite")
     alphas = np.array(options.step_sizes)
-    backend = get_backend(options.backend, problem.N)
+    backend = get_backend(options.backend, problem.N, limits)
     mu, delta = options.mu_init, 1.0
     history = [J]
     status, reason, gradient_norm = "max_iterations", "reached max_iterations", np.inf
@@ -256,7 +283,7 @@ def ilqr(
         if bp is None:
             status, reason = "failed", f"regularization exceeded mu_max={options.mu_max:g} (Quu not positive definite)"
             break
-        gradient_norm = float(np.abs(bp.gradient).max())
+        gradient_norm = _gradient_norm(bp.gradient, U, limits)
         if gradient_norm < options.gradient_tolerance:
             status, reason = "converged", f"gradient {gradient_norm:.2e} < {options.gradient_tolerance:g}"
             break
@@ -298,7 +325,7 @@ def ilqr(
     A, B = linearize(problem, X, U)
     final = backend.backward(problem, X, U, A, B, 0.0, False)
     if final is not None:
-        gradient_norm = float(np.abs(final.gradient).max())
+        gradient_norm = _gradient_norm(final.gradient, U, limits)
     gains = final.K if final is not None else np.zeros((U.shape[0], U.shape[1], X.shape[1]))
     elapsed = time.perf_counter() - start
     return evaluate_controller(

@@ -9,6 +9,7 @@ when `X` is the rollout of `U`).
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +41,66 @@ def _inverse_if_positive_definite(M: np.ndarray) -> np.ndarray | None:
     return Linv.T @ Linv
 
 
+_ASSIGNMENTS: dict[int, np.ndarray] = {}
+
+
+def box_qp(H: np.ndarray, g: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`argmin 1/2 x'Hx + g'x` subject to `lower <= x <= upper` for a positive definite `H: (m, m)`,
+    and the mask of components not at a bound.
+
+    Exact: the minimizer is the best feasible one among the 3^m active-set candidates (each
+    component free, at its lower or at its upper bound) — 9 for two controls.
+    """
+    m = g.shape[0]
+    if m == 2:
+        return _box_qp_2(H, g, lower, upper)
+    if m not in _ASSIGNMENTS:
+        _ASSIGNMENTS[m] = np.array(list(itertools.product((0, 1, 2), repeat=m)))
+    best, best_value, best_free = None, np.inf, None
+    for assignment in _ASSIGNMENTS[m]:
+        x = np.where(assignment == 1, lower, np.where(assignment == 2, upper, 0.0))
+        if not np.all(np.isfinite(x)):
+            continue
+        free = assignment == 0
+        if free.any():
+            fixed = ~free
+            rhs = -(g[free] + H[np.ix_(free, fixed)] @ x[fixed])
+            x[free] = np.linalg.solve(H[np.ix_(free, free)], rhs)
+            if np.any(x[free] < lower[free] - 1e-12) or np.any(x[free] > upper[free] + 1e-12):
+                continue
+        value = 0.5 * x @ H @ x + g @ x
+        if value < best_value:
+            best, best_value, best_free = x, value, free
+    return best, best_free
+
+
+def _box_qp_2(H, g, lower, upper):
+    """`box_qp` for two variables in scalar arithmetic: if the unconstrained minimizer is not
+    feasible, a bound is active at the optimum, and with one variable at a bound the other's
+    optimum is its 1-D minimizer clipped to its box."""
+    a, b, d = H[0, 0], H[0, 1], H[1, 1]
+    det = a * d - b * b
+    x0, x1 = (b * g[1] - d * g[0]) / det, (b * g[0] - a * g[1]) / det
+    if lower[0] <= x0 <= upper[0] and lower[1] <= x1 <= upper[1]:
+        return np.array([x0, x1]), np.array([True, True])
+    best, best_value, best_free = None, np.inf, None
+    for i in (0, 1):
+        j = 1 - i
+        hii, hjj, gi, gj = (a, d, g[0], g[1]) if i == 0 else (d, a, g[1], g[0])
+        for bound in (lower[i], upper[i]):
+            if not np.isfinite(bound):
+                continue
+            xj = min(max(-(gj + b * bound) / hjj, lower[j]), upper[j])
+            value = 0.5 * (hii * bound * bound + 2 * b * bound * xj + hjj * xj * xj) + gi * bound + gj * xj
+            if value < best_value:
+                x = np.empty(2)
+                x[i], x[j] = bound, xj
+                free = np.array([False, False])
+                free[j] = lower[j] < xj < upper[j]
+                best, best_value, best_free = x, value, free
+    return best, best_free
+
+
 def backward_pass(
     problem: TrackingProblem,
     X: np.ndarray,
@@ -48,13 +109,16 @@ def backward_pass(
     B: np.ndarray,
     mu: float = 0.0,
     hessians: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    limits: np.ndarray | None = None,
 ) -> BackwardPass | None:
     """One backward pass at `X: (N, n)`, `U: (N-1, m)`; None where `Quu + mu I` is not
     positive definite.
 
     `mu` regularizes the control Hessian (Levenberg-Marquardt). `hessians = (fxx, fxu, fuu)`
     from `model.hessians` adds the second-order dynamics terms of DDP (`V_x . f_xx` etc.);
-    without them this is the Gauss-Newton (iLQR) pass.
+    without them this is the Gauss-Newton (iLQR) pass. `limits: (m,)` bounds the controls,
+    `|u_k| <= limits`: each step's `k` solves the box QP (control-limited DDP, Tassa, Mansard &
+    Todorov 2014) and the clamped controls get no feedback.
     """
     Q, R, Qf = problem.Q, problem.R, problem.Qf
     n, m = Q.shape[0], R.shape[0]
@@ -89,8 +153,15 @@ def backward_pass(
         Quu_inv = _inverse_if_positive_definite(Quu + eye_m)
         if Quu_inv is None:
             return None
-        kk = -Quu_inv @ Qu
-        KK = -Quu_inv @ Qux
+        if limits is None:
+            kk = -Quu_inv @ Qu
+            KK = -Quu_inv @ Qux
+        else:
+            Quu_reg = Quu + eye_m
+            kk, free = box_qp(Quu_reg, Qu, -limits - U[k], limits - U[k])
+            KK = np.zeros((m, n))
+            if free.any():
+                KK[free] = -np.linalg.solve(Quu_reg[np.ix_(free, free)], Qux[free])
         k_ff[k], K_fb[k] = kk, KK
         QuuK = Quu @ KK
         Vx = Qx + KK.T @ (Quu @ kk) + KK.T @ Qu + Qux.T @ kk

@@ -86,8 +86,10 @@ def test_limits_are_respected_in_the_closed_loop():
     for result in (solution.lqr, solution.ilqr):
         applied = np.array([plant.applied(u) for u in result.controls])
         assert np.abs(applied[:, 0]).max() <= 1.0 and np.abs(applied[:, 1]).max() <= 0.5
-        assert np.abs(result.controls).max() > 1.0, "the commands ask for more than the limits give"
         assert np.abs(result.states[1:, 3]).max() <= 1.0 + 1e-12, "diffdrive7's v state holds the applied v"
+    assert np.abs(solution.lqr.controls).max() > 1.0, "LQR commands more than the limits give: it saturates"
+    assert np.abs(solution.ilqr.plan_controls[:, 0]).max() <= 1.0 + 1e-12, "iLQR plans within the limits"
+    assert np.abs(solution.ilqr.plan_controls[:, 1]).max() <= 0.5 + 1e-12
 
 
 def test_monte_carlo_is_the_same_serial_and_in_processes():

@@ -290,3 +290,46 @@ def _small_problem(rng, name, N):
     x0 = r[0].copy()
     x0[:3] += rng.normal(0, 0.3, 3)
     return TrackingProblem(model, dt, r, ur, np.diag(q), np.diag(rng.uniform(0.01, 1, model.m)), np.diag(10 * q), x0)
+
+
+def test_box_qp_matches_brute_force():
+    from solvers.riccati import _ASSIGNMENTS, box_qp
+
+    rng = np.random.default_rng(9)
+    for _ in range(200):
+        M = rng.normal(size=(2, 2))
+        H = M @ M.T + 0.1 * np.eye(2)
+        g = rng.normal(size=2) * 3
+        lower, upper = -rng.uniform(0, 1, 2), rng.uniform(0, 1, 2)
+        x, free = box_qp(H, g, lower, upper)
+        grid = np.stack(np.meshgrid(np.linspace(lower[0], upper[0], 201), np.linspace(lower[1], upper[1], 201)), -1)
+        values = 0.5 * np.einsum("...i,ij,...j->...", grid, H, grid) + grid @ g
+        assert 0.5 * x @ H @ x + g @ x <= values.min() + 1e-12
+        assert np.all(x >= lower - 1e-12) and np.all(x <= upper + 1e-12)
+        np.testing.assert_array_equal(free, (x > lower + 1e-12) & (x < upper - 1e-12))
+    assert 2 not in _ASSIGNMENTS, "two controls take the scalar path"
+
+
+def test_control_limited_ilqr_respects_the_box_and_is_stationary():
+    problem, _ = _reference_unicycle()
+    limits = (1.3, 0.8)
+    results = [
+        ilqr(
+            problem,
+            options=ILQROptions(
+                tolerance=0, gradient_tolerance=1e-8, max_iterations=500, ddp=ddp, control_limits=limits
+            ),
+        )
+        for ddp in (False, True)
+    ]
+    for result in results:
+        assert result.status == "converged"
+        assert np.all(np.abs(result.plan_controls) <= np.array(limits) + 1e-12)
+        assert np.abs(result.plan_controls[:, 0]).max() == pytest.approx(1.3), "the limit is active"
+        g = cost_gradient(problem, result.plan_controls)  # KKT: projected gradient vanishes
+        U = result.plan_controls
+        assert np.abs(np.clip(U - g, -np.array(limits), np.array(limits)) - U).max() < 1e-6
+        assert np.all(np.diff(result.cost_history) <= 0)
+    assert results[0].cost == pytest.approx(results[1].cost, rel=1e-9), "iLQR and DDP agree"
+    free = ilqr(problem, options=ILQROptions(tolerance=0, gradient_tolerance=1e-8, max_iterations=500))
+    assert results[1].cost > free.cost, "the box costs something"
