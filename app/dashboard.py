@@ -26,7 +26,7 @@ import viser
 from .config import Config, ConfigError, dump_yaml, load_yaml, parse_yaml, save_yaml
 from .params import FILE_SHAPE, GROUPS, PARAMS, Param
 from .plots import Plots, chart_series
-from .report import comparison_rows
+from .report import comparison_rows, header_row
 from .scene import COLORS, TrackScene, hex_color
 from .session import Solution, build_scenario, config_waypoints, solve
 from .worker import LatestWinsWorker
@@ -373,8 +373,9 @@ class Dashboard:
 
     @staticmethod
     def _results_markdown(solution: Solution) -> str:
-        lines = ["| | LQR | iLQR | better |", "|---|---:|---:|:---:|"]
-        lines += [f"| {label} | {a} | {b} | {better} |" for label, a, b, better in comparison_rows(solution)]
+        header = header_row(solution)
+        lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * (len(header) - 2) + ":---:|"]
+        lines += ["| " + " | ".join(row) + " |" for row in comparison_rows(solution)]
         undefined = solution.lqr.info.get("undefined_knots") if solution.lqr else None
         if undefined:
             lines.append(f"\nLQR undefined at knots {undefined} (held the previous gain)")

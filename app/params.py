@@ -282,10 +282,14 @@ def _build_table() -> list[Param]:
         Param("plant.limits.v_max", "float", 2.0, "Plant", "|v| limit", 0.05, 20.0, 0.05, unit="m/s"),
         Param("plant.limits.omega_max", "float", 2.0, "Plant", "|omega| limit", 0.05, 20.0, 0.05, unit="rad/s"),
         Param("plant.seed", "int", 0, "Plant", "seed of the noise (Monte Carlo run i uses seed + i)", 0, 2**31 - 1, 1),
+        Param(
+            "mpc.enabled", "bool", False, "MPC", "also run receding-horizon iLQR, re-solved every period on the plant"
+        ),
+        Param("mpc.horizon", "int", 30, "MPC", "MPC window length in steps", 1, 2000, 1),
     ]
     return table
 
 
 PARAMS: dict[str, Param] = {p.key: p for p in _build_table()}
 DEFAULTS: dict[str, Any] = {key: p.default for key, p in PARAMS.items()}
-GROUPS: tuple[str, ...] = ("Path", "Timing", "Cost", "iLQR", "LQR", "Model", "Plant")
+GROUPS: tuple[str, ...] = ("Path", "Timing", "Cost", "iLQR", "LQR", "Model", "Plant", "MPC")

@@ -26,10 +26,13 @@ TABLE_ROWS = (
 )
 
 
-def comparison_rows(solution: Solution) -> list[tuple[str, str, str, str]]:
-    """`(label, lqr, ilqr, better)` rows; `better` names the lower of two comparable values."""
+LABELS = {"lqr": "LQR", "ilqr": "iLQR", "mpc": "MPC"}
+
+
+def comparison_rows(solution: Solution) -> list[tuple[str, ...]]:
+    """`(label, one cell per controller..., better)` rows, controllers in `solution.results()`
+    order; `better` names the lowest value where they differ as shown."""
     results = solution.results()
-    lqr, il = results["lqr"], results["ilqr"]
     rows = []
     for label, key, fmt, lower_is_better in TABLE_ROWS:
         scale = 1e3 if key == "solve_time_s" else 1.0
@@ -40,17 +43,26 @@ def comparison_rows(solution: Solution) -> list[tuple[str, str, str, str]]:
             value = res[key]
             return fmt.format(value * scale) if isinstance(value, float) else fmt.format(value)
 
+        cells = [cell(res) for res in results.values()]
+        comparable = {name: res[key] for name, res in results.items() if key in res}
         better = ""
-        if lower_is_better and key in lqr and key in il and cell(lqr) != cell(il):  # differ as shown
-            better = "LQR" if lqr[key] < il[key] else "iLQR"
-        rows.append((label, cell(lqr), cell(il), better))
+        if lower_is_better and len(comparable) > 1 and len(set(cells)) > 1:
+            better = LABELS[min(comparable, key=comparable.get)]
+        rows.append((label, *cells, better))
     return rows
+
+
+def header_row(solution: Solution) -> tuple[str, ...]:
+    names = [
+        f"{LABELS[n]} ({solution.scenario.config['lqr.mode']})" if n == "lqr" else LABELS[n] for n in solution.results()
+    ]
+    return ("", *names, "better")
 
 
 def format_table(solution: Solution) -> str:
     """The comparison as a plain-text table, with the scenario line above it."""
-    rows = [("", f"LQR ({solution.scenario.config['lqr.mode']})", "iLQR", "better"), *comparison_rows(solution)]
-    widths = [max(len(row[i]) for row in rows) for i in range(4)]
+    rows = [header_row(solution), *comparison_rows(solution)]
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
     lines = [solution.scenario.describe()]
     if solution.lqr_error:
         lines.append(f"LQR: {solution.lqr_error}")
@@ -113,6 +125,10 @@ def solution_json(solution: Solution) -> dict[str, Any]:
     else:
         controllers["lqr"] = {"status": "error", "error": solution.lqr_error}
     controllers["ilqr"] = _controller_json(solution.ilqr, with_iterations=True)
+    if solution.mpc is not None:
+        controllers["mpc"] = _controller_json(solution.mpc, with_iterations=True) | {
+            "horizon": solution.mpc.info["horizon"]
+        }
     return {
         "schema": SCHEMA,
         "config": solution.scenario.config.nested(),

@@ -25,6 +25,7 @@ from solvers import (
     tvlqr,
 )
 from solvers.ilqr import Callback
+from solvers.mpc import mpc
 from solvers.plants import Plant, PlantSpec
 from solvers.problem import evaluate_controller
 
@@ -149,13 +150,15 @@ class Solution:
     lqr: ControllerResult | None
     ilqr: ControllerResult
     lqr_error: str | None = None
+    mpc: ControllerResult | None = None  # when mpc.enabled
     solve_time_s: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
 
     def results(self) -> dict:
         """Per-controller summary for the YAML `results` section and the tables."""
         out = {}
-        for name, result in (("lqr", self.lqr), ("ilqr", self.ilqr)):
+        controllers = [("lqr", self.lqr), ("ilqr", self.ilqr)] + ([("mpc", self.mpc)] if self.mpc else [])
+        for name, result in controllers:
             if result is None:
                 out[name] = {"status": "error", "error": self.lqr_error}
                 continue
@@ -196,5 +199,12 @@ def solve(scenario: Scenario, warm_start: np.ndarray | None = None, callback: Ca
     if on_plant:
         result = rerun_on_plant(scenario, result)
         lqr = rerun_on_plant(scenario, lqr) if lqr is not None else None
+    ilqr_done = time.perf_counter()
+    closed_mpc = None
+    if config["mpc.enabled"]:
+        closed_mpc = mpc(
+            problem, config["mpc.horizon"], ilqr_options(config), make_plant(scenario), U_init=result.plan_controls
+        )
     total = time.perf_counter() - start
-    return Solution(scenario, lqr, result, lqr_error, total, {"lqr_s": lqr_time, "ilqr_s": total - lqr_time})
+    timings = {"lqr_s": lqr_time, "ilqr_s": ilqr_done - start - lqr_time, "mpc_s": total - (ilqr_done - start)}
+    return Solution(scenario, lqr, result, lqr_error, closed_mpc, total, timings)

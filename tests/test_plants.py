@@ -107,3 +107,34 @@ def test_monte_carlo_is_the_same_serial_and_in_processes():
     assert summary["cost"]["mean"] <= summary["cost"]["p95"] <= summary["cost"]["worst"]
     # run 0 is the solve's own closed loop (same seed)
     assert serial["ilqr"]["cost"][0] == pytest.approx(solution.ilqr.cost, rel=1e-12)
+
+
+def test_mpc_without_noise_reproduces_the_full_horizon_plan():
+    from solvers import ILQROptions, ilqr
+    from solvers.mpc import mpc
+
+    from conftest import load_reference
+
+    problem, _ = load_reference("bell_diffdrive7_N100")
+    tight = ILQROptions(tolerance=0.0, gradient_tolerance=1e-9, max_iterations=500, ddp=True, init="nominal")
+    full = ilqr(problem, options=tight)
+    closed = mpc(problem, horizon=problem.N - 1, options=tight)
+    np.testing.assert_allclose(closed.states, full.plan_states, atol=1e-7)
+    np.testing.assert_allclose(closed.controls, full.plan_controls, atol=1e-6)
+    assert closed.info["window_iterations"][0] == full.iterations
+    assert max(closed.info["window_iterations"][1:]) <= 2, "the shifted plan is already optimal"
+    short = mpc(problem, horizon=10, options=tight)
+    assert short.cost > full.cost, "a short horizon sees less of the path"
+
+
+def test_mpc_on_a_noisy_plant_is_reproducible():
+    from solvers.mpc import mpc
+
+    from conftest import load_reference
+
+    problem, _ = load_reference("bell_unicycle3_N100")
+    spec = PlantSpec(kind="continuous", process_noise=(0.01, 0.01, 0.005), seed=5)
+    a = mpc(problem, 15, plant=Plant(problem.model, problem.dt, spec))
+    b = mpc(problem, 15, plant=Plant(problem.model, problem.dt, spec))
+    np.testing.assert_array_equal(a.states, b.states)
+    assert np.all(np.isfinite(a.states)) and a.metrics["final_position_error"] < 0.1
