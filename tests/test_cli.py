@@ -152,3 +152,14 @@ def test_compare_runs_monte_carlo_with_a_summary(tmp_path):
     worst = max(doc["values"]["lqr"]["max_position_error"])
     assert doc["summary"]["lqr"]["max_position_error"]["worst"] == pytest.approx(worst)
     assert run("compare", "--runs", "0").returncode == 2
+
+
+def test_solve_with_mpc_adds_a_controller(tmp_path):
+    out = tmp_path / "out.json"
+    proc = run("solve", "--set", "mpc.enabled=true", "--set", "mpc.horizon=15", "--set", "path.waypoints=40",
+               "--json", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "MPC" in proc.stdout.splitlines()[1]
+    mpc = json.loads(out.read_text())["controllers"]["mpc"]
+    assert mpc["horizon"] == 15 and len(mpc["states"]) == 40
+    np.testing.assert_array_equal(mpc["states"], mpc["plan_states"])
