@@ -64,7 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     compare = sub.add_parser("compare", help="Monte Carlo: many noisy closed-loop runs of both controllers")
     compare.add_argument("config", nargs="?", help="YAML config (set plant.process_noise etc. there or with --set)")
     compare.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=_set_help())
-    compare.add_argument("--runs", type=int, default=200, help="number of runs (seeds plant.seed ... + runs-1)")
+    compare.add_argument(
+        "--runs", type=int, default=None, help="runs, seeds plant.seed .. +runs-1 (default: montecarlo.runs)"
+    )
     compare.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
     compare.add_argument("--json", metavar="OUT", help="write the per-run metrics and the summary as JSON")
     compare.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -104,6 +106,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from .session import build_scenario, plant_spec, solve
 
     config, base_dir = resolve_config(args.config, args.set)
+    args.runs = config["montecarlo.runs"] if args.runs is None else args.runs
     if args.runs < 1:
         raise ConfigError([("--runs", f"{args.runs} is out of range; allowed: 1 or more")])
     solution = solve(build_scenario(config, base_dir))
@@ -144,7 +147,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
             "config": config.nested(),
             "runs": args.runs,
             "summary": summary,
-            "values": {n: {k: v.tolist() for k, v in vals.items()} for n, vals in values.items()},
+            "values": {n: {k: v.tolist() for k, v in vals.items() if k != "xy"} for n, vals in values.items()},
         }
         write_atomically(args.json, json.dumps(doc), backup=False)
     return 0

@@ -23,12 +23,14 @@ from typing import Any
 import numpy as np
 import viser
 
+from solvers.montecarlo import monte_carlo, summarize
+
 from .config import Config, ConfigError, dump_yaml, load_yaml, parse_yaml, save_yaml
 from .params import FILE_SHAPE, GROUPS, PARAMS, Param
 from .plots import Plots, chart_series
-from .report import comparison_rows, header_row
+from .report import LABELS, comparison_rows, header_row
 from .scene import COLORS, TrackScene, hex_color
-from .session import Solution, build_scenario, config_waypoints, solve
+from .session import Solution, build_scenario, config_waypoints, plant_spec, solve
 from .worker import LatestWinsWorker
 
 log = logging.getLogger(__name__)
@@ -36,6 +38,7 @@ LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 PLAYBACK_HZ = 15.0
 MARK_INTERVAL_S = 0.25  # how often playback re-sends the plots' "now" marker
 LOG_STEP = 0.01  # log10 units per log-slider step
+MC_PATHS = 20  # Monte Carlo paths drawn per controller
 SCIENTIFIC_BELOW = 1e-5  # log parameters whose range reaches below this get a text box (1e-09)
 
 
@@ -169,6 +172,10 @@ class Dashboard:
                         self.controls[p.key] = Control(gui, p, self.config[p.key], self._on_change)
                         if p.key in ("path.waypoints", "dt"):
                             self.derived.append(gui.add_markdown(""))
+                if group == "Monte Carlo":
+                    self.mc_progress = gui.add_progress_bar(0.0, visible=False)
+                    self.mc_cancel = gui.add_button("Cancel Monte Carlo", icon=viser.Icon.X, visible=False)
+                    self.mc_results = gui.add_markdown("")
         with gui.add_folder("File"):
             self.export = gui.add_button("Export YAML", icon=viser.Icon.DOWNLOAD)
             self.save_path = gui.add_text("save to (server path)", "tracktune.yaml")
@@ -178,6 +185,10 @@ class Dashboard:
         with gui.add_folder("Plots"):
             self.plots = Plots(gui)
 
+        self.mc_cancel.on_click(lambda _: self._mc_stop.set())
+        self._mc_stop = threading.Event()
+        self._mc_thread: threading.Thread | None = None
+        self.mc_summary: dict | None = None  # the last finished Monte Carlo, for tests
         self.play.on_click(lambda _: self._toggle_play())
         self.time.on_update(lambda _: self._on_time())
         self.show_iterates.on_update(lambda _: setattr(self.scene.iterates, "visible", self.show_iterates.value))
@@ -356,6 +367,7 @@ class Dashboard:
                 k,
             )
             self.results.content = self._results_markdown(solution)
+            self._start_monte_carlo(solution)
             for md in self.derived:
                 md.content = f"*{solution.scenario.describe()}*"
             self.latencies.append(time.perf_counter() - changed_at)
@@ -370,6 +382,65 @@ class Dashboard:
                 f"iLQR {1e3 * s.timings['ilqr_s']:.0f} ms, {s.ilqr.iterations} iterations, "
                 f"start: {s.ilqr.info['init']})" + (f"  \n⚠ LQR: {s.lqr_error}" if s.lqr_error else "") + refused
             )
+
+    # ---- Monte Carlo ---------------------------------------------------------------------------
+
+    def _start_monte_carlo(self, solution: Solution) -> None:
+        """Cancel a running Monte Carlo and, if enabled, start one for `solution` in the background."""
+        self._mc_stop.set()
+        if self._mc_thread is not None:
+            self._mc_thread.join()
+        if not solution.scenario.config["montecarlo.enabled"]:
+            self.scene.show_bundles(None)
+            self.mc_results.content = ""
+            return
+        self._mc_stop = threading.Event()
+        self._mc_thread = threading.Thread(
+            target=self._monte_carlo, args=(solution, self._mc_stop), daemon=True, name="tracktune-montecarlo"
+        )
+        self._mc_thread.start()
+
+    def _monte_carlo(self, solution: Solution, stop: threading.Event) -> None:
+        config = solution.scenario.config
+        controllers = {n: r for n, r in (("lqr", solution.lqr), ("ilqr", solution.ilqr)) if r is not None}
+        runs = config["montecarlo.runs"]
+
+        def progress(done: int, total: int):
+            self.mc_progress.value = 100.0 * done / total
+            return "stop" if stop.is_set() or self._closed.is_set() else None
+
+        self.mc_progress.visible = self.mc_cancel.visible = True
+        try:
+            values = monte_carlo(
+                solution.scenario.problem,
+                controllers,
+                plant_spec(config),
+                runs,
+                jobs=1,
+                progress=progress,
+                keep_paths=MC_PATHS,
+            )
+        except Exception:  # never take the dashboard down
+            log.exception("Monte Carlo failed")
+            values = None
+        finally:
+            self.mc_progress.visible = self.mc_cancel.visible = False
+        if values is None or stop.is_set():
+            self.mc_results.content = "*Monte Carlo cancelled*" if values is not None else "⚠ Monte Carlo failed"
+            return
+        self.mc_summary = {name: summarize(v) for name, v in values.items()}
+        self.scene.show_bundles({name: v["xy"] for name, v in values.items()})
+        done = len(next(iter(values.values()))["cost"])
+        lines = [
+            f"{done} runs, seeds {config['plant.seed']}..{config['plant.seed'] + done - 1}",
+            "",
+            "| | " + " | ".join(f"{LABELS[n]} mean / p95 / worst" for n in values) + " |",
+            "|---|" + "---:|" * len(values),
+        ]
+        for key in ("cost", "rms_position_error", "final_position_error", "rms_heading_error"):
+            cells = [" / ".join(f"{self.mc_summary[n][key][s]:.4g}" for s in ("mean", "p95", "worst")) for n in values]
+            lines.append(f"| {key} | " + " | ".join(cells) + " |")
+        self.mc_results.content = "\n".join(lines)
 
     @staticmethod
     def _results_markdown(solution: Solution) -> str:
@@ -454,6 +525,7 @@ class Dashboard:
 
     def close(self) -> None:
         self._closed.set()
+        self._mc_stop.set()
         self.worker.close()
         self._player.join(2.0)
 

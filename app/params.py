@@ -286,10 +286,18 @@ def _build_table() -> list[Param]:
             "mpc.enabled", "bool", False, "MPC", "also run receding-horizon iLQR, re-solved every period on the plant"
         ),
         Param("mpc.horizon", "int", 30, "MPC", "MPC window length in steps", 1, 2000, 1),
+        Param(
+            "montecarlo.enabled",
+            "bool",
+            False,
+            "Monte Carlo",
+            "after each solve, close the loop on the noisy plant many times (dashboard)",
+        ),
+        Param("montecarlo.runs", "int", 50, "Monte Carlo", "number of runs (seeds plant.seed + i)", 2, 1000, 1),
     ]
     return table
 
 
 PARAMS: dict[str, Param] = {p.key: p for p in _build_table()}
 DEFAULTS: dict[str, Any] = {key: p.default for key, p in PARAMS.items()}
-GROUPS: tuple[str, ...] = ("Path", "Timing", "Cost", "iLQR", "LQR", "Model", "Plant", "MPC")
+GROUPS: tuple[str, ...] = ("Path", "Timing", "Cost", "iLQR", "LQR", "Model", "Plant", "MPC", "Monte Carlo")

@@ -76,6 +76,17 @@ class TrackScene:
             )
             for name in ("lqr", "ilqr")
         }
+        self.bundles = {  # Monte Carlo closed loops, pale
+            name: scene.add_line_segments(
+                f"/{name}/bundle",
+                empty,
+                tuple(int(c + (255 - c) * 0.6) for c in COLORS[name]),
+                thickness=1.0,
+                thickness_units="screen",
+                visible=False,
+            )
+            for name in ("lqr", "ilqr")
+        }
         self.iterates = scene.add_line_segments(
             "/ilqr/iterates", empty, ITERATE_COLOR, thickness=1.0, thickness_units="screen", visible=False
         )
@@ -112,6 +123,15 @@ class TrackScene:
             size = float(np.ceil(max(hi - lo) + 4.0))
             self.grid.position = (float((lo[0] + hi[0]) / 2), float((lo[1] + hi[1]) / 2), 0.0)
             self.grid.width = self.grid.height = size
+
+    def show_bundles(self, paths: dict[str, np.ndarray] | None) -> None:
+        """Draw each controller's Monte Carlo paths `(K, N, 2)`; None hides them."""
+        with self.server.atomic():
+            for name, handle in self.bundles.items():
+                xy = None if paths is None else paths.get(name)
+                handle.visible = xy is not None and len(xy) > 0
+                if handle.visible:
+                    handle.points = np.concatenate([polyline_segments(p, 0.01) for p in xy])
 
     def set_time(self, t: float) -> int:
         """Move the robots and the reference marker to time `t` (s); returns the knot index."""

@@ -156,8 +156,17 @@ def test_compare_runs_monte_carlo_with_a_summary(tmp_path):
 
 def test_solve_with_mpc_adds_a_controller(tmp_path):
     out = tmp_path / "out.json"
-    proc = run("solve", "--set", "mpc.enabled=true", "--set", "mpc.horizon=15", "--set", "path.waypoints=40",
-               "--json", str(out))
+    proc = run(
+        "solve",
+        "--set",
+        "mpc.enabled=true",
+        "--set",
+        "mpc.horizon=15",
+        "--set",
+        "path.waypoints=40",
+        "--json",
+        str(out),
+    )
     assert proc.returncode == 0, proc.stderr
     assert "MPC" in proc.stdout.splitlines()[1]
     mpc = json.loads(out.read_text())["controllers"]["mpc"]

@@ -159,3 +159,26 @@ def test_reset_restores_the_defaults(dashboard):
     assert d.wait_idle(30)
     assert d.config == Config() and d.solution.scenario.config == Config()
     assert d.controls["cost.Q.x"].main.value == 10.0 and d.controls["dt"].main.value == pytest.approx(0.1)
+
+
+def test_monte_carlo_toggle_draws_bundles_and_can_be_cancelled(dashboard):
+    d = dashboard
+    d.controls["plant.process_noise.x"].main.value = 0.02
+    d.controls["montecarlo.runs"].main.value = 30
+    d.controls["montecarlo.enabled"].main.value = True
+    assert d.wait_idle(60)
+    wait_until(lambda: d.mc_summary is not None and "30 runs" in d.mc_results.content, timeout=60,
+               message="the Monte Carlo to finish")
+    for name in ("lqr", "ilqr"):
+        bundle = d.scene.bundles[name]
+        assert bundle.visible and len(bundle.points) == 20 * (d.solution.scenario.problem.N - 1)
+    s = d.mc_summary["ilqr"]["rms_position_error"]
+    assert s["mean"] <= s["p95"] <= s["worst"]
+    d.controls["montecarlo.runs"].main.value = 1000  # a long one, then cancel it
+    assert d.wait_idle(60)
+    wait_until(lambda: d.mc_cancel.visible, timeout=30, message="the Monte Carlo to start")
+    d.mc_cancel.value = True
+    wait_until(lambda: "cancelled" in d.mc_results.content, timeout=30, message="the cancel")
+    d.controls["montecarlo.enabled"].main.value = False
+    assert d.wait_idle(30)
+    wait_until(lambda: not d.scene.bundles["lqr"].visible, timeout=10, message="the bundles to hide")
