@@ -141,7 +141,6 @@ class Dashboard:
         self._lock = threading.RLock()
         self._quiet = threading.local()  # set while the dashboard itself writes to the controls
         self._last_mark = 0.0
-        self._iterates: list[np.ndarray] = []
         self._closed = threading.Event()
 
         server.gui.configure_theme(show_share_button=False, control_width="large")
@@ -343,13 +342,12 @@ class Dashboard:
             reason = solution.ilqr.info.get("reason", "") if finite else "non-finite rollout"
             self._report_error(RuntimeError(f"iLQR failed ({reason})"))
             return
-        self._publish(solution, [X for X in iterates], request.changed_at)
+        self._publish(solution, iterates, request.changed_at)
 
     def _publish(self, solution: Solution, iterates: list[np.ndarray], changed_at: float) -> None:
         problem = solution.scenario.problem
         with self._lock:
             self.solution = solution
-            self._iterates = iterates
             self.scene.show(problem.r, {"lqr": solution.lqr, "ilqr": solution.ilqr}, iterates, problem.dt)
             duration = (problem.N - 1) * problem.dt
             with self.server.atomic():

@@ -181,11 +181,12 @@ def per_waypoint_lqr(problem: TrackingProblem, plant: Plant | None = None) -> Co
 
 
 def tvlqr_gains(problem: TrackingProblem) -> np.ndarray:
-    """Finite-horizon time-varying LQR gains `(N-1, m, n)` (`u = ur - K dx` convention flipped:
-    the returned gains enter as `u_k = ur_k + G_k dx_k`) along the reference."""
+    """Finite-horizon time-varying LQR gains `G: (N-1, m, n)` along the reference, in the law
+    `u_k = ur_k + G_k (x_k - r_k)` (so `G = -K` of the textbook `u = -K x`)."""
     A, B = linearize(problem, problem.r, problem.ur)
     bp = backward_pass(problem, problem.r, problem.ur, A, B)
-    assert bp is not None, "R is positive definite, so Quu is"
+    if bp is None:  # cannot happen: R is positive definite and Vxx stays semidefinite
+        raise np.linalg.LinAlgError("TVLQR: R + B'PB is not positive definite")
     return bp.K
 
 
