@@ -112,6 +112,7 @@ SHAPES: dict[str, Shape] = {
     ),
 }
 SPACINGS = ("arc_length", "parameter")
+MAX_COORDINATE = 1e6  # m; farther is a unit or file error (and squares of 1e200 overflow the cost)
 
 
 def resample(points: np.ndarray, count: int) -> np.ndarray:
@@ -153,6 +154,9 @@ def check_waypoints(points) -> np.ndarray:
     bad = np.flatnonzero(~np.isfinite(arr).all(axis=1))
     if bad.size:
         raise PathError(f"waypoint {bad[0]} is not finite: {arr[bad[0]].tolist()}")
+    far = np.flatnonzero((np.abs(arr) > MAX_COORDINATE).any(axis=1))
+    if far.size:
+        raise PathError(f"waypoint {far[0]} is beyond ±{MAX_COORDINATE:g} m: {arr[far[0]].tolist()}")
     if not np.any(np.hypot(*np.diff(arr, axis=0).T) > 0.0):
         raise PathError("the path has no length: all waypoints are the same point")
     return arr

@@ -274,6 +274,8 @@ def ilqr(
     while True:
         A, B = linearize(problem, X, U)
         bp = backend.backward(problem, X, U, A, B, mu, options.ddp)
+        if bp is None and options.ddp:  # indefinite second-order terms: take a Gauss-Newton step instead
+            bp = backend.backward(problem, X, U, A, B, mu, False)
         while bp is None:  # Quu not positive definite: more careful
             delta = max(options.mu_factor, delta * options.mu_factor)
             mu = max(options.mu_min, mu * delta)

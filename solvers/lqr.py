@@ -125,9 +125,10 @@ def per_waypoint_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarra
     """
     N, n, m = B.shape
     S, converged = dare_reduced(A, B, Q, R)
-    BtS = B.transpose(0, 2, 1) @ S
-    K = np.linalg.solve(R + BtS @ B, BtS @ A)
-    settled = converged
+    with np.errstate(all="ignore"):
+        BtS = B.transpose(0, 2, 1) @ S
+        K = np.linalg.solve(R + BtS @ B, BtS @ A)
+    settled = converged & np.isfinite(K).all(axis=(1, 2))
     if np.linalg.eigvalsh(Q).min() <= 0.0:  # SDA also converges where Q does not see a mode
         with np.errstate(all="ignore"):
             radius = np.abs(np.linalg.eigvals(A - B @ K)).max(axis=1)

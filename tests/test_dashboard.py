@@ -167,8 +167,11 @@ def test_monte_carlo_toggle_draws_bundles_and_can_be_cancelled(dashboard):
     d.controls["montecarlo.runs"].main.value = 30
     d.controls["montecarlo.enabled"].main.value = True
     assert d.wait_idle(60)
-    wait_until(lambda: d.mc_summary is not None and "30 runs" in d.mc_results.content, timeout=60,
-               message="the Monte Carlo to finish")
+    wait_until(
+        lambda: d.mc_summary is not None and "30 runs" in d.mc_results.content,
+        timeout=60,
+        message="the Monte Carlo to finish",
+    )
     for name in ("lqr", "ilqr"):
         bundle = d.scene.bundles[name]
         assert bundle.visible and len(bundle.points) == 20 * (d.solution.scenario.problem.N - 1)

@@ -210,37 +210,14 @@ def test_random_gui_values_never_raise_into_viser_threads(dashboard, caplog, val
     assert not [r for r in caplog.records if r.levelno >= logging.ERROR], [r.getMessage() for r in caplog.records]
 
 
-# Found by random search over the table: DDP's Quu stays indefinite up to mu_max on this one.
-FAILING_DDP = {
-    "ilqr.ddp": True,
-    "path.waypoints": 10,
-    "dt": 1.0,
-    "model": "unicycle3",
-    "ilqr.init": "lqr",
-    "initial_offset.dtheta": 1.3415,
-    "initial_offset.dx": -2.0361,
-    "initial_offset.dy": 3.4913,
-    "path.shape": "line",
-    "cost.Q.x": 393.9,
-    "cost.Q.y": 2619.5,
-    "cost.Q.theta": 1281.6,
-    "cost.Qf.x": 58.49,
-    "cost.Qf.theta": 469.6,
-    "cost.R.v": 0.4296,
-    "cost.R.omega": 31.51,
-}
-
-
-def test_a_failing_ilqr_solve_is_shown_and_keeps_the_last_good_result(dashboard):
+def test_waypoints_near_the_float_range_are_refused_before_anything_runs(dashboard, tmp_path):
+    """Finite coordinates whose squares overflow the cost: refused with the reason, nothing changes."""
     d = dashboard
-    solution, points = d.solution, d.scene.rollouts["ilqr"].points.copy()
-    plot = d.plots.data("position_error")
-    assert solve(build_scenario(Config(FAILING_DDP))).ilqr.status == "failed"
-    d._apply_config(Config(FAILING_DDP), "loaded failing.yaml")
+    config, solution, points = d.config, d.solution, d.scene.rollouts["ilqr"].points.copy()
+    huge = tmp_path / "huge.csv"
+    huge.write_text("\n".join(f"{1e200 * k},{1e200 * k * k}" for k in range(6)))
+    d._apply_config(Config({"path.shape": "file", "path.file": str(huge)}), "loaded huge.yaml")
     assert d.wait_idle(60)
-    assert "iLQR failed" in d.status.content and "mu_max" in d.status.content
-    assert "Kept the last good result" in d.status.content
-    assert d.solution is solution
+    assert "path.file" in d.status.content and "waypoint 1 is beyond ±1e+06 m" in d.status.content
+    assert d.config == config and d.solution is solution
     np.testing.assert_array_equal(d.scene.rollouts["ilqr"].points, points)
-    for before, after in zip(plot, d.plots.data("position_error"), strict=True):
-        np.testing.assert_array_equal(before, after)  # the plots still show the last good solution

@@ -104,6 +104,7 @@ def test_yaml_waypoint_file(tmp_path):
         ("0,0\n1,1\n", ".csv", "at least 3 points"),
         ("0,0\n1,nan\n2,2\n", ".csv", "waypoint 1 is not finite"),
         ("0,0\n0,0\n0,0\n", ".csv", "no length"),
+        ("0,0\n1,1\n2e7,2\n", ".csv", "waypoint 2 is beyond"),
         ("0,0\n1,1,1\n2,2\n", ".csv", "line 2: expected 2 values"),
         ("x,y\n0,0\nfoo,1\n2,2\n", ".csv", "line 3: not a number"),
         ("{a: 1}", ".yaml", "list of \\[x, y\\] pairs"),
