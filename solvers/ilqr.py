@@ -274,14 +274,15 @@ def ilqr(
     while True:
         A, B = linearize(problem, X, U)
         bp = backend.backward(problem, X, U, A, B, mu, options.ddp)
-        if bp is None and options.ddp:  # indefinite second-order terms: take a Gauss-Newton step instead
-            bp = backend.backward(problem, X, U, A, B, mu, False)
         while bp is None:  # Quu not positive definite: more careful
             delta = max(options.mu_factor, delta * options.mu_factor)
             mu = max(options.mu_min, mu * delta)
             if mu > options.mu_max:
                 break
             bp = backend.backward(problem, X, U, A, B, mu, options.ddp)
+        if bp is None and options.ddp:  # DDP's Hessian stayed indefinite: a Gauss-Newton step is always defined
+            mu, delta = options.mu_min, 1.0
+            bp = backend.backward(problem, X, U, A, B, mu, False)
         if bp is None:
             status, reason = "failed", f"regularization exceeded mu_max={options.mu_max:g} (Quu not positive definite)"
             break
