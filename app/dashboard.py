@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import viser
 
+from solvers import fast
 from solvers.montecarlo import monte_carlo, summarize
 
 from .config import Config, ConfigError, dump_yaml, load_yaml, parse_yaml, save_yaml
@@ -537,6 +538,8 @@ def serve(config_path: str | None = None, host: str = "127.0.0.1", port: int = 8
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    if fast.AVAILABLE:  # a long-running server: compile the kernels once, then every horizon uses them
+        threading.Thread(target=fast.preload, name="tracktune-kernels", daemon=True).start()
     server = viser.ViserServer(host=host, port=port, verbose=False)
     dashboard = Dashboard(server, config, base_dir)
     shown_host = f"[{host}]" if ":" in host else host

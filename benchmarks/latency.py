@@ -66,6 +66,8 @@ def main() -> None:
 
     if args.core:
         solvers.fast.AVAILABLE = False
+    else:
+        solvers.fast.preload()  # as `tracktune serve` does: steady state of a long-running server
     backend = "numba" if solvers.fast.AVAILABLE else "numpy (core install)"
     rows = [(n, measure(n, args.changes)) for n in args.waypoints]
     base = rows[0][1]["median_ms"]

@@ -17,14 +17,15 @@ AVAILABLE = importlib.util.find_spec("numba") is not None
 MIN_KNOTS = 200  # shorter horizons stay in numpy under "auto": loading the kernels costs ~0.5 s
 
 
-def wanted(knots: int) -> bool:
-    """Whether "auto" uses the compiled kernels for a horizon of `knots`: when it pays for
-    loading them, or once they are loaded anyway."""
-    return AVAILABLE and (knots >= MIN_KNOTS or _kernels is not None)
-
-
 _kernels: SimpleNamespace | None = None
 _steps: dict = {}
+_ready = False  # set by `preload`: every kernel is compiled for the signatures the solvers use
+
+
+def wanted(knots: int) -> bool:
+    """Whether "auto" uses the compiled kernels for a horizon of `knots`: when it pays for
+    loading them, or once `preload` has made them ready anyway."""
+    return AVAILABLE and (knots >= MIN_KNOTS or _ready)
 
 
 def kernels() -> SimpleNamespace:
@@ -36,6 +37,32 @@ def kernels() -> SimpleNamespace:
         jit = numba.njit(cache=True)
         _kernels = SimpleNamespace(backward=jit(_backward), rollout=jit(_rollout), cost_change=jit(_cost_change))
     return _kernels
+
+
+def preload() -> None:
+    """Compile (or load from numba's cache) every kernel for every model, by solving a tiny
+    problem through the same calls as a real solve; then short horizons use them too.
+    For long-running processes (the dashboard): the first compile takes seconds."""
+    global _ready
+    from .ilqr import ILQROptions, ilqr
+    from .models import MODELS
+    from .problem import TrackingProblem
+
+    for model in MODELS.values():
+        N = 4
+        problem = TrackingProblem(
+            model,
+            0.1,
+            np.zeros((N, model.n)),
+            np.ones((N - 1, model.m)),
+            np.eye(model.n),
+            np.eye(model.m),
+            np.eye(model.n),
+            np.full(model.n, 0.1),
+        )
+        for ddp in (False, True):
+            ilqr(problem, options=ILQROptions(backend="numba", ddp=ddp, init="nominal", max_iterations=2))
+    _ready = True
 
 
 def compiled_step(model):
