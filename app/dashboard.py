@@ -149,7 +149,7 @@ class Dashboard:
         gui = server.gui
         self.status = gui.add_markdown("Starting…")
         self.progress = gui.add_progress_bar(0.0, animated=True, visible=False)
-        legend = (("reference", "reference"), ("LQR", "lqr"), ("iLQR (ghost robot)", "ilqr"))
+        legend = (("reference", "reference"), ("LQR", "lqr"), ("iLQR (ghost robot)", "ilqr"), ("MPC", "mpc"))
         gui.add_html(
             " ".join(
                 f'<span style="color:{hex_color(COLORS[key])};font-weight:bold">━━</span> {label}'
@@ -349,7 +349,8 @@ class Dashboard:
         problem = solution.scenario.problem
         with self._lock:
             self.solution = solution
-            self.scene.show(problem.r, {"lqr": solution.lqr, "ilqr": solution.ilqr}, iterates, problem.dt)
+            controllers = {"lqr": solution.lqr, "ilqr": solution.ilqr, "mpc": solution.mpc}
+            self.scene.show(problem.r, controllers, iterates, problem.dt)
             duration = (problem.N - 1) * problem.dt
             with self.server.atomic():
                 self.time.max = round(duration, 6)

@@ -11,7 +11,8 @@ import viser
 
 from solvers import ControllerResult
 
-COLORS = {"reference": (110, 110, 110), "lqr": (31, 119, 180), "ilqr": (230, 110, 20)}
+COLORS = {"reference": (110, 110, 110), "lqr": (31, 119, 180), "ilqr": (230, 110, 20), "mpc": (44, 160, 44)}
+HEIGHTS = {"lqr": 0.02, "ilqr": 0.03, "mpc": 0.04}  # m above the ground, so coinciding lines stay visible
 ITERATE_COLOR = (240, 180, 120)
 LINE_PX = 3.0
 MAX_ITERATES = 12
@@ -72,9 +73,9 @@ class TrackScene:
         )
         self.rollouts = {
             name: scene.add_line_segments(
-                f"/{name}/rollout", empty, COLORS[name], thickness=LINE_PX, thickness_units="screen"
+                f"/{name}/rollout", empty, COLORS[name], thickness=LINE_PX, thickness_units="screen", visible=False
             )
-            for name in ("lqr", "ilqr")
+            for name in HEIGHTS
         }
         self.bundles = {  # Monte Carlo closed loops, pale
             name: scene.add_line_segments(
@@ -114,8 +115,11 @@ class TrackScene:
                 handle.visible = result is not None
                 if result is not None:
                     self._states[name] = result.states
-                    handle.points = polyline_segments(result.states[:, :2], 0.02 if name == "lqr" else 0.03)
-                self.robots[name].visible = result is not None
+                    handle.points = polyline_segments(result.states[:, :2], HEIGHTS[name])
+                else:
+                    self._states.pop(name, None)
+                if name in self.robots:
+                    self.robots[name].visible = result is not None
             if iterates:
                 chosen = iterates[:: max(1, len(iterates) // MAX_ITERATES)][:MAX_ITERATES]
                 self.iterates.points = np.concatenate([polyline_segments(X[:, :2], 0.015) for X in chosen])
@@ -140,7 +144,7 @@ class TrackScene:
         k = int(np.clip(round(t / self.dt), 0, len(self._reference) - 1))
         with self.server.atomic():
             for name, states in self._states.items():
-                if k < len(states):
+                if name in self.robots and k < len(states):
                     self.robots[name].position = (float(states[k, 0]), float(states[k, 1]), 0.0)
                     self.robots[name].wxyz = yaw_quaternion(float(states[k, 2]))
             self.reference_pose.position = (float(self._reference[k, 0]), float(self._reference[k, 1]), 0.0)

@@ -185,3 +185,18 @@ def test_monte_carlo_toggle_draws_bundles_and_can_be_cancelled(dashboard):
     d.controls["montecarlo.enabled"].main.value = False
     assert d.wait_idle(30)
     wait_until(lambda: not d.scene.bundles["lqr"].visible, timeout=10, message="the bundles to hide")
+
+
+def test_mpc_option_adds_its_rollout_to_the_scene_and_table(dashboard):
+    d = dashboard
+    assert not d.scene.rollouts["mpc"].visible
+    d.controls["path.waypoints"].main.value = 30
+    d.controls["mpc.horizon"].main.value = 10
+    d.controls["mpc.enabled"].main.value = True
+    assert d.wait_idle(60)
+    assert d.solution.mpc is not None and d.solution.mpc.info["horizon"] == 10
+    assert d.scene.rollouts["mpc"].visible and "| MPC |" in d.results.content
+    np.testing.assert_allclose(d.scene.rollouts["mpc"].points[:, 0, :2], d.solution.mpc.states[:-1, :2], atol=1e-5)
+    d.controls["mpc.enabled"].main.value = False
+    assert d.wait_idle(60)
+    assert not d.scene.rollouts["mpc"].visible
