@@ -75,6 +75,16 @@ def timed(run, repeat: int):
     return statistics.median(times), out
 
 
+def timed_ilqr(problem: TrackingProblem, repeat: int, **options):
+    """Median time and result of iLQR from the nominal controls to max |dJ/dU| <= 1e-6."""
+    o = ILQROptions(tolerance=0.0, gradient_tolerance=1e-6, max_iterations=3000, init="nominal", **options)
+    return timed(lambda: ilqr(problem, options=o), repeat)
+
+
+def optimum(J: float, J_baseline: float) -> str:
+    return "same optimum" if abs(J - J_baseline) <= 1e-6 * J_baseline else "OTHER optimum"
+
+
 # ---- baselines ----------------------------------------------------------------------------------
 
 
@@ -185,19 +195,9 @@ def main() -> None:
                 for ddp in (True, False):
                     if backend == "numpy" and (N > 500 or not ddp):
                         continue  # minutes per run; the numba rows are the same algorithm (tests/test_fast.py)
-                    options = ILQROptions(
-                        tolerance=0.0,
-                        gradient_tolerance=1e-6,
-                        max_iterations=3000,
-                        init="nominal",
-                        ddp=ddp,
-                        backend=backend,
-                    )
-                    seconds, result = timed(
-                        lambda o=options, p=problem: ilqr(p, options=o), args.repeat if backend == "numba" else 1
-                    )
+                    repeat = args.repeat if backend == "numba" else 1
+                    seconds, result = timed_ilqr(problem, repeat, ddp=ddp, backend=backend)
                     gradient = np.abs(cost_gradient(problem, result.plan_controls)).max()
-                    same = "same optimum" if abs(result.cost - J_ipopt) <= 1e-6 * J_ipopt else "OTHER optimum"
                     row(
                         case,
                         f"tracktune {'DDP' if ddp else 'iLQR'} ({backend})",
@@ -205,7 +205,7 @@ def main() -> None:
                         result.cost,
                         result.iterations,
                         t_ipopt,
-                        f"max abs dJ/dU {gradient:.1e}, {same}",
+                        f"max abs dJ/dU {gradient:.1e}, {optimum(result.cost, J_ipopt)}",
                     )
     for model_name in ("unicycle3", "diffdrive7"):
         for N in args.sizes[:2]:
@@ -215,16 +215,7 @@ def main() -> None:
             t_ipopt, (J_ipopt, it_ipopt) = timed(ipopt_solver(problem, limits), args.repeat)
             row(case, "CasADi+IPOPT, bounds (baseline)", t_ipopt, J_ipopt, it_ipopt, None)
             for ddp in (True, False):
-                options = ILQROptions(
-                    tolerance=0.0,
-                    gradient_tolerance=1e-6,
-                    max_iterations=3000,
-                    init="nominal",
-                    ddp=ddp,
-                    control_limits=tuple(limits),
-                )
-                seconds, result = timed(lambda o=options, p=problem: ilqr(p, options=o), max(1, args.repeat // 2))
-                same = "same optimum" if abs(result.cost - J_ipopt) <= 1e-6 * J_ipopt else "OTHER optimum"
+                seconds, result = timed_ilqr(problem, max(1, args.repeat // 2), ddp=ddp, control_limits=tuple(limits))
                 row(
                     case,
                     f"tracktune box-{'DDP' if ddp else 'iLQR'} (numpy)",
@@ -232,7 +223,7 @@ def main() -> None:
                     result.cost,
                     result.iterations,
                     t_ipopt,
-                    f"projected gradient {result.info['gradient_norm']:.1e}, {same}",
+                    f"projected gradient {result.info['gradient_norm']:.1e}, {optimum(result.cost, J_ipopt)}",
                 )
     for T in args.regulation:
         problem = regulation_problem(T)
