@@ -236,10 +236,7 @@ def main() -> None:
             for ddp in (False, True):
                 if backend == "numpy" and (T > 1000 or ddp):
                     continue
-                options = ILQROptions(
-                    tolerance=0.0, gradient_tolerance=1e-6, max_iterations=500, init="nominal", ddp=ddp, backend=backend
-                )
-                seconds, result = timed(lambda o=options, p=problem: ilqr(p, options=o), args.repeat)
+                seconds, result = timed_ilqr(problem, args.repeat, ddp=ddp, backend=backend)
                 note = f"(J - J_crocoddyl)/J = {(result.cost - J_c) / J_c:.1e}" if have_crocoddyl else ""
                 row(
                     case,
