@@ -179,6 +179,8 @@ def main() -> None:
     except ImportError:
         have_crocoddyl = False
     backends = ["numba", "numpy"] if fast.AVAILABLE else ["numpy"]
+    if fast.AVAILABLE:
+        fast.preload()  # the numba rows use the kernels at every horizon, as in `tracktune serve`
     print(
         f"numba backend: {'yes' if fast.AVAILABLE else 'no (pip install -e .[fast])'}; "
         f"crocoddyl: {'yes' if have_crocoddyl else 'no'}\n"
