@@ -210,7 +210,7 @@ def _build_table() -> list[Param]:
             log=True,
         ),
         Param("ilqr.max_iterations", "int", 200, "iLQR", "iteration limit", 1, 2000, 1),
-        Param("ilqr.ddp", "bool", False, "iLQR", "add the second-order dynamics terms (DDP)"),
+        Param("ilqr.ddp", "bool", True, "iLQR", "add the second-order dynamics terms (DDP; off: Gauss-Newton iLQR)"),
         Param(
             "ilqr.init",
             "choice",

@@ -20,9 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import fast
+from . import fast, scan
 from .lqr import LQRUndefinedError, linearize, per_waypoint_lqr, tvlqr
-from .problem import ControllerResult, Plant, TrackingProblem, evaluate_controller, rollout
+from .problem import PARALLEL_MIN_KNOTS, ControllerResult, Plant, TrackingProblem, evaluate_controller, rollout
 from .riccati import BackwardPass, backward_pass
 
 
@@ -203,6 +203,76 @@ class NumbaBackend:
         return _choose(reduction, alphas, bp.dV, armijo, best, Xs, Us, X, U)
 
 
+class ParallelBackend:
+    """Every pass vectorized over the horizon (`solvers.scan`), for long horizons in plain numpy.
+
+    The backward pass is the same Riccati recursion, by blocks (`scan.riccati_scan`), with the
+    adjoint gradient from `scan.costates`. The step is the LQ subproblem's optimal change of
+    the controls, `dU = k + K dX` along the linearized closed loop, applied *open loop*:
+    `U + alpha dU` rolled out by `scan.closed_loop_scan` (single shooting; classical iLQR
+    instead feeds the true deviation back, which is sequential). Its expected change is the
+    quadratic model of J along the step. With `ddp` the second-order dynamics terms are
+    weighted by the costates (not DDP's value gradients), which makes the step the exact
+    Newton step of `J(U)` (Pantoja 1988). `mu` adds `mu |du|^2 / 2` to the subproblem.
+    """
+
+    name = "parallel"
+
+    def backward(self, problem, X, U, A, B, mu, ddp):
+        T, n, m = B.shape
+        dX, dU = X - problem.r, U - problem.ur
+        lx, lu = dX[:-1] @ problem.Q, dU @ problem.R
+        lam = scan.costates(A, lx, problem.Qf @ dX[-1])
+        gradient = lu + np.einsum("kji,kj->ki", B, lam[1:])
+        lxx = np.broadcast_to(problem.Q, (T, n, n))
+        lux = np.zeros((T, m, n))
+        luu = np.broadcast_to(problem.R, (T, m, m))
+        if ddp:  # second-order terms of the Lagrangian, lam_{k+1} . f_k''
+            fxx, fxu, fuu = problem.model.hessians(X[:-1], U, problem.dt)
+            lxx = lxx + np.einsum("ki,kijl->kjl", lam[1:], fxx)
+            lux = np.einsum("ki,kijl->klj", lam[1:], fxu)
+            luu = luu + np.einsum("ki,kijl->kjl", lam[1:], fuu)
+        lq = scan.riccati_scan(A, B, lxx, lux, luu + mu * np.eye(m), lx, lu, problem.Qf, problem.Qf @ dX[-1])
+        if lq is None:
+            return None
+        step_X = scan.affine_scan(A + B @ lq.K, np.einsum("kij,kj->ki", B, lq.k), np.zeros(n))
+        step_U = lq.k + np.einsum("kij,kj->ki", lq.K, step_X[:-1])
+        curvature = (
+            np.einsum("ki,kij,kj->", step_X[:-1], lxx, step_X[:-1])
+            + 2.0 * np.einsum("ki,kij,kj->", step_U, lux, step_X[:-1])
+            + np.einsum("ki,kij,kj->", step_U, luu, step_U)
+            + step_X[-1] @ problem.Qf @ step_X[-1]
+        )
+        dV = (float(np.sum(gradient * step_U)), 0.5 * float(curvature))
+        return BackwardPass(lq.k, lq.K, dV, gradient, step=(step_X, step_U))
+
+    def line_search(self, problem, X, U, bp, alphas, armijo, best):
+        """Rollouts of `U + alpha dU`, largest step size first (all of them with `best`)."""
+        step_X, step_U = bp.step
+        T, n, m = step_U.shape[0], X.shape[1], U.shape[1]
+        zero_gains = np.zeros((T, m, n))
+        Xs, Us = np.empty((len(alphas), *X.shape)), np.empty((len(alphas), *U.shape))
+        reduction = np.full(len(alphas), -np.inf)
+        for i, alpha in enumerate(alphas):
+            guess = X + alpha * step_X  # the linearized prediction
+            rolled = scan.closed_loop_scan(
+                problem.model, problem.dt, problem.x0, X, U, bp.K, alpha * bp.k, guess=guess, max_iterations=8
+            )
+            if rolled is not None:
+                Xs[i], Us[i] = rolled
+            else:
+                Us[i] = U + alpha * step_U
+                rolled = scan.closed_loop_scan(problem.model, problem.dt, problem.x0, guess, Us[i], zero_gains)
+                Xs[i] = rolled[0] if rolled is not None else rollout(problem, Us[i])
+            with np.errstate(all="ignore"):
+                change = problem.cost_change(X, U, Xs[i], Us[i])
+            if np.isfinite(change):
+                reduction[i] = -change
+            if not best and _acceptable(reduction[i : i + 1], alphas[i : i + 1], bp.dV, armijo)[0]:
+                break
+        return _choose(reduction, alphas, bp.dV, armijo, best, Xs, Us, X, U)
+
+
 def _gradient_norm(gradient: np.ndarray, U: np.ndarray, limits: np.ndarray | None) -> float:
     """`max |dJ/dU|`, projected on the box where there are limits (zero at a KKT point)."""
     if limits is None:
@@ -224,17 +294,25 @@ def _acceptable(reduction: np.ndarray, alphas: np.ndarray, dV: tuple[float, floa
     return (reduction > 0.0) & (reduction >= armijo * np.maximum(expected, 0.0))
 
 
-def get_backend(name: str, knots: int, limits: np.ndarray | None = None) -> NumpyBackend | NumbaBackend:
-    """The backend called `name`; "auto" is numba where `fast.wanted(knots)` (numpy with limits)."""
+BACKENDS = ("auto", "numpy", "numba", "parallel")
+
+
+def get_backend(
+    name: str, knots: int, limits: np.ndarray | None = None
+) -> NumpyBackend | NumbaBackend | ParallelBackend:
+    """The backend called `name`. "auto": numba where `fast.wanted(knots)`, else the parallel
+    passes from `PARALLEL_MIN_KNOTS` on, else numpy; with control limits always numpy."""
+    if name not in BACKENDS:
+        raise ValueError(f"ilqr.backend: unknown backend {name!r}; allowed: {', '.join(BACKENDS)}")
     if limits is not None:
         return NumpyBackend(limits)
     if name == "numba" or (name == "auto" and fast.wanted(knots)):
         if not fast.AVAILABLE:
             raise ValueError("ilqr.backend: 'numba' needs the optional extra: pip install -e '.[fast]'")
         return NumbaBackend()
-    if name in ("numpy", "auto"):
-        return NumpyBackend()
-    raise ValueError(f"ilqr.backend: unknown backend {name!r}; allowed: auto, numpy, numba")
+    if name == "parallel" or (name == "auto" and knots >= PARALLEL_MIN_KNOTS):
+        return ParallelBackend()
+    return NumpyBackend()
 
 
 def ilqr(

@@ -128,6 +128,14 @@ class TrackingProblem:
         return TrackingProblem(self.model, self.dt, self.r, self.ur, self.Q, self.R, self.Qf, x0)
 
 
+PARALLEL_MIN_KNOTS = 200  # without numba, horizons from here on use the parallel-in-time passes (`solvers.scan`)
+
+
+def parallel_wanted(knots: int) -> bool:
+    """Whether rollouts of `knots` use `solvers.scan` (when the compiled kernels are not used)."""
+    return knots >= PARALLEL_MIN_KNOTS and not fast.wanted(knots)
+
+
 def rollout(problem: TrackingProblem, U: np.ndarray, x0: np.ndarray | None = None) -> np.ndarray:
     """Open-loop states `(N, n)` of the model driven by `U: (N-1, m)` from `x0` (default the
     problem's)."""
@@ -149,6 +157,13 @@ def rollout(problem: TrackingProblem, U: np.ndarray, x0: np.ndarray | None = Non
             np.empty((T, m)),
         )
         return X
+    if parallel_wanted(T + 1):
+        from .scan import closed_loop_scan
+
+        guess = np.broadcast_to(start, (T + 1, n))  # a constant guess converges on these models (tests)
+        rolled = closed_loop_scan(problem.model, problem.dt, start, guess, U, np.zeros((T, m, n)))
+        if rolled is not None:
+            return rolled[0]
     X[0] = start
     for k in range(T):
         X[k + 1] = problem.step(X[k], U[k])
@@ -198,6 +213,12 @@ def closed_loop(
             U,
         )
         return X, U
+    if plant is None and parallel_wanted(N):
+        from .scan import closed_loop_scan
+
+        rolled = closed_loop_scan(problem.model, problem.dt, problem.x0, plan_states, plan_controls, gains)
+        if rolled is not None:
+            return rolled
     step = plant if plant is not None else problem.step
     X[0] = problem.x0
     for k in range(N - 1):

@@ -23,6 +23,7 @@ class BackwardPass:
     K: np.ndarray  # (N-1, m, n) feedback
     dV: tuple[float, float]  # expected change: alpha dV[0] + alpha^2 dV[1]
     gradient: np.ndarray  # (N-1, m) dJ/dU
+    step: tuple[np.ndarray, np.ndarray] | None = None  # (dX (N, n), dU (N-1, m)) of an open-loop step
 
 
 def _inverse_if_positive_definite(M: np.ndarray) -> np.ndarray | None:

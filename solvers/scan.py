@@ -1,0 +1,252 @@
+"""Parallel-in-time forms of iLQR's sequential recursions, in plain numpy.
+
+A recursion over `T` steps costs `T` rounds of small numpy calls when written as a loop, and
+at a few microseconds per call that dominates a solve. Here the horizon is cut into about
+`sqrt(T)` blocks of about `sqrt(T)` steps, and each recursion runs (1) inside every block at
+once, from a placeholder start, (2) across the block boundaries, one call per block, and
+(3) inside every block again (or in one batched product) from the true boundary values: about
+`3 sqrt(T)` rounds instead of `T`, each vectorized over the blocks. The results are the
+sequential recursions' to round-off.
+
+- `affine_scan`: `y_{k+1} = M_k y_k + c_k` (state rollouts, costates);
+- `riccati_scan`: the backward Riccati pass of an LQ subproblem, composed block by block as
+  maps of the cost-to-go (Sarkka & Garcia-Fernandez 2023, "Temporal parallelization of
+  dynamic programming and linear quadratic control");
+- `closed_loop_scan`: the nonlinear closed-loop rollout as Newton's method on the whole
+  trajectory, each iteration one `affine_scan` (Lim et al. 2024, "Parallelizing non-linear
+  sequential models over the sequence length").
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .models import Model
+
+
+def _block_length(T: int) -> int:
+    return max(1, math.isqrt(max(T - 1, 0)) + 1)
+
+
+def _pad(array: np.ndarray, total: int, fill: np.ndarray | float) -> np.ndarray:
+    """`array` with its first axis padded to `total` by copies of `fill`."""
+    if array.shape[0] == total:
+        return array
+    pad = np.empty((total - array.shape[0], *array.shape[1:]))
+    pad[...] = fill
+    return np.concatenate([array, pad])
+
+
+def _augmented(M: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """`[[M, c], [0, 1]]`: the affine map `y -> M y + c` as one matrix. `M: (..., n, n)`, `c: (..., n)`."""
+    n = c.shape[-1]
+    out = np.zeros((*c.shape[:-1], n + 1, n + 1))
+    out[..., :n, :n], out[..., :n, n], out[..., n, n] = M, c, 1.0
+    return out
+
+
+def affine_scan(M: np.ndarray, c: np.ndarray, y0: np.ndarray) -> np.ndarray:
+    """All states of `y_{k+1} = M_k y_k + c_k` from `y0`.
+
+    `M: (T, n, n)`, `c: (T, n)`, `y0: (n,)` -> `y: (T+1, n)` with `y[0] = y0`.
+    """
+    T, n = c.shape
+    L = _block_length(T)
+    blocks = -(-T // L)
+    maps = _pad(_augmented(M, c), blocks * L, np.eye(n + 1)).reshape(blocks, L, n + 1, n + 1)
+    # (1) inside every block: the composed maps from the block start to each of its states
+    composed = np.empty_like(maps)
+    composed[:, 0] = maps[:, 0]
+    for j in range(1, L):
+        composed[:, j] = maps[:, j] @ composed[:, j - 1]
+    # (2) the state at every block start, [y; 1]
+    starts = np.empty((blocks, n + 1, 1))
+    starts[0, :n, 0], starts[0, n, 0] = y0, 1.0
+    for b in range(blocks - 1):
+        starts[b + 1] = composed[b, -1] @ starts[b]
+    # (3) every state at once
+    out = np.empty((T + 1, n))
+    out[0] = y0
+    out[1:] = (composed @ starts[:, None])[..., :n, 0].reshape(-1, n)[:T]
+    return out
+
+
+def costates(A: np.ndarray, lx: np.ndarray, terminal: np.ndarray) -> np.ndarray:
+    """The adjoint recursion `lam_k = lx_k + A_k' lam_{k+1}`, `lam_T = terminal`.
+
+    `A: (T, n, n)`, `lx: (T, n)`, `terminal: (n,)` -> `lam: (T+1, n)`.
+    """
+    reversed_lam = affine_scan(np.swapaxes(A[::-1], 1, 2), lx[::-1], terminal)
+    return reversed_lam[::-1]
+
+
+_ADJUGATE_SIGNS = np.array([[1.0, -1.0], [-1.0, 1.0]])
+
+
+def _inverse_2x2(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Batched inverse of symmetric 2x2 matrices `(..., 2, 2)` in closed form, and the mask of
+    the positive definite ones."""
+    det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
+    with np.errstate(all="ignore"):
+        inverse = S[..., ::-1, ::-1] * _ADJUGATE_SIGNS / det[..., None, None]
+    return inverse, (S[..., 0, 0] > 0.0) & (det > 0.0)
+
+
+def _inverse(S: np.ndarray) -> np.ndarray:
+    """Batched inverse `(..., m, m)` (closed form for 2x2)."""
+    return _inverse_2x2(S)[0] if S.shape[-1] == 2 else np.linalg.inv(S)
+
+
+def _inverse_spd(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Batched `S^{-1}` of symmetric matrices `(..., m, m)` and the mask of the positive definite ones."""
+    if S.shape[-1] == 2:
+        return _inverse_2x2(S)
+    with np.errstate(all="ignore"):
+        eigenvalues = np.linalg.eigvalsh(S)
+    ok = np.all(eigenvalues > 0.0, axis=-1)
+    safe = np.where(ok[..., None, None], S, np.eye(S.shape[-1]))
+    return np.linalg.inv(safe), ok
+
+
+def _T(M: np.ndarray) -> np.ndarray:
+    return np.swapaxes(M, -1, -2)
+
+
+@dataclass
+class LQSolution:
+    """Gains of the LQ subproblem's optimal policy `du_k = k_k + K_k dx_k`; `k: (T, m)`, `K: (T, m, n)`."""
+
+    k: np.ndarray
+    K: np.ndarray
+
+
+def riccati_scan(
+    A: np.ndarray,
+    B: np.ndarray,
+    lxx: np.ndarray,
+    lux: np.ndarray,
+    luu: np.ndarray,
+    lx: np.ndarray,
+    lu: np.ndarray,
+    Pf: np.ndarray,
+    pf: np.ndarray,
+) -> LQSolution | None:
+    """The optimal policy of the LQ problem
+
+        min sum_k [1/2 dx'lxx dx + du'lux dx + 1/2 du'luu du + lx'dx + lu'du] + 1/2 dx_T'Pf dx_T + pf'dx_T
+        s.t. dx_{k+1} = A_k dx_k + B_k du_k,
+
+    equal to the sequential Riccati recursion's, or None where a `Quu` is not positive definite.
+
+    `A: (T, n, n)`, `B: (T, n, m)`, `lxx: (T, n, n)`, `lux: (T, m, n)`, `luu: (T, m, m)`
+    (positive definite), `lx: (T, n)`, `lu: (T, m)`, `Pf: (n, n)`, `pf: (n,)`.
+
+    Linear terms ride along as an extra state fixed at 1 (`[dx; 1]`), so every map is one
+    matrix: the cost-to-go `1/2 [dx;1]' P [dx;1]`, the policy `du = [K, k] [dx;1]`. In the
+    variables `du = w - luu^{-1} lux [dx;1]` a step is `(F, C, J)`: the dynamics without
+    control, `B luu^{-1} B'`, and the remaining state cost; a run of steps composes in closed
+    form (Sarkka & Garcia-Fernandez 2023, Lemma 8, with the drift and linear terms in the
+    extra state). Composing one step onto a run inverts only an `m x m` matrix (Woodbury);
+    applying a run to a cost-to-go, one `(n+1) x (n+1)`.
+    """
+    T, n, m = B.shape
+    L = _block_length(T)
+    blocks = -(-T // L)
+    total, na = blocks * L, n + 1
+    eye_a = np.eye(na)
+    A_a = _pad(_augmented(A, np.zeros((T, n))), total, eye_a)  # padding: steps that change nothing
+    B_a = _pad(np.concatenate([B, np.zeros((T, 1, m))], axis=1), total, 0.0)
+    lxx_a = np.zeros((total, na, na))
+    lxx_a[:T, :n, :n], lxx_a[:T, :n, n], lxx_a[:T, n, :n] = lxx, lx, lx
+    lux_a = np.zeros((total, m, na))
+    lux_a[:T, :, :n], lux_a[:T, :, n] = lux, lu
+    luu = _pad(luu, total, np.eye(m))
+    luu_inv, ok = _inverse_spd(luu)
+    if not ok.all():
+        return None
+    gain = luu_inv @ lux_a  # du = w - gain [dx; 1]
+    F = A_a - B_a @ gain
+    C = B_a @ luu_inv @ _T(B_a)
+    J = lxx_a - _T(lux_a) @ gain
+    shape = (blocks, L)
+    A_a, B_a, lxx_a, lux_a, luu = (a.reshape(*shape, *a.shape[1:]) for a in (A_a, B_a, lxx_a, lux_a, luu))
+    F, C, J = (a.reshape(*shape, na, na) for a in (F, C, J))
+    Bt = _T(B_a)
+    with np.errstate(all="ignore"):
+        # (1) every block's composed map, from its last step back to its first, all blocks at once
+        EA = np.broadcast_to(eye_a, (blocks, na, na))
+        EC = EJ = np.zeros((blocks, na, na))
+        for j in range(L - 1, -1, -1):
+            BtJ = Bt[:, j] @ EJ
+            W = eye_a - B_a[:, j] @ (_inverse(luu[:, j] + BtJ @ B_a[:, j]) @ BtJ)  # (I + C_j EJ)^{-1}
+            EAW = EA @ W
+            EC = EAW @ C[:, j] @ _T(EA) + EC
+            EJ = _T(F[:, j]) @ _T(W) @ EJ @ F[:, j] + J[:, j]
+            EA = EAW @ F[:, j]
+        # (2) the cost-to-go at every block end, last block first: P <- J + A'(I + P C)^{-1} P A
+        P_end = np.empty((blocks, na, na))
+        P = np.zeros((na, na))
+        P[:n, :n], P[:n, n], P[n, :n] = Pf, pf, pf
+        for b in range(blocks - 1, -1, -1):
+            P_end[b] = P
+            P = EJ[b] + EA[b].T @ np.linalg.solve(eye_a + P @ EC[b], P @ EA[b])
+        if not np.all(np.isfinite(P_end)):
+            return None
+        # (3) the ordinary recursion inside every block from its true end value, all blocks at once
+        gains = np.empty((blocks, L, m, na))
+        P = P_end
+        for j in range(L - 1, -1, -1):
+            BtP = Bt[:, j] @ P
+            Quu_inv, ok = _inverse_spd(luu[:, j] + BtP @ B_a[:, j])
+            if not ok.all():
+                return None
+            Qux = lux_a[:, j] + BtP @ A_a[:, j]
+            gains[:, j] = K = -Quu_inv @ Qux
+            P = lxx_a[:, j] + _T(A_a[:, j]) @ P @ A_a[:, j] + _T(Qux) @ K
+            P = 0.5 * (P + _T(P))
+    gains = gains.reshape(total, m, na)[:T]
+    return LQSolution(k=gains[:, :, n], K=gains[:, :, :n])
+
+
+def closed_loop_scan(
+    model: Model,
+    dt: float,
+    x0: np.ndarray,
+    plan_states: np.ndarray,
+    plan_controls: np.ndarray,
+    gains: np.ndarray,
+    feedforward: np.ndarray | None = None,
+    guess: np.ndarray | None = None,
+    max_iterations: int = 20,
+    tolerance: float = 1e-11,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The model's rollout under `u_k = plan_controls[k] + feedforward[k] + gains[k] (x_k - plan_states[k])`
+    from `x0`, by Newton's method on the whole trajectory; None if it has not converged.
+
+    `plan_states: (N, n)`, `plan_controls: (N-1, m)`, `gains: (N-1, m, n)`, `feedforward:
+    (N-1, m)` (default zero). Start: the plan; each iteration linearizes the closed loop
+    `g_k(x) = f(x, u_k(x))` along the current guess and solves the linear recursion for the
+    correction with `affine_scan`; it stops when the largest correction is below `tolerance`
+    times the state scale (quadratic convergence: the next would be at round-off). On these
+    models the pose depends on the heading only through cos/sin, so a few iterations suffice.
+    Returns the states `(N, n)` and the applied controls `(N-1, m)`.
+    """
+    X = np.array(plan_states if guess is None else guess, dtype=float)
+    base = plan_controls if feedforward is None else plan_controls + feedforward
+    scale = 1.0 + np.abs(X).max()
+    with np.errstate(all="ignore"):
+        for _ in range(max_iterations):
+            U = base + np.einsum("kij,kj->ki", gains, X[:-1] - plan_states[:-1])
+            A, B = model.jacobians(X[:-1], U, dt)
+            defects = model.step(X[:-1], U, dt) - X[1:]
+            correction = affine_scan(A + B @ gains, defects, x0 - X[0])
+            X = X + correction
+            if not np.all(np.isfinite(X)):
+                return None
+            if np.abs(correction).max() <= tolerance * scale:
+                U = base + np.einsum("kij,kj->ki", gains, X[:-1] - plan_states[:-1])
+                return X, U
+    return None
