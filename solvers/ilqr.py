@@ -9,7 +9,8 @@ after a rejected one (Tassa, Erez & Todorov 2012); past `mu_max` the solve has f
 
 The recursions run in numpy (`NumpyBackend`: all step sizes rolled out at once) or, with the
 optional extra installed, as compiled loops (`NumbaBackend`, `solvers.fast`); both compute
-the same iterates.
+the same iterates. Without numba, long horizons use `ParallelBackend`: every pass
+vectorized over the horizon (`solvers.scan`), the same optimum by a slightly different path.
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ class ILQROptions:
     or `"lqr"` (the LQR closed-loop controls); a given `U_init` overrides it. The line search
     accepts a step size whose actual reduction is at least `armijo` times the expected one:
     the largest such (`"backtracking"`), or the one that reduces the cost most (`"best"`).
-    `backend`: where the recursions run (`"auto"`: numba when installed). `control_limits`
+    `backend`: where the recursions run (`get_backend`: `"auto"` picks numba when installed,
+    else the parallel-in-time numpy passes on long horizons). `control_limits`
     plans within `|u_i| <= control_limits[i]` (control-limited DDP; numpy backend); the
     gradient test then uses the projected gradient.
     """
@@ -52,7 +54,7 @@ class ILQROptions:
     mu_min: float = 1e-6
     mu_max: float = 1e10
     mu_factor: float = 2.0
-    backend: str = "auto"  # "numpy", "numba" (the optional compiled kernels) or "auto" (see fast.wanted)
+    backend: str = "auto"  # "numpy", "numba" (optional compiled kernels), "parallel" or "auto" (get_backend)
     line_search: str = "backtracking"  # or "best": of all accepted step sizes, the lowest cost
     control_limits: tuple[float, ...] | None = None  # |u_i| <= limit_i in the plan (box-QP backward pass)
 
@@ -207,16 +209,22 @@ class ParallelBackend:
     """Every pass vectorized over the horizon (`solvers.scan`), for long horizons in plain numpy.
 
     The backward pass is the same Riccati recursion, by blocks (`scan.riccati_scan`), with the
-    adjoint gradient from `scan.costates`. The step is the LQ subproblem's optimal change of
-    the controls, `dU = k + K dX` along the linearized closed loop, applied *open loop*:
-    `U + alpha dU` rolled out by `scan.closed_loop_scan` (single shooting; classical iLQR
-    instead feeds the true deviation back, which is sequential). Its expected change is the
-    quadratic model of J along the step. With `ddp` the second-order dynamics terms are
-    weighted by the costates (not DDP's value gradients), which makes the step the exact
-    Newton step of `J(U)` (Pantoja 1988). `mu` adds `mu |du|^2 / 2` to the subproblem.
+    adjoint gradient from `scan.costates`. The forward pass is iLQR's closed loop
+    `u = U + alpha k + K (x - X)`, rolled out by Newton's method on the whole trajectory
+    (`scan.closed_loop_scan`, started from the linearized prediction). Where that does not
+    converge (large steps, far from the optimum) the step is taken open loop instead:
+    `U + alpha dU`, with `dU = k + K dX` the LQ subproblem's optimal change of the controls
+    (counted in `open_loop_steps`). Both have the same expected change, the quadratic model of
+    J along the step. Differences from the sequential backends: with `ddp` the second-order
+    dynamics terms are weighted by the costates, not by DDP's value gradients, which makes
+    the step the exact Newton step of `J(U)` (Pantoja 1988); `mu` adds `mu |du|^2 / 2` to the
+    subproblem (the same as theirs while `mu = 0`).
     """
 
     name = "parallel"
+
+    def __init__(self):
+        self.open_loop_steps = 0
 
     def backward(self, problem, X, U, A, B, mu, ddp):
         T, n, m = B.shape
@@ -261,6 +269,7 @@ class ParallelBackend:
             if rolled is not None:
                 Xs[i], Us[i] = rolled
             else:
+                self.open_loop_steps += 1
                 Us[i] = U + alpha * step_U
                 rolled = scan.closed_loop_scan(problem.model, problem.dt, problem.x0, guess, Us[i], zero_gains)
                 Xs[i] = rolled[0] if rolled is not None else rollout(problem, Us[i])
@@ -427,5 +436,6 @@ def ilqr(
             "reason": reason,
             "ddp": options.ddp,
             "backend": backend.name,
+            **({"open_loop_steps": backend.open_loop_steps} if isinstance(backend, ParallelBackend) else {}),
         },
     )

@@ -48,7 +48,7 @@ def test_reference_is_dynamically_consistent(reference):
     assert np.abs(X - problem.r).max() < 1e-12
 
 
-@pytest.mark.parametrize("backend", ["numpy", "auto"])
+@pytest.mark.parametrize("backend", ["numpy", "auto", "parallel"])
 @pytest.mark.parametrize("ddp", [False, True], ids=["ilqr", "ddp"])
 def test_ilqr_reaches_the_ipopt_optimum_from_the_nominal_start(reference, ddp, backend):
     problem, data = reference
@@ -255,10 +255,11 @@ def test_bad_inputs_name_the_argument(field, change, message):
     name=st.sampled_from(["unicycle3", "diffdrive7"]),
     N=st.integers(3, 40),
     ddp=st.booleans(),
+    backend=st.sampled_from(["auto", "parallel"]),
 )
-def test_ilqr_never_increases_the_cost_and_beats_its_start(seed, name, N, ddp):
+def test_ilqr_never_increases_the_cost_and_beats_its_start(seed, name, N, ddp, backend):
     problem = _small_problem(np.random.default_rng(seed), name, N)
-    result = ilqr(problem, options=ILQROptions(ddp=ddp, max_iterations=50))
+    result = ilqr(problem, options=ILQROptions(ddp=ddp, max_iterations=50, backend=backend))
     assert result.status in ("converged", "max_iterations")
     assert np.all(np.diff(result.cost_history) <= 0.0)
     assert result.cost <= result.cost_history[0] * (1 + 1e-12)
