@@ -128,7 +128,7 @@ class TrackingProblem:
         return TrackingProblem(self.model, self.dt, self.r, self.ur, self.Q, self.R, self.Qf, x0)
 
 
-PARALLEL_MIN_KNOTS = 200  # without numba, horizons from here on use the parallel-in-time passes (`solvers.scan`)
+PARALLEL_MIN_KNOTS = 50  # without numba, horizons from here on use the parallel-in-time passes (`solvers.scan`)
 
 
 def parallel_wanted(knots: int) -> bool:

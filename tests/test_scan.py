@@ -178,8 +178,8 @@ def test_parallel_backend_falls_back_to_open_loop_steps_and_still_converges():
 
 def test_core_install_uses_the_parallel_passes_on_long_horizons(monkeypatch):
     monkeypatch.setattr(solvers.fast, "AVAILABLE", False)
-    assert get_backend("auto", 199).name == "numpy"
-    assert get_backend("auto", 200).name == "parallel"
+    assert get_backend("auto", 49).name == "numpy"
+    assert get_backend("auto", 50).name == "parallel"
     assert get_backend("auto", 2000, limits=np.ones(2)).name == "numpy"  # box constraints: sequential only
     problem, _ = load_reference("bell_unicycle3_N500")
     U = problem.ur + 0.01
