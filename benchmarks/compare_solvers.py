@@ -4,7 +4,9 @@ Tracking: the inclined bell (evenly spaced in its abscissa, as the shared refere
 dt 0.1 s, initial offset (0.3, -0.3, 0.3), the reference weights, started from the nominal
 controls, both models, N = 100, 500, 1000, 2000. Every method runs to a local optimum
 (tracktune: max |dJ/dU| <= 1e-6; IPOPT: tol 1e-8, exact Hessian, multiple shooting);
-the table checks they reach the same cost. Regulation: crocoddyl's own `ActionModelUnicycle`
+the table checks they reach the same cost. tracktune's backends: `numba` (compiled sequential
+recursions), `parallel` (plain numpy, every pass vectorized over the horizon: what the core
+install uses) and `numpy` (sequential, the reference). Regulation: crocoddyl's own `ActionModelUnicycle`
 problem (x0 = [-1, -1, 1], cost weights [10, 1], dt 0.1) against tracktune on the identical
 problem (checked to reach the same cost to 1e-8; crocoddyl's SolverDDP is compared with
 both tracktune variants). Per-waypoint LQR: the batched doubling
@@ -178,7 +180,7 @@ def main() -> None:
         have_crocoddyl = True
     except ImportError:
         have_crocoddyl = False
-    backends = ["numba", "numpy"] if fast.AVAILABLE else ["numpy"]
+    backends = (["numba"] if fast.AVAILABLE else []) + ["parallel", "numpy"]
     if fast.AVAILABLE:
         fast.preload()  # the numba rows use the kernels at every horizon, as in `tracktune serve`
     print(
@@ -197,7 +199,7 @@ def main() -> None:
                 for ddp in (True, False):
                     if backend == "numpy" and (N > 500 or not ddp):
                         continue  # minutes per run; the numba rows are the same algorithm (tests/test_fast.py)
-                    repeat = args.repeat if backend == "numba" else 1
+                    repeat = args.repeat if backend == "numba" or (backend == "parallel" and ddp) else 1
                     seconds, result = timed_ilqr(problem, repeat, ddp=ddp, backend=backend)
                     gradient = np.abs(cost_gradient(problem, result.plan_controls)).max()
                     row(
@@ -265,18 +267,21 @@ def main() -> None:
         from latency import measure  # benchmarks/latency.py: a dashboard on a local viser server
 
         base = None
-        for N in args.latency:
-            r = measure(N, changes=10)
-            base = base or r["median_ms"] / 1e3
-            row(
-                f"dashboard slider change -> scene, N={N}",
-                f"p95 {r['p95_ms']:.1f} ms, {r['iterations']:.0f} its",
-                r["median_ms"] / 1e3,
-                float("nan"),
-                "-",
-                base if N != args.latency[0] else None,
-                "median; x first row",
-            )
+        for core in ([False] if fast.AVAILABLE else []) + [True]:
+            install = "core install (numpy: parallel passes)" if core else "with numba"
+            for N in args.latency:
+                r = measure(N, changes=10, core=core)
+                first = base is None
+                base = base or r["median_ms"] / 1e3
+                row(
+                    f"dashboard slider change -> scene, N={N}",
+                    f"{install}: p95 {r['p95_ms']:.1f} ms, {r['iterations']:.0f} its",
+                    r["median_ms"] / 1e3,
+                    float("nan"),
+                    "-",
+                    None if first else base,
+                    "median; x first row",
+                )
 
 
 if __name__ == "__main__":

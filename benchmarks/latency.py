@@ -27,7 +27,12 @@ from app.config import Config  # noqa: E402
 from app.dashboard import Dashboard  # noqa: E402
 
 
-def measure(waypoints: int, changes: int) -> dict[str, float]:
+def measure(waypoints: int, changes: int, core: bool = False) -> dict[str, float]:
+    """Latencies of `changes` slider changes at `waypoints`; `core`: without the numba kernels."""
+    import solvers.fast
+
+    available = solvers.fast.AVAILABLE
+    solvers.fast.AVAILABLE = available and not core
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
         start = time.perf_counter()
@@ -54,6 +59,7 @@ def measure(waypoints: int, changes: int) -> dict[str, float]:
         }
     finally:
         server.stop()
+        solvers.fast.AVAILABLE = available
 
 
 def main() -> None:
@@ -64,12 +70,10 @@ def main() -> None:
     args = parser.parse_args()
     import solvers.fast
 
-    if args.core:
-        solvers.fast.AVAILABLE = False
-    else:
+    if solvers.fast.AVAILABLE and not args.core:
         solvers.fast.preload()  # as `tracktune serve` does: steady state of a long-running server
-    backend = "numba" if solvers.fast.AVAILABLE else "numpy (core install)"
-    rows = [(n, measure(n, args.changes)) for n in args.waypoints]
+    backend = "numba" if solvers.fast.AVAILABLE and not args.core else "numpy (core install: parallel passes)"
+    rows = [(n, measure(n, args.changes, core=args.core)) for n in args.waypoints]
     base = rows[0][1]["median_ms"]
     print(
         f"\nslider change -> scene updated (server-side), {args.changes} changes of cost.Q.x each, "

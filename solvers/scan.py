@@ -192,7 +192,10 @@ def riccati_scan(
         P[:n, :n], P[:n, n], P[n, :n] = Pf, pf, pf
         for b in range(blocks - 1, -1, -1):
             P_end[b] = P
-            P = EJ[b] + EA[b].T @ np.linalg.solve(eye_a + P @ EC[b], P @ EA[b])
+            try:
+                P = EJ[b] + EA[b].T @ np.linalg.solve(eye_a + P @ EC[b], P @ EA[b])
+            except np.linalg.LinAlgError:  # singular only where the problem is not convex
+                return None
         if not np.all(np.isfinite(P_end)):
             return None
         # (3) the ordinary recursion inside every block from its true end value, all blocks at once
@@ -227,11 +230,14 @@ def closed_loop_scan(
     from `x0`, by Newton's method on the whole trajectory; None if it has not converged.
 
     `plan_states: (N, n)`, `plan_controls: (N-1, m)`, `gains: (N-1, m, n)`, `feedforward:
-    (N-1, m)` (default zero). Start: the plan; each iteration linearizes the closed loop
-    `g_k(x) = f(x, u_k(x))` along the current guess and solves the linear recursion for the
-    correction with `affine_scan`; it stops when the largest correction is below `tolerance`
-    times the state scale (quadratic convergence: the next would be at round-off). On these
-    models the pose depends on the heading only through cos/sin, so a few iterations suffice.
+    (N-1, m)` (default zero). Start: `guess: (N, n)` (default the plan); each iteration
+    linearizes the closed loop `g_k(x) = f(x, u_k(x))` along the current trajectory and solves
+    the linear recursion for the correction with `affine_scan`; it stops when the largest
+    correction is below `tolerance` times the state scale (quadratic convergence: the next
+    would be at round-off). Open loop (zero gains) these models are triangular — heading from
+    the turn rates, then positions from the heading — so Newton is exact after 2-3 iterations
+    from any start; closed loops converge from a nearby start (an LQR closed loop from the
+    reference: 6 iterations), and can diverge from a far one (then None).
     Returns the states `(N, n)` and the applied controls `(N-1, m)`.
     """
     X = np.array(plan_states if guess is None else guess, dtype=float)

@@ -93,6 +93,16 @@ def test_riccati_scan_refuses_an_indefinite_subproblem():
     assert riccati_scan(A, B, lxx, lux, luu, lx, lu, Pf, pf) is None
 
 
+def test_riccati_scan_refuses_a_singular_block_map():
+    # T = 4 in two blocks of two; a concave terminal cost makes the last block's map singular
+    # (I + Pf C = 0, C = 2 for the block) and the recursion's Quu zero two steps back
+    ones = np.ones((4, 1, 1))
+    data = (ones, ones, 0 * ones, 0 * ones, ones, np.zeros((4, 1)), np.zeros((4, 1)), -0.5 * np.eye(1), np.zeros(1))
+    with pytest.raises(np.linalg.LinAlgError):  # Quu = 0 two steps back
+        sequential_riccati(*data)
+    assert riccati_scan(*data) is None
+
+
 def test_parallel_backward_pass_matches_the_sequential_one(reference):
     problem, _ = reference
     U = problem.ur + 0.05 * np.random.default_rng(1).normal(size=problem.ur.shape)
