@@ -86,33 +86,25 @@ def costates(A: np.ndarray, lx: np.ndarray, terminal: np.ndarray) -> np.ndarray:
 _ADJUGATE_SIGNS = np.array([[1.0, -1.0], [-1.0, 1.0]])
 
 
-def _inverse_2x2(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Batched inverse of symmetric 2x2 matrices `(..., 2, 2)` in closed form, and the mask of
-    the positive definite ones."""
-    det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
-    with np.errstate(all="ignore"):
-        inverse = S[..., ::-1, ::-1] * _ADJUGATE_SIGNS / det[..., None, None]
-    return inverse, (S[..., 0, 0] > 0.0) & (det > 0.0)
-
-
 def _inverse(S: np.ndarray) -> np.ndarray:
-    """Batched inverse `(..., m, m)` (closed form for 2x2)."""
-    return _inverse_2x2(S)[0] if S.shape[-1] == 2 else np.linalg.inv(S)
+    """Batched inverse `(..., m, m)`; 2x2 in closed form (call under `np.errstate`: singular
+    matrices give inf/nan)."""
+    if S.shape[-1] != 2:
+        return np.linalg.inv(S)
+    det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
+    return S[..., ::-1, ::-1] * (_ADJUGATE_SIGNS / det[..., None, None])
 
 
 def _inverse_spd(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Batched `S^{-1}` of symmetric matrices `(..., m, m)` and the mask of the positive definite ones."""
+    """Batched `S^{-1}` of symmetric matrices `(..., m, m)` and the mask of the positive definite
+    ones (call under `np.errstate`)."""
     if S.shape[-1] == 2:
-        return _inverse_2x2(S)
-    with np.errstate(all="ignore"):
-        eigenvalues = np.linalg.eigvalsh(S)
+        det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
+        return S[..., ::-1, ::-1] * (_ADJUGATE_SIGNS / det[..., None, None]), (S[..., 0, 0] > 0.0) & (det > 0.0)
+    eigenvalues = np.linalg.eigvalsh(S)
     ok = np.all(eigenvalues > 0.0, axis=-1)
     safe = np.where(ok[..., None, None], S, np.eye(S.shape[-1]))
     return np.linalg.inv(safe), ok
-
-
-def _T(M: np.ndarray) -> np.ndarray:
-    return np.swapaxes(M, -1, -2)
 
 
 @dataclass
@@ -164,17 +156,18 @@ def riccati_scan(
     lux_a = np.zeros((total, m, na))
     lux_a[:T, :, :n], lux_a[:T, :, n] = lux, lu
     luu = _pad(luu, total, np.eye(m))
-    luu_inv, ok = _inverse_spd(luu)
+    with np.errstate(all="ignore"):
+        luu_inv, ok = _inverse_spd(luu)
     if not ok.all():
         return None
     gain = luu_inv @ lux_a  # du = w - gain [dx; 1]
     F = A_a - B_a @ gain
-    C = B_a @ luu_inv @ _T(B_a)
-    J = lxx_a - _T(lux_a) @ gain
+    C = B_a @ luu_inv @ B_a.mT
+    J = lxx_a - lux_a.mT @ gain
     shape = (blocks, L)
     A_a, B_a, lxx_a, lux_a, luu = (a.reshape(*shape, *a.shape[1:]) for a in (A_a, B_a, lxx_a, lux_a, luu))
     F, C, J = (a.reshape(*shape, na, na) for a in (F, C, J))
-    Bt = _T(B_a)
+    Bt = B_a.mT
     with np.errstate(all="ignore"):
         # (1) every block's composed map, from its last step back to its first, all blocks at once
         EA = np.broadcast_to(eye_a, (blocks, na, na))
@@ -183,8 +176,8 @@ def riccati_scan(
             BtJ = Bt[:, j] @ EJ
             W = eye_a - B_a[:, j] @ (_inverse(luu[:, j] + BtJ @ B_a[:, j]) @ BtJ)  # (I + C_j EJ)^{-1}
             EAW = EA @ W
-            EC = EAW @ C[:, j] @ _T(EA) + EC
-            EJ = _T(F[:, j]) @ _T(W) @ EJ @ F[:, j] + J[:, j]
+            EC = EAW @ C[:, j] @ EA.mT + EC
+            EJ = F[:, j].mT @ W.mT @ EJ @ F[:, j] + J[:, j]
             EA = EAW @ F[:, j]
         # (2) the cost-to-go at every block end, last block first: P <- J + A'(I + P C)^{-1} P A
         P_end = np.empty((blocks, na, na))
@@ -208,8 +201,8 @@ def riccati_scan(
                 return None
             Qux = lux_a[:, j] + BtP @ A_a[:, j]
             gains[:, j] = K = -Quu_inv @ Qux
-            P = lxx_a[:, j] + _T(A_a[:, j]) @ P @ A_a[:, j] + _T(Qux) @ K
-            P = 0.5 * (P + _T(P))
+            P = lxx_a[:, j] + A_a[:, j].mT @ P @ A_a[:, j] + Qux.mT @ K
+            P = 0.5 * (P + P.mT)
     gains = gains.reshape(total, m, na)[:T]
     return LQSolution(k=gains[:, :, n], K=gains[:, :, :n])
 
