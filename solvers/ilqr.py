@@ -26,6 +26,9 @@ from .lqr import LQRUndefinedError, linearize, per_waypoint_lqr, tvlqr
 from .problem import PARALLEL_MIN_KNOTS, ControllerResult, Plant, TrackingProblem, evaluate_controller, rollout
 from .riccati import BackwardPass, backward_pass
 
+LINE_SEARCHES = ("backtracking", "best")
+INDEFINITE = ("regularize", "gauss_newton")
+
 
 @dataclass(frozen=True)
 class ILQROptions:
@@ -40,7 +43,10 @@ class ILQROptions:
     `backend`: where the recursions run (`get_backend`: `"auto"` picks numba when installed,
     else the parallel-in-time numpy passes on long horizons). `control_limits`
     plans within `|u_i| <= control_limits[i]` (control-limited DDP; numpy backend); the
-    gradient test then uses the projected gradient.
+    gradient test then uses the projected gradient. `indefinite`: where DDP's `Quu` is not
+    positive definite, raise `mu` until it is (`"regularize"`, Tassa's schedule) or take this
+    iteration's Gauss-Newton step (`"gauss_newton"`: one backward pass instead of several; for
+    starts near an optimum, such as the dashboard's warm starts).
     """
 
     tolerance: float = 1e-6
@@ -57,6 +63,12 @@ class ILQROptions:
     backend: str = "auto"  # "numpy", "numba" (optional compiled kernels), "parallel" or "auto" (get_backend)
     line_search: str = "backtracking"  # or "best": of all accepted step sizes, the lowest cost
     control_limits: tuple[float, ...] | None = None  # |u_i| <= limit_i in the plan (box-QP backward pass)
+    indefinite: str = "regularize"  # or "gauss_newton"
+
+    def __post_init__(self):
+        for name, allowed in (("line_search", LINE_SEARCHES), ("indefinite", INDEFINITE)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"ilqr.{name}: unknown {getattr(self, name)!r}; allowed: {', '.join(allowed)}")
 
 
 @dataclass(frozen=True)
@@ -361,6 +373,8 @@ def ilqr(
     while True:
         A, B = linearize(problem, X, U)
         bp = backend.backward(problem, X, U, A, B, mu, options.ddp)
+        if bp is None and options.ddp and options.indefinite == "gauss_newton":
+            bp = backend.backward(problem, X, U, A, B, mu, False)
         while bp is None:  # Quu not positive definite: more careful
             delta = max(options.mu_factor, delta * options.mu_factor)
             mu = max(options.mu_min, mu * delta)

@@ -2,7 +2,7 @@
 
 A recursion over `T` steps costs `T` rounds of small numpy calls when written as a loop, and
 at a few microseconds per call that dominates a solve. Here the horizon is cut into about
-`sqrt(T)` blocks of about `sqrt(T)` steps, and each recursion runs (1) inside every block at
+`sqrt(T)` blocks of about `sqrt(T)` steps each, and each recursion runs (1) inside every block at
 once, from a placeholder start, (2) across the block boundaries, one call per block, and
 (3) inside every block again (or in one batched product) from the true boundary values: about
 `3 sqrt(T)` rounds instead of `T`, each vectorized over the blocks. The results are the
@@ -28,7 +28,9 @@ from .models import Model
 
 
 def _block_length(T: int) -> int:
-    return max(1, math.isqrt(max(T - 1, 0)) + 1)
+    """Steps per block: about `0.6 sqrt(T)` (phases 1 and 3 cost more per step than phase 2
+    per block; measured best between 0.5 and 0.7 sqrt(T))."""
+    return math.isqrt(T // 3) + 1
 
 
 def _pad(array: np.ndarray, total: int, fill: np.ndarray | float) -> np.ndarray:
@@ -56,7 +58,11 @@ def affine_scan(M: np.ndarray, c: np.ndarray, y0: np.ndarray) -> np.ndarray:
     T, n = c.shape
     L = _block_length(T)
     blocks = -(-T // L)
-    maps = _pad(_augmented(M, c), blocks * L, np.eye(n + 1)).reshape(blocks, L, n + 1, n + 1)
+    maps = np.zeros((blocks * L, n + 1, n + 1))  # the padding: identity maps
+    maps[:T, :n, :n], maps[:T, :n, n] = M, c
+    maps[T:, :n, :n] = np.eye(n)
+    maps[:, n, n] = 1.0
+    maps = maps.reshape(blocks, L, n + 1, n + 1)
     # (1) inside every block: the composed maps from the block start to each of its states
     composed = np.empty_like(maps)
     composed[:, 0] = maps[:, 0]
@@ -217,7 +223,7 @@ def closed_loop_scan(
     feedforward: np.ndarray | None = None,
     guess: np.ndarray | None = None,
     max_iterations: int = 20,
-    tolerance: float = 1e-11,
+    tolerance: float = 1e-13,
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """The model's rollout under `u_k = plan_controls[k] + feedforward[k] + gains[k] (x_k - plan_states[k])`
     from `x0`, by Newton's method on the whole trajectory; None if it has not converged.
@@ -225,27 +231,26 @@ def closed_loop_scan(
     `plan_states: (N, n)`, `plan_controls: (N-1, m)`, `gains: (N-1, m, n)`, `feedforward:
     (N-1, m)` (default zero). Start: `guess: (N, n)` (default the plan); each iteration
     linearizes the closed loop `g_k(x) = f(x, u_k(x))` along the current trajectory and solves
-    the linear recursion for the correction with `affine_scan`; it stops when the largest
-    correction is below `tolerance` times the state scale (quadratic convergence: the next
-    would be at round-off). Open loop (zero gains) these models are triangular — heading from
-    the turn rates, then positions from the heading — so Newton is exact after 2-3 iterations
-    from any start; closed loops converge from a nearby start (an LQR closed loop from the
-    reference: 6 iterations), and can diverge from a far one (then None).
+    the linear recursion for the correction with `affine_scan`; it stops when every step's
+    defect `|x_{k+1} - g_k(x_k)|` is below `tolerance` times the state scale (round-off; the
+    convergence is quadratic). Open loop (zero gains) these models are triangular (heading
+    from the turn rates, then positions from the heading), so Newton is exact after 2-3
+    iterations from any start; closed loops converge from a nearby start (an LQR closed loop
+    from the reference: 6 iterations) and can diverge from a far one (then None).
     Returns the states `(N, n)` and the applied controls `(N-1, m)`.
     """
     X = np.array(plan_states if guess is None else guess, dtype=float)
+    X[0] = x0
     base = plan_controls if feedforward is None else plan_controls + feedforward
     scale = 1.0 + np.abs(X).max()
     with np.errstate(all="ignore"):
-        for _ in range(max_iterations):
-            U = base + np.einsum("kij,kj->ki", gains, X[:-1] - plan_states[:-1])
-            A, B = model.jacobians(X[:-1], U, dt)
+        for _ in range(max_iterations + 1):
+            U = base + (gains @ (X[:-1] - plan_states[:-1])[:, :, None])[:, :, 0]
             defects = model.step(X[:-1], U, dt) - X[1:]
-            correction = affine_scan(A + B @ gains, defects, x0 - X[0])
-            X = X + correction
-            if not np.all(np.isfinite(X)):
+            if not np.all(np.isfinite(defects)):
                 return None
-            if np.abs(correction).max() <= tolerance * scale:
-                U = base + np.einsum("kij,kj->ki", gains, X[:-1] - plan_states[:-1])
+            if np.abs(defects).max() <= tolerance * scale:
                 return X, U
+            A, B = model.jacobians(X[:-1], U, dt)
+            X = X + affine_scan(A + B @ gains, defects, np.zeros_like(x0))
     return None
