@@ -13,6 +13,7 @@ scene. Latency = time from the change callback to the end of the scene update (s
 from __future__ import annotations
 
 import argparse
+import contextlib
 import statistics
 import sys
 import time
@@ -33,7 +34,8 @@ def measure(waypoints: int, changes: int, core: bool = False) -> dict[str, float
 
     available = solvers.fast.AVAILABLE
     solvers.fast.AVAILABLE = available and not core
-    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    with contextlib.redirect_stdout(sys.stderr):  # viser's banner: keep stdout for the table
+        server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
         start = time.perf_counter()
         dash = Dashboard(server, Config({"path.waypoints": waypoints}))
@@ -58,7 +60,8 @@ def measure(waypoints: int, changes: int, core: bool = False) -> dict[str, float
             "iterations": statistics.mean(iterations),
         }
     finally:
-        server.stop()
+        with contextlib.redirect_stdout(sys.stderr):
+            server.stop()
         solvers.fast.AVAILABLE = available
 
 
