@@ -6,7 +6,7 @@ This is the one place where paths and solvers meet; the CLI and the dashboard bo
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -193,12 +193,7 @@ def solve(scenario: Scenario, warm_start: np.ndarray | None = None, callback: Ca
             warm_start, init_note = lqr.controls, "lqr (better than the warm start)"
     else:
         warm_start = None
-    options = ilqr_options(config)
-    if warm_start is not None:
-        # near an optimum a Gauss-Newton step where DDP's Quu is indefinite costs one backward
-        # pass; raising mu until it is definite costs several (same optima: benchmarks/latency.py)
-        options = replace(options, indefinite="gauss_newton")
-    result = ilqr(problem, U_init=warm_start, options=options, callback=callback, lqr=lqr)
+    result = ilqr(problem, U_init=warm_start, options=ilqr_options(config), callback=callback, lqr=lqr)
     if warm_start is not None:
         result.info["init"] = init_note or "warm start"
     if on_plant:

@@ -27,7 +27,6 @@ from .problem import PARALLEL_MIN_KNOTS, ControllerResult, Plant, TrackingProble
 from .riccati import BackwardPass, backward_pass
 
 LINE_SEARCHES = ("backtracking", "best")
-INDEFINITE = ("regularize", "gauss_newton")
 
 
 @dataclass(frozen=True)
@@ -43,10 +42,7 @@ class ILQROptions:
     `backend`: where the recursions run (`get_backend`: `"auto"` picks numba when installed,
     else the parallel-in-time numpy passes on long horizons). `control_limits`
     plans within `|u_i| <= control_limits[i]` (control-limited DDP; numpy backend); the
-    gradient test then uses the projected gradient. `indefinite`: where DDP's `Quu` is not
-    positive definite, raise `mu` until it is (`"regularize"`, Tassa's schedule) or take this
-    iteration's Gauss-Newton step (`"gauss_newton"`: one backward pass instead of several; for
-    starts near an optimum, such as the dashboard's warm starts).
+    gradient test then uses the projected gradient.
     """
 
     tolerance: float = 1e-6
@@ -63,12 +59,10 @@ class ILQROptions:
     backend: str = "auto"  # "numpy", "numba" (optional compiled kernels), "parallel" or "auto" (get_backend)
     line_search: str = "backtracking"  # or "best": of all accepted step sizes, the lowest cost
     control_limits: tuple[float, ...] | None = None  # |u_i| <= limit_i in the plan (box-QP backward pass)
-    indefinite: str = "regularize"  # or "gauss_newton"
 
     def __post_init__(self):
-        for name, allowed in (("line_search", LINE_SEARCHES), ("indefinite", INDEFINITE)):
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"ilqr.{name}: unknown {getattr(self, name)!r}; allowed: {', '.join(allowed)}")
+        if self.line_search not in LINE_SEARCHES:
+            raise ValueError(f"ilqr.line_search: unknown {self.line_search!r}; allowed: {', '.join(LINE_SEARCHES)}")
 
 
 @dataclass(frozen=True)
@@ -237,8 +231,14 @@ class ParallelBackend:
 
     def __init__(self):
         self.open_loop_steps = 0
+        self._expansion: tuple = (None, None)  # ((X, U, A, ddp), LQ data): reused while mu is raised
 
-    def backward(self, problem, X, U, A, B, mu, ddp):
+    def _lq_data(self, problem, X, U, A, B, ddp):
+        """The subproblem's data at `(X, U)`: costs `lx, lu`, Hessians `lxx, lux, luu`, the adjoint gradient."""
+        key = (X, U, A, ddp)  # the arrays themselves (kept alive, so identity is a safe test)
+        cached_key, cached = self._expansion
+        if cached_key is not None and all(a is b for a, b in zip(cached_key, key, strict=True)):
+            return cached
         T, n, m = B.shape
         dX, dU = X - problem.r, U - problem.ur
         lx, lu = dX[:-1] @ problem.Q, dU @ problem.R
@@ -252,7 +252,14 @@ class ParallelBackend:
             lxx = lxx + np.einsum("ki,kijl->kjl", lam[1:], fxx)
             lux = np.einsum("ki,kijl->klj", lam[1:], fxu)
             luu = luu + np.einsum("ki,kijl->kjl", lam[1:], fuu)
-        lq = scan.riccati_scan(A, B, lxx, lux, luu + mu * np.eye(m), lx, lu, problem.Qf, problem.Qf @ dX[-1])
+        data = (lx, lu, lxx, lux, luu, gradient, problem.Qf @ dX[-1])
+        self._expansion = (key, data)
+        return data
+
+    def backward(self, problem, X, U, A, B, mu, ddp):
+        n, m = B.shape[1:]
+        lx, lu, lxx, lux, luu, gradient, pf = self._lq_data(problem, X, U, A, B, ddp)
+        lq = scan.riccati_scan(A, B, lxx, lux, luu + mu * np.eye(m), lx, lu, problem.Qf, pf)
         if lq is None:
             return None
         step_X = scan.affine_scan(A + B @ lq.K, np.einsum("kij,kj->ki", B, lq.k), np.zeros(n))
@@ -373,8 +380,6 @@ def ilqr(
     while True:
         A, B = linearize(problem, X, U)
         bp = backend.backward(problem, X, U, A, B, mu, options.ddp)
-        if bp is None and options.ddp and options.indefinite == "gauss_newton":
-            bp = backend.backward(problem, X, U, A, B, mu, False)
         while bp is None:  # Quu not positive definite: more careful
             delta = max(options.mu_factor, delta * options.mu_factor)
             mu = max(options.mu_min, mu * delta)

@@ -191,6 +191,9 @@ def riccati_scan(
         P[:n, :n], P[:n, n], P[n, :n] = Pf, pf, pf
         for b in range(blocks - 1, -1, -1):
             P_end[b] = P
+            BtP = Bt[b, -1] @ P  # the block's last Quu: a cheap early test before (3)
+            if not _inverse_spd(luu[b, -1] + BtP @ B_a[b, -1])[1]:
+                return None
             try:
                 P = EJ[b] + EA[b].T @ np.linalg.solve(eye_a + P @ EC[b], P @ EA[b])
             except np.linalg.LinAlgError:  # singular only where the problem is not convex

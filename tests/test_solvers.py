@@ -157,29 +157,9 @@ def test_warm_start_from_the_optimum_needs_no_iterations():
     assert again.cost == pytest.approx(first.cost, rel=1e-14)
 
 
-def test_gauss_newton_where_ddp_is_indefinite_reaches_the_same_optimum():
-    # crocoddyl's regulation problem: DDP's early Hessians are indefinite
-    problem = TrackingProblem(
-        get_model("unicycle3"),
-        0.1,
-        np.zeros((101, 3)),
-        np.zeros((100, 2)),
-        100 * np.eye(3),
-        np.eye(2),
-        100 * np.eye(3),
-        np.array([-1.0, -1.0, 1.0]),
-    )
-    results, first_mu = {}, {}
-    for mode in ("regularize", "gauss_newton"):
-        mus = []
-        options = replace(TIGHT[True], indefinite=mode)
-        results[mode] = ilqr(problem, options=options, callback=lambda info, mus=mus: mus.append(info.mu))
-        first_mu[mode] = mus[0]
-        assert results[mode].status == "converged"
-    assert first_mu["regularize"] > 0.0 and first_mu["gauss_newton"] == 0.0  # no regularization search
-    assert results["gauss_newton"].cost == pytest.approx(results["regularize"].cost, rel=1e-12)
-    with pytest.raises(ValueError, match="ilqr.indefinite"):
-        ILQROptions(indefinite="ignore")
+def test_unknown_line_search_is_refused():
+    with pytest.raises(ValueError, match="ilqr.line_search"):
+        ILQROptions(line_search="exact")
 
 
 def test_max_iterations_status():
