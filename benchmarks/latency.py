@@ -1,11 +1,12 @@
 """Slider change -> scene update latency of the dashboard, measured on the server.
 
 For each waypoint count: build the dashboard on a local viser server (port 0, no browser),
-then change a Q weight back and forth; each change waits until the new solution is on the
-scene. Latency = time from the change callback to the end of the scene update (server-side
+then move sliders: each in turn up by half (x1.5) and back, `--changes` in all (default: the
+x weight only, as in earlier tables); each change waits until the new solution is on the scene. Latency = time from the change callback to the end of the scene update (server-side
 `time.perf_counter` stamps). Prints a table; ratios are against the first row.
 
     python benchmarks/latency.py [--changes 15] [--waypoints 100 500 2000] [--core]
+                                 [--sliders cost.Q.x cost.Q.theta cost.R.v ...]
 
 `--core` runs without the optional numba kernels even when installed (the core install).
 """
@@ -26,9 +27,12 @@ import viser  # noqa: E402
 
 from app.config import Config  # noqa: E402
 from app.dashboard import Dashboard  # noqa: E402
+from app.params import PARAMS  # noqa: E402
 
 
-def measure(waypoints: int, changes: int, core: bool = False) -> dict[str, float]:
+def measure(
+    waypoints: int, changes: int, core: bool = False, sliders: tuple[str, ...] = ("cost.Q.x",)
+) -> dict[str, float]:
     """Latencies of `changes` slider changes at `waypoints`; `core`: without the numba kernels."""
     import solvers.fast
 
@@ -41,11 +45,12 @@ def measure(waypoints: int, changes: int, core: bool = False) -> dict[str, float
         dash = Dashboard(server, Config({"path.waypoints": waypoints}))
         assert dash.wait_idle(600), "first solve did not finish"
         cold = time.perf_counter() - start
-        control = dash.controls["cost.Q.x"].main
         iterations = []
         for i in range(changes):
             published = dash.published
-            control.value = 10.0 * (1.5 if i % 2 == 0 else 1.0) + 0.01 * i
+            name = sliders[(i // 2) % len(sliders)]
+            up = 1.5 if i % 2 == 0 else 1.0
+            dash.controls[name].main.value = PARAMS[name].default * up * (1.0 + 1e-3 * i)  # each value new
             assert dash.wait_idle(600)
             assert dash.published == published + 1, dash.status.content
             iterations.append(dash.solution.ilqr.iterations)
@@ -70,16 +75,17 @@ def main() -> None:
     parser.add_argument("--changes", type=int, default=15)
     parser.add_argument("--waypoints", type=int, nargs="+", default=[100, 500, 2000])
     parser.add_argument("--core", action="store_true", help="numpy only, as with the core install")
+    parser.add_argument("--sliders", nargs="+", default=["cost.Q.x"], help="the settings moved, in turn")
     args = parser.parse_args()
     import solvers.fast
 
     if solvers.fast.AVAILABLE and not args.core:
         solvers.fast.preload()  # as `tracktune serve` does: steady state of a long-running server
     backend = "numba" if solvers.fast.AVAILABLE and not args.core else "numpy (core install: parallel passes)"
-    rows = [(n, measure(n, args.changes, core=args.core)) for n in args.waypoints]
+    rows = [(n, measure(n, args.changes, args.core, tuple(args.sliders))) for n in args.waypoints]
     base = rows[0][1]["median_ms"]
     print(
-        f"\nslider change -> scene updated (server-side), {args.changes} changes of cost.Q.x each, "
+        f"\nslider change -> scene updated (server-side), {args.changes} changes of {', '.join(args.sliders)}, "
         f"iLQR backend: {backend}"
     )
     ratio = "x N=" + str(rows[0][0])
