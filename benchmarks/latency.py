@@ -2,7 +2,8 @@
 
 For each waypoint count: build the dashboard on a local viser server (port 0, no browser),
 then move sliders: each in turn up by half (x1.5) and back, `--changes` in all (default: the
-x weight only, as in earlier tables); each change waits until the new solution is on the scene. Latency = time from the change callback to the end of the scene update (server-side
+x weight only, as in earlier tables); each change waits until the new solution is on the
+scene. Latency = time from the change callback to the end of the scene update (server-side
 `time.perf_counter` stamps). Prints a table; ratios are against the first row.
 
     python benchmarks/latency.py [--changes 15] [--waypoints 100 500 2000] [--core]

@@ -42,7 +42,9 @@ class ILQROptions:
     `backend`: where the recursions run (`get_backend`: `"auto"` picks numba when installed,
     else the parallel-in-time numpy passes on long horizons). `control_limits`
     plans within `|u_i| <= control_limits[i]` (control-limited DDP; numpy backend); the
-    gradient test then uses the projected gradient.
+    gradient test then uses the projected gradient. `gauss_newton_retry`: where no step size is
+    accepted for DDP's step (its second-order model is poor there), the iteration first tries the
+    Gauss-Newton step before raising `mu`.
     """
 
     tolerance: float = 1e-6
@@ -59,6 +61,7 @@ class ILQROptions:
     backend: str = "auto"  # "numpy", "numba" (optional compiled kernels), "parallel" or "auto" (get_backend)
     line_search: str = "backtracking"  # or "best": of all accepted step sizes, the lowest cost
     control_limits: tuple[float, ...] | None = None  # |u_i| <= limit_i in the plan (box-QP backward pass)
+    gauss_newton_retry: bool = True  # with ddp: a step rejected at every size is retried as Gauss-Newton's
 
     def __post_init__(self):
         if self.line_search not in LINE_SEARCHES:
@@ -376,7 +379,7 @@ def ilqr(
     mu, delta = options.mu_init, 1.0
     history = [J]
     status, reason, gradient_norm = "max_iterations", "reached max_iterations", np.inf
-    iterations = 0
+    iterations = retries = 0
     while True:
         A, B = linearize(problem, X, U)
         bp = backend.backward(problem, X, U, A, B, mu, options.ddp)
@@ -399,9 +402,15 @@ def ilqr(
         if iterations >= options.max_iterations:
             break
         iterations += 1
-        index, X_new, U_new, reduction = backend.line_search(
-            problem, X, U, bp, alphas, options.armijo, options.line_search == "best"
-        )
+        best = options.line_search == "best"
+        index, X_new, U_new, reduction = backend.line_search(problem, X, U, bp, alphas, options.armijo, best)
+        if index is None and options.ddp and options.gauss_newton_retry:
+            # no step size works for DDP's step (its model is off here): try Gauss-Newton's before raising mu
+            bp_gn = backend.backward(problem, X, U, A, B, mu, False)
+            retries += 1
+            if bp_gn is not None:
+                index, X_new, U_new, reduction = backend.line_search(problem, X, U, bp_gn, alphas, options.armijo, best)
+                bp = bp_gn if index is not None else bp
         step_size = 0.0
         expected_full = -(bp.dV[0] + bp.dV[1])
         if index is not None:
@@ -455,6 +464,7 @@ def ilqr(
             "reason": reason,
             "ddp": options.ddp,
             "backend": backend.name,
+            "gauss_newton_retries": retries,
             **({"open_loop_steps": backend.open_loop_steps} if isinstance(backend, ParallelBackend) else {}),
         },
     )

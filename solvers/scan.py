@@ -239,21 +239,27 @@ def closed_loop_scan(
     convergence is quadratic). Open loop (zero gains) these models are triangular (heading
     from the turn rates, then positions from the heading), so Newton is exact after 2-3
     iterations from any start; closed loops converge from a nearby start (an LQR closed loop
-    from the reference: 6 iterations) and can diverge from a far one (then None).
+    from the reference: 6 iterations) and can diverge from a far one (then None, as soon as the
+    defects have grown twice in a row).
     Returns the states `(N, n)` and the applied controls `(N-1, m)`.
     """
     X = np.array(plan_states if guess is None else guess, dtype=float)
     X[0] = x0
     base = plan_controls if feedforward is None else plan_controls + feedforward
     scale = 1.0 + np.abs(X).max()
+    largest, growing = np.inf, 0
     with np.errstate(all="ignore"):
         for _ in range(max_iterations + 1):
             U = base + (gains @ (X[:-1] - plan_states[:-1])[:, :, None])[:, :, 0]
             defects = model.step(X[:-1], U, dt) - X[1:]
-            if not np.all(np.isfinite(defects)):
+            previous, largest = largest, np.abs(defects).max()
+            if not np.isfinite(largest):
                 return None
-            if np.abs(defects).max() <= tolerance * scale:
+            if largest <= tolerance * scale:
                 return X, U
+            growing = growing + 1 if largest > previous else 0
+            if growing == 2:  # Newton diverging
+                return None
             A, B = model.jacobians(X[:-1], U, dt)
             X = X + affine_scan(A + B @ gains, defects, np.zeros_like(x0))
     return None

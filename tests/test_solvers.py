@@ -157,6 +157,27 @@ def test_warm_start_from_the_optimum_needs_no_iterations():
     assert again.cost == pytest.approx(first.cost, rel=1e-14)
 
 
+def test_rejected_ddp_step_is_retried_as_gauss_newton():
+    # crocoddyl's regulation problem from rest: DDP's early second-order models are poor
+    problem = TrackingProblem(
+        get_model("unicycle3"),
+        0.1,
+        np.zeros((101, 3)),
+        np.zeros((100, 2)),
+        100 * np.eye(3),
+        np.eye(2),
+        100 * np.eye(3),
+        np.array([-1.0, -1.0, 1.0]),
+    )
+    options = replace(TIGHT[True], backend="numpy")
+    retried = ilqr(problem, options=options)
+    plain = ilqr(problem, options=replace(options, gauss_newton_retry=False))
+    assert retried.info["gauss_newton_retries"] >= 1 and plain.info["gauss_newton_retries"] == 0
+    assert retried.status == plain.status == "converged"
+    assert retried.cost == pytest.approx(plain.cost, rel=1e-12)
+    assert np.all(np.diff(retried.cost_history) <= 0.0)
+
+
 def test_unknown_line_search_is_refused():
     with pytest.raises(ValueError, match="ilqr.line_search"):
         ILQROptions(line_search="exact")
