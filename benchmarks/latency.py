@@ -71,6 +71,18 @@ def measure(
         solvers.fast.AVAILABLE = available
 
 
+def machine_reference_ms() -> float:
+    """A fixed numpy workload (best of 20), to tell a slow run from a slow machine: shared
+    machines drift by 1.5x and more within an hour."""
+    batch = np.eye(7) * 3.0 + np.random.default_rng(0).random((2000, 7, 7))
+    times = []
+    for _ in range(20):
+        start = time.perf_counter()
+        np.linalg.inv(batch)
+        times.append(time.perf_counter() - start)
+    return 1e3 * min(times)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--changes", type=int, default=15)
@@ -83,11 +95,14 @@ def main() -> None:
     if solvers.fast.AVAILABLE and not args.core:
         solvers.fast.preload()  # as `tracktune serve` does: steady state of a long-running server
     backend = "numba" if solvers.fast.AVAILABLE and not args.core else "numpy (core install: parallel passes)"
+    speed_before = machine_reference_ms()
     rows = [(n, measure(n, args.changes, args.core, tuple(args.sliders))) for n in args.waypoints]
+    speed_after = machine_reference_ms()
     base = rows[0][1]["median_ms"]
     print(
         f"\nslider change -> scene updated (server-side), {args.changes} changes of {', '.join(args.sliders)}, "
-        f"iLQR backend: {backend}"
+        f"iLQR backend: {backend}\nmachine reference (batched inverse of 2000 7x7 matrices): "
+        f"{speed_before:.2f} ms before, {speed_after:.2f} ms after (2.2 ms on this 2-core machine when quiet)"
     )
     ratio = "x N=" + str(rows[0][0])
     print(f"{'waypoints':>9}  {'first solve ms':>14}  {'median ms':>9}  {'p95 ms':>8}  {'iLQR its':>8}  {ratio:>8}")
