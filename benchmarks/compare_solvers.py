@@ -21,6 +21,7 @@ are ratios to the baseline measured in the same run (below 1 is faster).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import statistics
 import sys
 import time
@@ -77,10 +78,24 @@ def timed(run, repeat: int):
     return statistics.median(times), out
 
 
+@contextlib.contextmanager
+def without_numba():
+    """As in the core install: no compiled kernels anywhere (rollouts included)."""
+    available, fast.AVAILABLE = fast.AVAILABLE, False
+    try:
+        yield
+    finally:
+        fast.AVAILABLE = available
+
+
 def timed_ilqr(problem: TrackingProblem, repeat: int, **options):
-    """Median time and result of iLQR from the nominal controls to max |dJ/dU| <= 1e-6."""
+    """Median time and result of iLQR from the nominal controls to max |dJ/dU| <= 1e-6; the
+    numpy backends run without numba (core install)."""
     o = ILQROptions(tolerance=0.0, gradient_tolerance=1e-6, max_iterations=3000, init="nominal", **options)
-    return timed(lambda: ilqr(problem, options=o), repeat)
+    if o.backend == "numba":
+        return timed(lambda: ilqr(problem, options=o), repeat)
+    with without_numba():
+        return timed(lambda: ilqr(problem, options=o), repeat)
 
 
 def optimum(J: float, J_baseline: float) -> str:

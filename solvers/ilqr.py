@@ -277,7 +277,8 @@ class ParallelBackend:
         return BackwardPass(lq.k, lq.K, dV, gradient, step=(step_X, step_U))
 
     def line_search(self, problem, X, U, bp, alphas, armijo, best):
-        """Rollouts of `U + alpha dU`, largest step size first (all of them with `best`)."""
+        """Closed-loop rollouts by Newton (open loop where that diverges), largest step size first
+        (all of them with `best`)."""
         step_X, step_U = bp.step
         T, n, m = step_U.shape[0], X.shape[1], U.shape[1]
         zero_gains = np.zeros((T, m, n))
@@ -389,8 +390,9 @@ def ilqr(
             if mu > options.mu_max:
                 break
             bp = backend.backward(problem, X, U, A, B, mu, options.ddp)
+        ddp_step = options.ddp
         if bp is None and options.ddp:  # DDP's Hessian stayed indefinite: a Gauss-Newton step is always defined
-            mu, delta = options.mu_min, 1.0
+            mu, delta, ddp_step = options.mu_min, 1.0, False
             bp = backend.backward(problem, X, U, A, B, mu, False)
         if bp is None:
             status, reason = "failed", f"regularization exceeded mu_max={options.mu_max:g} (Quu not positive definite)"
@@ -404,7 +406,7 @@ def ilqr(
         iterations += 1
         best = options.line_search == "best"
         index, X_new, U_new, reduction = backend.line_search(problem, X, U, bp, alphas, options.armijo, best)
-        if index is None and options.ddp and options.gauss_newton_retry:
+        if index is None and ddp_step and options.gauss_newton_retry:
             # no step size works for DDP's step (its model is off here): try Gauss-Newton's before raising mu
             bp_gn = backend.backward(problem, X, U, A, B, mu, False)
             retries += 1

@@ -16,6 +16,7 @@ import numpy as np
 
 from . import fast
 from .models import Model
+from .scan import closed_loop_scan
 
 Plant = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """A plant maps the state `(n,)` and the applied control `(m,)` to the next state `(n,)`."""
@@ -158,8 +159,6 @@ def rollout(problem: TrackingProblem, U: np.ndarray, x0: np.ndarray | None = Non
         )
         return X
     if parallel_wanted(T + 1):
-        from .scan import closed_loop_scan
-
         guess = np.broadcast_to(start, (T + 1, n))  # a constant guess converges on these models (tests)
         rolled = closed_loop_scan(problem.model, problem.dt, start, guess, U, np.zeros((T, m, n)))
         if rolled is not None:
@@ -214,8 +213,6 @@ def closed_loop(
         )
         return X, U
     if plant is None and parallel_wanted(N):
-        from .scan import closed_loop_scan
-
         rolled = closed_loop_scan(problem.model, problem.dt, problem.x0, plan_states, plan_controls, gains)
         if rolled is not None:
             return rolled
