@@ -92,23 +92,25 @@ def costates(A: np.ndarray, lx: np.ndarray, terminal: np.ndarray) -> np.ndarray:
 _ADJUGATE_SIGNS = np.array([[1.0, -1.0], [-1.0, 1.0]])
 
 
-def _inverse(S: np.ndarray) -> np.ndarray:
-    """Batched inverse `(..., m, m)`; 2x2 in closed form (call under `np.errstate`: singular
-    matrices give inf/nan)."""
-    if S.shape[-1] != 2:
-        return np.linalg.inv(S)
+def _inverse_2x2(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Batched inverse of 2x2 matrices `(..., 2, 2)` in closed form, and their determinants
+    (call under `np.errstate`: singular matrices give inf/nan)."""
     det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
-    return S[..., ::-1, ::-1] * (_ADJUGATE_SIGNS / det[..., None, None])
+    return S[..., ::-1, ::-1] * (_ADJUGATE_SIGNS / det[..., None, None]), det
+
+
+def _inverse(S: np.ndarray) -> np.ndarray:
+    """Batched inverse `(..., m, m)` (2x2 in closed form)."""
+    return _inverse_2x2(S)[0] if S.shape[-1] == 2 else np.linalg.inv(S)
 
 
 def _inverse_spd(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Batched `S^{-1}` of symmetric matrices `(..., m, m)` and the mask of the positive definite
     ones (call under `np.errstate`)."""
     if S.shape[-1] == 2:
-        det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
-        return S[..., ::-1, ::-1] * (_ADJUGATE_SIGNS / det[..., None, None]), (S[..., 0, 0] > 0.0) & (det > 0.0)
-    eigenvalues = np.linalg.eigvalsh(S)
-    ok = np.all(eigenvalues > 0.0, axis=-1)
+        inverse, det = _inverse_2x2(S)
+        return inverse, (S[..., 0, 0] > 0.0) & (det > 0.0)
+    ok = np.all(np.linalg.eigvalsh(S) > 0.0, axis=-1)
     safe = np.where(ok[..., None, None], S, np.eye(S.shape[-1]))
     return np.linalg.inv(safe), ok
 
