@@ -200,3 +200,32 @@ def test_mpc_option_adds_its_rollout_to_the_scene_and_table(dashboard):
     d.controls["mpc.enabled"].main.value = False
     assert d.wait_idle(60)
     assert not d.scene.rollouts["mpc"].visible
+
+
+def test_core_install_dashboard_solves_with_the_parallel_passes(monkeypatch):
+    """Without numba (the core install) a 300-waypoint dashboard re-solves through the parallel
+    backend and shows the optimum the sequential numpy backend finds from the same start."""
+    import viser
+
+    import solvers.fast
+    from app.dashboard import Dashboard
+    from solvers import ILQROptions, cost_gradient, ilqr
+
+    monkeypatch.setattr(solvers.fast, "AVAILABLE", False)
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    dash = Dashboard(server, Config({"path.waypoints": 300, "ilqr.tolerance": 1e-12}))
+    try:
+        assert dash.wait_idle(120) and dash.published == 1
+        warm = dash.solution.ilqr.plan_controls
+        dash.controls["cost.Q.theta"].main.value = 3.0
+        assert dash.wait_idle(120) and dash.published == 2
+        shown = dash.solution.ilqr
+        assert shown.info["backend"] == "parallel" and shown.status == "converged"
+        problem = dash.solution.scenario.problem
+        sequential = ilqr(problem, U_init=warm, options=ILQROptions(ddp=True, backend="numpy", tolerance=1e-12))
+        assert shown.cost == pytest.approx(sequential.cost, rel=1e-9)
+        assert np.abs(cost_gradient(problem, shown.plan_controls)).max() < 1e-6
+        scene_matches(dash)
+    finally:
+        dash.close()
+        server.stop()
