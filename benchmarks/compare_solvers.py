@@ -233,11 +233,12 @@ def main() -> None:
             case = f"track {model_name} N={N}, |v| <= {limits[0]:.3g}, |omega| <= {limits[1]:.3g}"
             t_ipopt, (J_ipopt, it_ipopt) = timed(ipopt_solver(problem, limits), args.repeat)
             row(case, "CasADi+IPOPT, bounds (baseline)", t_ipopt, J_ipopt, it_ipopt, None)
-            for ddp in (True, False):
-                seconds, result = timed_ilqr(problem, max(1, args.repeat // 2), ddp=ddp, control_limits=tuple(limits))
+            for backend, ddp in [(b, d) for b in backends if b != "parallel" for d in (True, False)]:
+                repeat = args.repeat if backend == "numba" else 1  # numpy: seconds per run
+                seconds, result = timed_ilqr(problem, repeat, ddp=ddp, backend=backend, control_limits=tuple(limits))
                 row(
                     case,
-                    f"tracktune box-{'DDP' if ddp else 'iLQR'} (numpy)",
+                    f"tracktune box-{'DDP' if ddp else 'iLQR'} ({backend})",
                     seconds,
                     result.cost,
                     result.iterations,

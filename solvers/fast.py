@@ -35,6 +35,8 @@ def kernels() -> SimpleNamespace:
         import numba
 
         jit = numba.njit(cache=True)
+        global _clamp_step
+        _clamp_step = jit(_clamp_step_py)  # called from `_backward`: compiled first
         _kernels = SimpleNamespace(backward=jit(_backward), rollout=jit(_rollout), cost_change=jit(_cost_change))
     return _kernels
 
@@ -74,10 +76,12 @@ def compiled_step(model):
     return _steps[model.name]
 
 
-def _backward(A, B, dX, dU, Q, R, Qf, mu, fxx, fxu, fuu, ddp, k_ff, K_fb, gradient):
+def _backward(A, B, dX, dU, Q, R, Qf, mu, fxx, fxu, fuu, ddp, U, limits, k_ff, K_fb, gradient):
     """Fill `k_ff (N-1, m)`, `K_fb (N-1, m, n)`, `gradient (N-1, m)`; return (ok, dV1, dV2).
 
-    `fxx, fxu, fuu` (as `Model.hessians`) add the DDP terms when `ddp`."""
+    `fxx, fxu, fuu` (as `Model.hessians`) add the DDP terms when `ddp`. Finite `limits (m,)`
+    bound the controls `U (N-1, m)` + step (two controls): `k` solves the 2x2 box QP as
+    `riccati._box_qp_2` does, and the clamped controls get no feedback."""
     T, n, m = B.shape
     nz = n + m
     Vx = Qf @ dX[T]
@@ -178,6 +182,8 @@ def _backward(A, B, dX, dU, Q, R, Qf, mu, fxx, fxu, fuu, ddp, k_ff, K_fb, gradie
                 for j in range(m):
                     s += Quu_inv[i, j] * H[n + j, c]
                 K_fb[t, i, c] = -s
+        if m == 2 and (np.isfinite(limits[0]) or np.isfinite(limits[1])):
+            _clamp_step(Quu, g[n:], H[n:, :n], -limits - U[t], limits - U[t], k_ff[t], K_fb[t])
         # Vx = Qx + K' Quu k + K' Qu + Qux' k;  Vxx = Qxx + K' Quu K + K' Qux + Qux' K  (Quu unregularized)
         for i in range(n):
             s = g[i]
@@ -206,8 +212,36 @@ def _backward(A, B, dX, dU, Q, R, Qf, mu, fxx, fxu, fuu, ddp, k_ff, K_fb, gradie
     return True, dV1, dV2
 
 
-def _rollout(step, x0, X, U, k_ff, K_fb, alpha, dt, X_new, U_new):
-    """Closed-loop rollout `u = U + alpha k + K (x - X)`; False if it left the finite numbers."""
+def _clamp_step_py(Quu, Qu, Qux, lower, upper, k, K):
+    """The box-QP step of two controls, in place: `k` the minimizer of `1/2 k'Quu k + Qu'k` on
+    `lower <= k <= upper` (as `riccati._box_qp_2`), `K` zero in the rows of clamped controls."""
+    if lower[0] <= k[0] <= upper[0] and lower[1] <= k[1] <= upper[1]:
+        return  # the unconstrained step is feasible
+    a, b, d = Quu[0, 0], Quu[0, 1], Quu[1, 1]
+    best_value, best_i, best_bound, best_xj = np.inf, -1, 0.0, 0.0
+    for i in range(2):
+        j = 1 - i
+        hii, hjj, gi, gj = (a, d, Qu[0], Qu[1]) if i == 0 else (d, a, Qu[1], Qu[0])
+        for bound in (lower[i], upper[i]):
+            if not np.isfinite(bound):
+                continue
+            xj = min(max(-(gj + b * bound) / hjj, lower[j]), upper[j])
+            value = 0.5 * (hii * bound * bound + 2 * b * bound * xj + hjj * xj * xj) + gi * bound + gj * xj
+            if value < best_value:
+                best_value, best_i, best_bound, best_xj = value, i, bound, xj
+    i, j = best_i, 1 - best_i
+    k[i], k[j] = best_bound, best_xj
+    for c in range(K.shape[1]):
+        K[i, c] = 0.0
+        K[j, c] = -Qux[j, c] / Quu[j, j] if lower[j] < best_xj < upper[j] else 0.0
+
+
+_clamp_step = _clamp_step_py  # replaced by its compiled form in `kernels`
+
+
+def _rollout(step, x0, X, U, k_ff, K_fb, alpha, dt, limits, X_new, U_new):
+    """Closed-loop rollout `u = clip(U + alpha k + K (x - X), -limits, limits)`; False if it left
+    the finite numbers."""
     T, m = U.shape
     n = x0.shape[0]
     x = x0.copy()
@@ -220,8 +254,8 @@ def _rollout(step, x0, X, U, k_ff, K_fb, alpha, dt, X_new, U_new):
             s = U[t, a] + alpha * k_ff[t, a]
             for j in range(n):
                 s += K_fb[t, a, j] * (x[j] - X[t, j])
-            u[a] = s
-            U_new[t, a] = s
+            u[a] = min(max(s, -limits[a]), limits[a])
+            U_new[t, a] = u[a]
         step(x, u, dt, nxt)
         for i in range(n):
             if not np.isfinite(nxt[i]):

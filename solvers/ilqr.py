@@ -41,7 +41,7 @@ class ILQROptions:
     the largest such (`"backtracking"`), or the one that reduces the cost most (`"best"`).
     `backend`: where the recursions run (`get_backend`: `"auto"` picks numba when installed,
     else the parallel-in-time numpy passes on long horizons). `control_limits`
-    plans within `|u_i| <= control_limits[i]` (control-limited DDP; numpy backend); the
+    plans within `|u_i| <= control_limits[i]` (control-limited DDP; numba or numpy backend); the
     gradient test then uses the projected gradient. `gauss_newton_retry`: where no step size is
     accepted for DDP's step (its second-order model is poor there), the iteration first tries the
     Gauss-Newton step before raising `mu`.
@@ -170,9 +170,12 @@ class NumpyBackend:
 
 
 class NumbaBackend:
-    """The same recursions as compiled loops (`solvers.fast`)."""
+    """The same recursions as compiled loops (`solvers.fast`), with control limits too (two controls)."""
 
     name = "numba"
+
+    def __init__(self, limits: np.ndarray | None = None, m: int = 2):
+        self.limits = np.full(m, np.inf) if limits is None else np.asarray(limits, dtype=float)
 
     def backward(self, problem, X, U, A, B, mu, ddp):
         T, m, n = U.shape[0], problem.model.m, problem.model.n
@@ -192,6 +195,8 @@ class NumbaBackend:
             fxu,
             fuu,
             ddp,
+            U,
+            self.limits,
             k,
             K,
             gradient,
@@ -204,7 +209,7 @@ class NumbaBackend:
         Xs, Us = np.empty((len(alphas), *X.shape)), np.empty((len(alphas), *U.shape))
         reduction = np.full(len(alphas), -np.inf)
         for i, alpha in enumerate(alphas):
-            if kernels.rollout(step, problem.x0, X, U, bp.k, bp.K, float(alpha), problem.dt, Xs[i], Us[i]):
+            if kernels.rollout(step, problem.x0, X, U, bp.k, bp.K, float(alpha), problem.dt, self.limits, Xs[i], Us[i]):
                 reduction[i] = -kernels.cost_change(
                     X, U, Xs[i], Us[i], problem.r, problem.ur, problem.Q, problem.R, problem.Qf
                 )
@@ -333,15 +338,17 @@ def get_backend(
     name: str, knots: int, limits: np.ndarray | None = None
 ) -> NumpyBackend | NumbaBackend | ParallelBackend:
     """The backend called `name`. "auto": numba where `fast.wanted(knots)`, else the parallel
-    passes from `PARALLEL_MIN_KNOTS` on, else numpy; with control limits always numpy."""
+    passes from `PARALLEL_MIN_KNOTS` on, else numpy. Control limits: numba (two controls) or
+    the sequential numpy; the parallel passes have no box-QP form."""
     if name not in BACKENDS:
         raise ValueError(f"ilqr.backend: unknown backend {name!r}; allowed: {', '.join(BACKENDS)}")
-    if limits is not None:
-        return NumpyBackend(limits)
     if name == "numba" or (name == "auto" and fast.wanted(knots)):
         if not fast.AVAILABLE:
             raise ValueError("ilqr.backend: 'numba' needs the optional extra: pip install -e '.[fast]'")
-        return NumbaBackend()
+        if limits is None or len(limits) == 2:
+            return NumbaBackend(limits)
+    if limits is not None:
+        return NumpyBackend(limits)
     if name == "parallel" or (name == "auto" and knots >= PARALLEL_MIN_KNOTS):
         return ParallelBackend()
     return NumpyBackend()

@@ -154,6 +154,7 @@ def rollout(problem: TrackingProblem, U: np.ndarray, x0: np.ndarray | None = Non
             np.zeros((T, m, n)),
             0.0,
             problem.dt,
+            np.full(m, np.inf),
             X,
             np.empty((T, m)),
         )
@@ -208,6 +209,7 @@ def closed_loop(
             gains,
             0.0,
             problem.dt,
+            np.full(problem.model.m, np.inf),
             X,
             U,
         )

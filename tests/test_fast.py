@@ -58,3 +58,29 @@ def test_both_backends_give_the_same_solve(name, ddp):
     np.testing.assert_allclose(b.plan_controls, a.plan_controls, rtol=0, atol=1e-10)
     np.testing.assert_allclose(b.gains, a.gains, rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(b.states, a.states, rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("name", ["bell_unicycle3_N100", "bell_diffdrive7_N300"])
+@pytest.mark.parametrize("ddp", [False, True])
+def test_both_backends_give_the_same_control_limited_solve(name, ddp):
+    problem, _ = load_reference(name)
+    limits = (0.9 * problem.ur[:, 0].max(), 0.6 * np.abs(problem.ur[:, 1]).max())  # both limits active
+    options = ILQROptions(
+        tolerance=0.0, gradient_tolerance=1e-7, max_iterations=500, init="nominal", ddp=ddp, control_limits=limits
+    )
+    a = ilqr(problem, options=ILQROptions(**{**options.__dict__, "backend": "numpy"}))
+    b = ilqr(problem, options=ILQROptions(**{**options.__dict__, "backend": "numba"}))
+    assert (a.info["backend"], b.info["backend"]) == ("numpy", "numba")
+    assert a.iterations == b.iterations and a.status == b.status == "converged"
+    np.testing.assert_allclose(b.cost_history, a.cost_history, rtol=1e-10)
+    np.testing.assert_allclose(b.plan_controls, a.plan_controls, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(b.gains, a.gains, rtol=1e-8, atol=1e-10)
+    for i in range(2):  # on the box, and at its edges somewhere
+        assert np.abs(b.plan_controls[:, i]).max() == pytest.approx(limits[i], rel=1e-12)
+
+
+def test_auto_uses_numba_for_control_limits_on_long_horizons():
+    from solvers.ilqr import get_backend
+
+    assert get_backend("auto", 500, limits=np.array([1.0, 1.0])).name == "numba"
+    assert get_backend("numba", 50, limits=np.array([1.0, 1.0])).name == "numba"
