@@ -7,7 +7,7 @@ scene. Latency = time from the change callback to the end of the scene update (s
 `time.perf_counter` stamps). Prints a table; ratios are against the first row.
 
     python benchmarks/latency.py [--changes 15] [--waypoints 100 500 2000] [--core]
-                                 [--sliders cost.Q.x cost.Q.theta cost.R.v ...]
+                                 [--sliders cost.Q.x cost.Q.theta cost.R.v ...] [--set plant.limits.enabled=true]
 
 `--core` runs without the optional numba kernels even when installed (the core install).
 """
@@ -26,15 +26,21 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 import viser  # noqa: E402
 
+from app.cli import parse_assignments  # noqa: E402
 from app.config import Config  # noqa: E402
 from app.dashboard import Dashboard  # noqa: E402
 from app.params import PARAMS  # noqa: E402
 
 
 def measure(
-    waypoints: int, changes: int, core: bool = False, sliders: tuple[str, ...] = ("cost.Q.x",)
+    waypoints: int,
+    changes: int,
+    core: bool = False,
+    sliders: tuple[str, ...] = ("cost.Q.x",),
+    settings: dict | None = None,
 ) -> dict[str, float]:
-    """Latencies of `changes` slider changes at `waypoints`; `core`: without the numba kernels."""
+    """Latencies of `changes` slider changes at `waypoints` (from the defaults with `settings`);
+    `core`: without the numba kernels."""
     import solvers.fast
 
     available = solvers.fast.AVAILABLE
@@ -43,7 +49,7 @@ def measure(
         server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
         start = time.perf_counter()
-        dash = Dashboard(server, Config({"path.waypoints": waypoints}))
+        dash = Dashboard(server, Config({**(settings or {}), "path.waypoints": waypoints}))
         assert dash.wait_idle(600), "first solve did not finish"
         cold = time.perf_counter() - start
         iterations = []
@@ -89,6 +95,7 @@ def main() -> None:
     parser.add_argument("--waypoints", type=int, nargs="+", default=[100, 500, 2000])
     parser.add_argument("--core", action="store_true", help="numpy only, as with the core install")
     parser.add_argument("--sliders", nargs="+", default=["cost.Q.x"], help="the settings moved, in turn")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="start from these settings")
     args = parser.parse_args()
     import solvers.fast
 
@@ -96,12 +103,14 @@ def main() -> None:
         solvers.fast.preload()  # as `tracktune serve` does: steady state of a long-running server
     backend = "numba" if solvers.fast.AVAILABLE and not args.core else "numpy (core install: parallel passes)"
     speed_before = machine_reference_ms()
-    rows = [(n, measure(n, args.changes, args.core, tuple(args.sliders))) for n in args.waypoints]
+    settings = parse_assignments(args.set)
+    rows = [(n, measure(n, args.changes, args.core, tuple(args.sliders), settings)) for n in args.waypoints]
     speed_after = machine_reference_ms()
     base = rows[0][1]["median_ms"]
     print(
         f"\nslider change -> scene updated (server-side), {args.changes} changes of {', '.join(args.sliders)}, "
-        f"iLQR backend: {backend}\nmachine reference (batched inverse of 2000 7x7 matrices): "
+        f"iLQR backend: {backend}{''.join(f', {item}' for item in args.set)}\n"
+        "machine reference (batched inverse of 2000 7x7 matrices): "
         f"{speed_before:.2f} ms before, {speed_after:.2f} ms after (2.2 ms on this 2-core machine when quiet)"
     )
     ratio = "x N=" + str(rows[0][0])
