@@ -172,3 +172,22 @@ def test_solve_with_mpc_adds_a_controller(tmp_path):
     mpc = json.loads(out.read_text())["controllers"]["mpc"]
     assert mpc["horizon"] == 15 and len(mpc["states"]) == 40
     np.testing.assert_array_equal(mpc["states"], mpc["plan_states"])
+
+
+def test_a_failed_ilqr_solve_exits_1(monkeypatch, capsys):
+    """As the dashboard test: no config makes iLQR fail, so `solve` is run in-process with the
+    failure injected after the real solve."""
+    import app.session
+    from app.cli import main
+
+    real_solve = app.session.solve
+
+    def failing_solve(*args, **kwargs):
+        solution = real_solve(*args, **kwargs)
+        solution.ilqr.status = "failed"
+        solution.ilqr.info["reason"] = "injected failure"
+        return solution
+
+    monkeypatch.setattr(app.session, "solve", failing_solve)
+    assert main(["solve", "--quiet"]) == 1
+    assert "tracktune: iLQR failed: injected failure" in capsys.readouterr().err

@@ -229,3 +229,29 @@ def test_core_install_dashboard_solves_with_the_parallel_passes(monkeypatch):
     finally:
         dash.close()
         server.stop()
+
+
+def test_a_failed_ilqr_solve_keeps_the_last_good_result(dashboard, monkeypatch):
+    """No config within the table's bounds makes iLQR fail (tests/test_hardening.py searches for
+    one), so the failure is injected: the real solve runs, then reports `failed`."""
+    import app.dashboard
+
+    real_solve = app.dashboard.solve
+
+    def failing_solve(*args, **kwargs):
+        solution = real_solve(*args, **kwargs)
+        solution.ilqr.status = "failed"
+        solution.ilqr.info["reason"] = "injected failure"
+        return solution
+
+    d = dashboard
+    good, scene_before = d.solution, d.scene.rollouts["ilqr"].points.copy()
+    monkeypatch.setattr(app.dashboard, "solve", failing_solve)
+    d.controls["cost.Q.x"].main.value = 50.0
+    assert d.wait_idle(60)
+    assert d.published == 1 and d.solution is good
+    np.testing.assert_array_equal(d.scene.rollouts["ilqr"].points, scene_before)
+    assert "iLQR failed (injected failure)" in d.status.content and "Kept the last good result" in d.status.content
+    monkeypatch.setattr(app.dashboard, "solve", real_solve)  # the next good solve is shown again
+    d.controls["cost.Q.x"].main.value = 60.0
+    assert d.wait_idle(60) and d.published == 2 and d.solution.scenario.config["cost.Q.x"] == 60.0
