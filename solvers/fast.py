@@ -19,6 +19,7 @@ MIN_KNOTS = 200  # shorter horizons stay in numpy under "auto": loading the kern
 
 _kernels: SimpleNamespace | None = None
 _steps: dict = {}
+_rollouts: dict = {}
 _ready = False  # set by `preload`: every kernel is compiled for the signatures the solvers use
 
 
@@ -29,7 +30,8 @@ def wanted(knots: int) -> bool:
 
 
 def kernels() -> SimpleNamespace:
-    """`backward`, `rollout` and `cost_change`, compiled (or loaded from numba's cache) on first use."""
+    """`backward` and `cost_change`, compiled (or loaded from numba's cache) on first use
+    (the rollouts, one per model: `compiled_rollout`)."""
     global _kernels
     if _kernels is None:
         import numba
@@ -37,7 +39,7 @@ def kernels() -> SimpleNamespace:
         jit = numba.njit(cache=True)
         global _clamp_step
         _clamp_step = jit(_clamp_step_py)  # called from `_backward`: compiled first
-        _kernels = SimpleNamespace(backward=jit(_backward), rollout=jit(_rollout), cost_change=jit(_cost_change))
+        _kernels = SimpleNamespace(backward=jit(_backward), cost_change=jit(_cost_change))
     return _kernels
 
 
@@ -74,6 +76,16 @@ def compiled_step(model):
 
         _steps[model.name] = numba.njit(cache=True)(model.step_into)
     return _steps[model.name]
+
+
+def compiled_rollout(model):
+    """The closed-loop rollout of `model`, compiled: `(x0, X, U, k_ff, K_fb, alpha, dt, limits,
+    X_new, U_new) -> ok` (see `_rollout_with`)."""
+    if model.name not in _rollouts:
+        import numba
+
+        _rollouts[model.name] = numba.njit(cache=True)(_rollout_with(compiled_step(model)))
+    return _rollouts[model.name]
 
 
 def _backward(A, B, dX, dU, Q, R, Qf, mu, fxx, fxu, fuu, ddp, U, limits, k_ff, K_fb, gradient):
@@ -239,31 +251,38 @@ def _clamp_step_py(Quu, Qu, Qux, lower, upper, k, K):
 _clamp_step = _clamp_step_py  # replaced by its compiled form in `kernels`
 
 
-def _rollout(step, x0, X, U, k_ff, K_fb, alpha, dt, limits, X_new, U_new):
-    """Closed-loop rollout `u = clip(U + alpha k + K (x - X), -limits, limits)`; False if it left
-    the finite numbers."""
-    T, m = U.shape
-    n = x0.shape[0]
-    x = x0.copy()
-    u = np.empty(m)
-    nxt = np.empty(n)
-    for t in range(T):
+def _rollout_with(step):
+    """The closed-loop rollout kernel of one model, its compiled `step` built in (numba keys its
+    cache on the closure's contents; a step passed as an argument would be re-typed on every
+    call, ~10 us)."""
+
+    def rollout(x0, X, U, k_ff, K_fb, alpha, dt, limits, X_new, U_new):
+        """Closed-loop rollout `u = clip(U + alpha k + K (x - X), -limits, limits)`; False if it
+        left the finite numbers."""
+        T, m = U.shape
+        n = x0.shape[0]
+        x = x0.copy()
+        u = np.empty(m)
+        nxt = np.empty(n)
+        for t in range(T):
+            for i in range(n):
+                X_new[t, i] = x[i]
+            for a in range(m):
+                s = U[t, a] + alpha * k_ff[t, a]
+                for j in range(n):
+                    s += K_fb[t, a, j] * (x[j] - X[t, j])
+                u[a] = min(max(s, -limits[a]), limits[a])
+                U_new[t, a] = u[a]
+            step(x, u, dt, nxt)
+            for i in range(n):
+                if not np.isfinite(nxt[i]):
+                    return False
+                x[i] = nxt[i]
         for i in range(n):
-            X_new[t, i] = x[i]
-        for a in range(m):
-            s = U[t, a] + alpha * k_ff[t, a]
-            for j in range(n):
-                s += K_fb[t, a, j] * (x[j] - X[t, j])
-            u[a] = min(max(s, -limits[a]), limits[a])
-            U_new[t, a] = u[a]
-        step(x, u, dt, nxt)
-        for i in range(n):
-            if not np.isfinite(nxt[i]):
-                return False
-            x[i] = nxt[i]
-    for i in range(n):
-        X_new[T, i] = x[i]
-    return True
+            X_new[T, i] = x[i]
+        return True
+
+    return rollout
 
 
 def _cost_change(X, U, X_new, U_new, r, ur, Q, R, Qf):

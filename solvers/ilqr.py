@@ -205,11 +205,11 @@ class NumbaBackend:
 
     def line_search(self, problem, X, U, bp, alphas, armijo, best):
         """As `NumpyBackend.line_search`; backtracking stops at the first accepted step size."""
-        step, kernels = fast.compiled_step(problem.model), fast.kernels()
+        rollout_kernel, kernels = fast.compiled_rollout(problem.model), fast.kernels()
         Xs, Us = np.empty((len(alphas), *X.shape)), np.empty((len(alphas), *U.shape))
         reduction = np.full(len(alphas), -np.inf)
         for i, alpha in enumerate(alphas):
-            if kernels.rollout(step, problem.x0, X, U, bp.k, bp.K, float(alpha), problem.dt, self.limits, Xs[i], Us[i]):
+            if rollout_kernel(problem.x0, X, U, bp.k, bp.K, float(alpha), problem.dt, self.limits, Xs[i], Us[i]):
                 reduction[i] = -kernels.cost_change(
                     X, U, Xs[i], Us[i], problem.r, problem.ur, problem.Q, problem.R, problem.Qf
                 )

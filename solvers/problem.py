@@ -145,8 +145,7 @@ def rollout(problem: TrackingProblem, U: np.ndarray, x0: np.ndarray | None = Non
     start = problem.x0 if x0 is None else np.asarray(x0, dtype=float)
     if fast.wanted(T + 1):  # the open loop is the closed loop with zero gains
         zeros = np.zeros((T, m))
-        fast.kernels().rollout(
-            fast.compiled_step(problem.model),
+        fast.compiled_rollout(problem.model)(
             start,
             X,
             U,
@@ -200,8 +199,7 @@ def closed_loop(
     U = np.empty((N - 1, problem.model.m))
     if plant is None and fast.wanted(N):
         k_zero = np.zeros_like(plan_controls)
-        fast.kernels().rollout(
-            fast.compiled_step(problem.model),
+        fast.compiled_rollout(problem.model)(
             problem.x0,
             plan_states,
             plan_controls,

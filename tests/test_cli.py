@@ -127,6 +127,9 @@ def test_serve_prints_its_url_serves_the_page_and_stops_on_sigterm(host, warns):
     finally:
         if proc.poll() is None:
             proc.kill()
+            proc.wait()
+        proc.stdout.close()
+        proc.stderr.close()
 
 
 def test_compare_runs_monte_carlo_with_a_summary(tmp_path):
