@@ -9,9 +9,14 @@ dynamics as `Model.step_into`. numba is imported only when a kernel is first nee
 from __future__ import annotations
 
 import importlib.util
+from collections.abc import Callable
 from types import SimpleNamespace
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .models import Model
 
 AVAILABLE = importlib.util.find_spec("numba") is not None
 MIN_KNOTS = 200  # shorter horizons stay in numpy under "auto": loading the kernels costs ~0.5 s
@@ -69,7 +74,7 @@ def preload() -> None:
     _ready = True
 
 
-def compiled_step(model):
+def compiled_step(model: Model) -> Callable:
     """The model's `step_into`, compiled."""
     if model.name not in _steps:
         import numba
@@ -78,7 +83,7 @@ def compiled_step(model):
     return _steps[model.name]
 
 
-def compiled_rollout(model):
+def compiled_rollout(model: Model) -> Callable:
     """The closed-loop rollout of `model`, compiled: `(x0, X, U, k_ff, K_fb, alpha, dt, limits,
     X_new, U_new) -> ok` (see `_rollout_with`)."""
     if model.name not in _rollouts:
