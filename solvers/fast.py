@@ -15,6 +15,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .riccati import box_corner
+
 if TYPE_CHECKING:
     from .models import Model
 
@@ -42,8 +44,9 @@ def kernels() -> SimpleNamespace:
         import numba
 
         jit = numba.njit(cache=True)
-        global _clamp_step
-        _clamp_step = jit(_clamp_step_py)  # called from `_backward`: compiled first
+        global _box_corner, _clamp_step
+        _box_corner = jit(box_corner)  # called from `_clamp_step`, which `_backward` calls: compiled first
+        _clamp_step = jit(_clamp_step_py)
         _kernels = SimpleNamespace(backward=jit(_backward), cost_change=jit(_cost_change))
     return _kernels
 
@@ -234,26 +237,16 @@ def _clamp_step_py(Quu, Qu, Qux, lower, upper, k, K):
     `lower <= k <= upper` (as `riccati._box_qp_2`), `K` zero in the rows of clamped controls."""
     if lower[0] <= k[0] <= upper[0] and lower[1] <= k[1] <= upper[1]:
         return  # the unconstrained step is feasible
-    a, b, d = Quu[0, 0], Quu[0, 1], Quu[1, 1]
-    best_value, best_i, best_bound, best_xj = np.inf, -1, 0.0, 0.0
-    for i in range(2):
-        j = 1 - i
-        hii, hjj, gi, gj = (a, d, Qu[0], Qu[1]) if i == 0 else (d, a, Qu[1], Qu[0])
-        for bound in (lower[i], upper[i]):
-            if not np.isfinite(bound):
-                continue
-            xj = min(max(-(gj + b * bound) / hjj, lower[j]), upper[j])
-            value = 0.5 * (hii * bound * bound + 2 * b * bound * xj + hjj * xj * xj) + gi * bound + gj * xj
-            if value < best_value:
-                best_value, best_i, best_bound, best_xj = value, i, bound, xj
-    i, j = best_i, 1 - best_i
-    k[i], k[j] = best_bound, best_xj
+    i, bound, xj = _box_corner(Quu, Qu, lower, upper)
+    j = 1 - i
+    k[i], k[j] = bound, xj
     for c in range(K.shape[1]):
         K[i, c] = 0.0
-        K[j, c] = -Qux[j, c] / Quu[j, j] if lower[j] < best_xj < upper[j] else 0.0
+        K[j, c] = -Qux[j, c] / Quu[j, j] if lower[j] < xj < upper[j] else 0.0
 
 
-_clamp_step = _clamp_step_py  # replaced by its compiled form in `kernels`
+_box_corner = box_corner  # both replaced by their compiled forms in `kernels`
+_clamp_step = _clamp_step_py
 
 
 def _rollout_with(step):

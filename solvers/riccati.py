@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .problem import TrackingProblem
+if TYPE_CHECKING:
+    from .problem import TrackingProblem
 
 
 @dataclass
@@ -75,17 +77,15 @@ def box_qp(H: np.ndarray, g: np.ndarray, lower: np.ndarray, upper: np.ndarray) -
     return best, best_free
 
 
-def _box_qp_2(H, g, lower, upper):
-    """`box_qp` for two variables in scalar arithmetic: if the unconstrained minimizer is not
-    feasible, a bound is active at the optimum, and with one variable at a bound the other's
-    optimum is its 1-D minimizer clipped to its box."""
+def box_corner(H: np.ndarray, g: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> tuple[int, float, float]:
+    """The minimizer of `1/2 x'Hx + g'x` (two variables, `H` positive definite) on the box when
+    the unconstrained one is outside it: some variable `i` sits at a bound, and the other's
+    optimum is its 1-D minimizer clipped to its box. Returns `(i, x_i, x_j)`.
+
+    Scalar arithmetic only, so that `solvers.fast` compiles the same function for its kernel."""
     a, b, d = H[0, 0], H[0, 1], H[1, 1]
-    det = a * d - b * b
-    x0, x1 = (b * g[1] - d * g[0]) / det, (b * g[0] - a * g[1]) / det
-    if lower[0] <= x0 <= upper[0] and lower[1] <= x1 <= upper[1]:
-        return np.array([x0, x1]), np.array([True, True])
-    best, best_value, best_free = None, np.inf, None
-    for i in (0, 1):
+    best_value, best_i, best_bound, best_xj = np.inf, -1, 0.0, 0.0
+    for i in range(2):
         j = 1 - i
         hii, hjj, gi, gj = (a, d, g[0], g[1]) if i == 0 else (d, a, g[1], g[0])
         for bound in (lower[i], upper[i]):
@@ -94,12 +94,23 @@ def _box_qp_2(H, g, lower, upper):
             xj = min(max(-(gj + b * bound) / hjj, lower[j]), upper[j])
             value = 0.5 * (hii * bound * bound + 2 * b * bound * xj + hjj * xj * xj) + gi * bound + gj * xj
             if value < best_value:
-                x = np.empty(2)
-                x[i], x[j] = bound, xj
-                free = np.array([False, False])
-                free[j] = lower[j] < xj < upper[j]
-                best, best_value, best_free = x, value, free
-    return best, best_free
+                best_value, best_i, best_bound, best_xj = value, i, bound, xj
+    return best_i, best_bound, best_xj
+
+
+def _box_qp_2(H, g, lower, upper):
+    """`box_qp` for two variables: the unconstrained minimizer if feasible, else `box_corner`."""
+    a, b, d = H[0, 0], H[0, 1], H[1, 1]
+    det = a * d - b * b
+    x0, x1 = (b * g[1] - d * g[0]) / det, (b * g[0] - a * g[1]) / det
+    if lower[0] <= x0 <= upper[0] and lower[1] <= x1 <= upper[1]:
+        return np.array([x0, x1]), np.array([True, True])
+    i, bound, xj = box_corner(H, g, lower, upper)
+    j = 1 - i
+    x, free = np.empty(2), np.array([False, False])
+    x[i], x[j] = bound, xj
+    free[j] = lower[j] < xj < upper[j]
+    return x, free
 
 
 def backward_pass(
