@@ -172,6 +172,14 @@ def row(case: str, method: str, seconds: float, J: float, iterations, baseline: 
     print(f"| {case} | {method} | {iterations} | {1e3 * seconds:.2f} | {ratio} | {J:.10g} | {note} |", flush=True)
 
 
+def ilqr_row(case: str, problem: TrackingProblem, repeat: int, baseline: float | None, note, **options) -> None:
+    """Time tracktune's iLQR with `options` (`timed_ilqr`) and print its row; `note(result)`."""
+    seconds, result = timed_ilqr(problem, repeat, **options)
+    limited = "box-" if options.get("control_limits") else ""
+    method = f"tracktune {limited}{'DDP' if options.get('ddp') else 'iLQR'} ({options['backend']})"
+    row(case, method, seconds, result.cost, result.iterations, baseline, note(result))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=5)
@@ -215,16 +223,15 @@ def main() -> None:
                     if backend == "numpy" and (N > 500 or not ddp):
                         continue  # minutes per run; the numba rows are the same algorithm (tests/test_fast.py)
                     repeat = args.repeat if backend == "numba" or (backend == "parallel" and ddp) else 1
-                    seconds, result = timed_ilqr(problem, repeat, ddp=ddp, backend=backend)
-                    gradient = np.abs(cost_gradient(problem, result.plan_controls)).max()
-                    row(
+                    ilqr_row(
                         case,
-                        f"tracktune {'DDP' if ddp else 'iLQR'} ({backend})",
-                        seconds,
-                        result.cost,
-                        result.iterations,
+                        problem,
+                        repeat,
                         t_ipopt,
-                        f"max abs dJ/dU {gradient:.1e}, {optimum(result.cost, J_ipopt)}",
+                        lambda r, p=problem, J=J_ipopt: f"max abs dJ/dU "
+                        f"{np.abs(cost_gradient(p, r.plan_controls)).max():.1e}, {optimum(r.cost, J)}",
+                        ddp=ddp,
+                        backend=backend,
                     )
     for model_name in ("unicycle3", "diffdrive7"):
         for N in args.sizes[:2]:
@@ -234,16 +241,15 @@ def main() -> None:
             t_ipopt, (J_ipopt, it_ipopt) = timed(ipopt_solver(problem, limits), args.repeat)
             row(case, "CasADi+IPOPT, bounds (baseline)", t_ipopt, J_ipopt, it_ipopt, None)
             for backend, ddp in [(b, d) for b in backends if b != "parallel" for d in (True, False)]:
-                repeat = args.repeat if backend == "numba" else 1  # numpy: seconds per run
-                seconds, result = timed_ilqr(problem, repeat, ddp=ddp, backend=backend, control_limits=tuple(limits))
-                row(
+                ilqr_row(
                     case,
-                    f"tracktune box-{'DDP' if ddp else 'iLQR'} ({backend})",
-                    seconds,
-                    result.cost,
-                    result.iterations,
+                    problem,
+                    args.repeat if backend == "numba" else 1,  # numpy: seconds per run
                     t_ipopt,
-                    f"projected gradient {result.info['gradient_norm']:.1e}, {optimum(result.cost, J_ipopt)}",
+                    lambda r, J=J_ipopt: f"projected gradient {r.info['gradient_norm']:.1e}, {optimum(r.cost, J)}",
+                    ddp=ddp,
+                    backend=backend,
+                    control_limits=tuple(limits),
                 )
     for T in args.regulation:
         problem = regulation_problem(T)
@@ -256,16 +262,14 @@ def main() -> None:
             for ddp in (False, True):
                 if backend == "numpy" and (T > 1000 or ddp):
                     continue
-                seconds, result = timed_ilqr(problem, args.repeat, ddp=ddp, backend=backend)
-                note = f"(J - J_crocoddyl)/J = {(result.cost - J_c) / J_c:.1e}" if have_crocoddyl else ""
-                row(
+                ilqr_row(
                     case,
-                    f"tracktune {'DDP' if ddp else 'iLQR'} ({backend})",
-                    seconds,
-                    result.cost,
-                    result.iterations,
+                    problem,
+                    args.repeat,
                     baseline,
-                    note,
+                    (lambda r, J=J_c: f"(J - J_crocoddyl)/J = {(r.cost - J) / J:.1e}") if have_crocoddyl else str,
+                    ddp=ddp,
+                    backend=backend,
                 )
     for N in args.sizes[:1] + [1000] + args.sizes[-1:]:
         problem = tracking_problem("diffdrive7", N)

@@ -62,3 +62,16 @@ def wait_until(condition, timeout=30.0, interval=0.02, message="condition"):
             return value
         time.sleep(interval)
     raise AssertionError(f"timed out after {timeout} s waiting for {message}")
+
+
+def failing_after(solve):
+    """`solve`, then marked `failed` (no config within the table's bounds makes iLQR fail, see
+    tests/test_hardening.py, so the failure branches are tested with this injected one)."""
+
+    def failing_solve(*args, **kwargs):
+        solution = solve(*args, **kwargs)
+        solution.ilqr.status = "failed"
+        solution.ilqr.info["reason"] = "injected failure"
+        return solution
+
+    return failing_solve

@@ -12,6 +12,8 @@ import yaml
 from app.config import Config
 from solvers import get_model
 
+from conftest import failing_after
+
 
 def run(*args, **kwargs):
     exe = shutil.which("tracktune") or sys.executable
@@ -178,19 +180,10 @@ def test_solve_with_mpc_adds_a_controller(tmp_path):
 
 
 def test_a_failed_ilqr_solve_exits_1(monkeypatch, capsys):
-    """As the dashboard test: no config makes iLQR fail, so `solve` is run in-process with the
-    failure injected after the real solve."""
+    """`solve` in-process, the failure injected after the real solve (`conftest.failing_after`)."""
     import app.session
     from app.cli import main
 
-    real_solve = app.session.solve
-
-    def failing_solve(*args, **kwargs):
-        solution = real_solve(*args, **kwargs)
-        solution.ilqr.status = "failed"
-        solution.ilqr.info["reason"] = "injected failure"
-        return solution
-
-    monkeypatch.setattr(app.session, "solve", failing_solve)
+    monkeypatch.setattr(app.session, "solve", failing_after(app.session.solve))
     assert main(["solve", "--quiet"]) == 1
     assert "tracktune: iLQR failed: injected failure" in capsys.readouterr().err

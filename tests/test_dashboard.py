@@ -9,7 +9,7 @@ from app.params import PARAMS
 from app.plots import chart_series
 from app.scene import polyline_segments
 
-from conftest import wait_until
+from conftest import failing_after, wait_until
 
 
 def scene_matches(dash):
@@ -232,21 +232,13 @@ def test_core_install_dashboard_solves_with_the_parallel_passes(monkeypatch):
 
 
 def test_a_failed_ilqr_solve_keeps_the_last_good_result(dashboard, monkeypatch):
-    """No config within the table's bounds makes iLQR fail (tests/test_hardening.py searches for
-    one), so the failure is injected: the real solve runs, then reports `failed`."""
+    """The real solve runs, then reports `failed` (`conftest.failing_after`)."""
     import app.dashboard
 
     real_solve = app.dashboard.solve
-
-    def failing_solve(*args, **kwargs):
-        solution = real_solve(*args, **kwargs)
-        solution.ilqr.status = "failed"
-        solution.ilqr.info["reason"] = "injected failure"
-        return solution
-
     d = dashboard
     good, scene_before = d.solution, d.scene.rollouts["ilqr"].points.copy()
-    monkeypatch.setattr(app.dashboard, "solve", failing_solve)
+    monkeypatch.setattr(app.dashboard, "solve", failing_after(real_solve))
     d.controls["cost.Q.x"].main.value = 50.0
     assert d.wait_idle(60)
     assert d.published == 1 and d.solution is good

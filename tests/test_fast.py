@@ -3,6 +3,7 @@
 In CI (CI=true) a missing numba fails these tests instead of skipping them."""
 
 import os
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -45,18 +46,24 @@ def test_backward_kernel_matches_numpy(ddp, mu):
     np.testing.assert_allclose(got.gradient, backward_pass(problem, X, U, A, B).gradient, rtol=1e-10, atol=1e-12)
 
 
-@pytest.mark.parametrize("name", REFERENCE_NAMES)
-@pytest.mark.parametrize("ddp", [False, True])
-def test_both_backends_give_the_same_solve(name, ddp):
-    problem, _ = load_reference(name)
-    options = ILQROptions(tolerance=0.0, gradient_tolerance=1e-6, max_iterations=500, init="nominal", ddp=ddp)
-    a = ilqr(problem, options=ILQROptions(**{**options.__dict__, "backend": "numpy"}))
-    b = ilqr(problem, options=ILQROptions(**{**options.__dict__, "backend": "numba"}))
+def solve_on_both_backends(problem, options):
+    """Solve with the numpy and the numba backend; assert the same iterates (to 1e-10)."""
+    a = ilqr(problem, options=replace(options, backend="numpy"))
+    b = ilqr(problem, options=replace(options, backend="numba"))
     assert (a.info["backend"], b.info["backend"]) == ("numpy", "numba")
     assert a.iterations == b.iterations and a.status == b.status == "converged"
     np.testing.assert_allclose(b.cost_history, a.cost_history, rtol=1e-10)
     np.testing.assert_allclose(b.plan_controls, a.plan_controls, rtol=0, atol=1e-10)
     np.testing.assert_allclose(b.gains, a.gains, rtol=1e-8, atol=1e-10)
+    return a, b
+
+
+@pytest.mark.parametrize("name", REFERENCE_NAMES)
+@pytest.mark.parametrize("ddp", [False, True])
+def test_both_backends_give_the_same_solve(name, ddp):
+    problem, _ = load_reference(name)
+    options = ILQROptions(tolerance=0.0, gradient_tolerance=1e-6, max_iterations=500, init="nominal", ddp=ddp)
+    a, b = solve_on_both_backends(problem, options)
     np.testing.assert_allclose(b.states, a.states, rtol=0, atol=1e-10)
 
 
@@ -68,13 +75,7 @@ def test_both_backends_give_the_same_control_limited_solve(name, ddp):
     options = ILQROptions(
         tolerance=0.0, gradient_tolerance=1e-7, max_iterations=500, init="nominal", ddp=ddp, control_limits=limits
     )
-    a = ilqr(problem, options=ILQROptions(**{**options.__dict__, "backend": "numpy"}))
-    b = ilqr(problem, options=ILQROptions(**{**options.__dict__, "backend": "numba"}))
-    assert (a.info["backend"], b.info["backend"]) == ("numpy", "numba")
-    assert a.iterations == b.iterations and a.status == b.status == "converged"
-    np.testing.assert_allclose(b.cost_history, a.cost_history, rtol=1e-10)
-    np.testing.assert_allclose(b.plan_controls, a.plan_controls, rtol=0, atol=1e-10)
-    np.testing.assert_allclose(b.gains, a.gains, rtol=1e-8, atol=1e-10)
+    _, b = solve_on_both_backends(problem, options)
     for i in range(2):  # on the box, and at its edges somewhere
         assert np.abs(b.plan_controls[:, i]).max() == pytest.approx(limits[i], rel=1e-12)
 
