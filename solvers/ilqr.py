@@ -23,7 +23,15 @@ import numpy as np
 
 from . import fast, scan
 from .lqr import LQRUndefinedError, linearize, per_waypoint_lqr, tvlqr
-from .problem import PARALLEL_MIN_KNOTS, ControllerResult, Plant, TrackingProblem, evaluate_controller, rollout
+from .problem import (
+    PARALLEL_MIN_KNOTS,
+    ControllerResult,
+    Plant,
+    TrackingProblem,
+    adjoint_gradient,
+    evaluate_controller,
+    rollout,
+)
 from .riccati import BackwardPass, backward_pass
 
 LINE_SEARCHES = ("backtracking", "best")
@@ -250,8 +258,7 @@ class ParallelBackend:
         T, n, m = B.shape
         dX, dU = X - problem.r, U - problem.ur
         lx, lu = dX[:-1] @ problem.Q, dU @ problem.R
-        lam = scan.costates(A, lx, problem.Qf @ dX[-1])
-        gradient = lu + np.einsum("kji,kj->ki", B, lam[1:])
+        lam, gradient = adjoint_gradient(problem, X, U, A, B)
         lxx = np.broadcast_to(problem.Q, (T, n, n))
         lux = np.zeros((T, m, n))
         luu = np.broadcast_to(problem.R, (T, m, m))

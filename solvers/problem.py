@@ -16,7 +16,7 @@ import numpy as np
 
 from . import fast
 from .models import Model
-from .scan import closed_loop_scan
+from .scan import closed_loop_scan, costates
 
 Plant = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """A plant maps the state `(n,)` and the applied control `(m,)` to the next state `(n,)`."""
@@ -137,49 +137,61 @@ def parallel_wanted(knots: int) -> bool:
     return knots >= PARALLEL_MIN_KNOTS and not fast.wanted(knots)
 
 
+def _model_closed_loop(
+    problem: TrackingProblem, x0: np.ndarray, plan_states: np.ndarray, plan_controls: np.ndarray, gains: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """`closed_loop` on the model itself from `x0`: the compiled kernel where numba is wanted,
+    else Newton on the trajectory (`scan.closed_loop_scan`, started from `plan_states`) from
+    `PARALLEL_MIN_KNOTS` on, else (or where Newton diverges) the plain loop."""
+    N, m = plan_states.shape[0], problem.model.m
+    if fast.wanted(N):
+        X, U = np.empty((N, problem.model.n)), np.empty((N - 1, m))
+        no_feedforward, no_limits = np.zeros_like(plan_controls), np.full(m, np.inf)
+        kernel = fast.compiled_rollout(problem.model)
+        kernel(x0, plan_states, plan_controls, no_feedforward, gains, 0.0, problem.dt, no_limits, X, U)
+        return X, U
+    if parallel_wanted(N):
+        rolled = closed_loop_scan(problem.model, problem.dt, x0, plan_states, plan_controls, gains)
+        if rolled is not None:
+            return rolled
+    return _loop(problem.step, x0, plan_states, plan_controls, gains)
+
+
+def _loop(step: Plant, x0, plan_states, plan_controls, gains) -> tuple[np.ndarray, np.ndarray]:
+    """The closed loop one step at a time through `step(x, u) -> x+`."""
+    N = plan_states.shape[0]
+    X, U = np.empty((N, len(x0))), np.empty(plan_controls.shape)
+    X[0] = x0
+    for k in range(N - 1):
+        U[k] = plan_controls[k] + gains[k] @ (X[k] - plan_states[k])
+        X[k + 1] = step(X[k], U[k])
+    return X, U
+
+
 def rollout(problem: TrackingProblem, U: np.ndarray, x0: np.ndarray | None = None) -> np.ndarray:
     """Open-loop states `(N, n)` of the model driven by `U: (N-1, m)` from `x0` (default the
-    problem's)."""
+    problem's): the closed loop with zero gains."""
     T, n, m = U.shape[0], problem.model.n, problem.model.m
-    X = np.empty((T + 1, n))
     start = problem.x0 if x0 is None else np.asarray(x0, dtype=float)
-    if fast.wanted(T + 1):  # the open loop is the closed loop with zero gains
-        zeros = np.zeros((T, m))
-        fast.compiled_rollout(problem.model)(
-            start,
-            X,
-            U,
-            zeros,
-            np.zeros((T, m, n)),
-            0.0,
-            problem.dt,
-            np.full(m, np.inf),
-            X,
-            np.empty((T, m)),
-        )
-        return X
-    if parallel_wanted(T + 1):
-        guess = np.broadcast_to(start, (T + 1, n))  # a constant guess converges on these models (tests)
-        rolled = closed_loop_scan(problem.model, problem.dt, start, guess, U, np.zeros((T, m, n)))
-        if rolled is not None:
-            return rolled[0]
-    X[0] = start
-    for k in range(T):
-        X[k + 1] = problem.step(X[k], U[k])
-    return X
+    guess = np.broadcast_to(start, (T + 1, n))  # a constant start converges on these models (tests)
+    return _model_closed_loop(problem, start, guess, U, np.zeros((T, m, n)))[0]
+
+
+def adjoint_gradient(
+    problem: TrackingProblem, X: np.ndarray, U: np.ndarray, A: np.ndarray, B: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The costates `lam: (N, n)` of the rollout `X` of `U` (Jacobians `A`, `B` along it) and
+    `dJ/dU = R du_k + B_k' lam_{k+1}`: `(N-1, m)`."""
+    dX, dU = X - problem.r, U - problem.ur
+    lam = costates(A, dX[:-1] @ problem.Q, problem.Qf @ dX[-1])
+    return lam, dU @ problem.R + np.einsum("kji,kj->ki", B, lam[1:])
 
 
 def cost_gradient(problem: TrackingProblem, U: np.ndarray) -> np.ndarray:
     """dJ/dU `(N-1, m)` of the single-shooting cost `J(rollout(x0, U), U)`, by an adjoint pass."""
     X = rollout(problem, U)
     A, B = problem.model.jacobians(X[:-1], U, problem.dt)
-    dX, dU = X - problem.r, U - problem.ur
-    lam = problem.Qf @ dX[-1]
-    grad = np.empty_like(U)
-    for k in range(U.shape[0] - 1, -1, -1):
-        grad[k] = problem.R @ dU[k] + B[k].T @ lam
-        lam = problem.Q @ dX[k] + A[k].T @ lam
-    return grad
+    return adjoint_gradient(problem, X, U, A, B)[1]
 
 
 def closed_loop(
@@ -194,34 +206,9 @@ def closed_loop(
     `plan_states: (N, n)`, `plan_controls: (N-1, m)`, `gains: (N-1, m, n)`; `plant` defaults
     to the model itself. Returns the states `(N, n)` and applied controls `(N-1, m)`.
     """
-    N = plan_states.shape[0]
-    X = np.empty((N, problem.model.n))
-    U = np.empty((N - 1, problem.model.m))
-    if plant is None and fast.wanted(N):
-        k_zero = np.zeros_like(plan_controls)
-        fast.compiled_rollout(problem.model)(
-            problem.x0,
-            plan_states,
-            plan_controls,
-            k_zero,
-            gains,
-            0.0,
-            problem.dt,
-            np.full(problem.model.m, np.inf),
-            X,
-            U,
-        )
-        return X, U
-    if plant is None and parallel_wanted(N):
-        rolled = closed_loop_scan(problem.model, problem.dt, problem.x0, plan_states, plan_controls, gains)
-        if rolled is not None:
-            return rolled
-    step = plant if plant is not None else problem.step
-    X[0] = problem.x0
-    for k in range(N - 1):
-        U[k] = plan_controls[k] + gains[k] @ (X[k] - plan_states[k])
-        X[k + 1] = step(X[k], U[k])
-    return X, U
+    if plant is None:
+        return _model_closed_loop(problem, problem.x0, plan_states, plan_controls, gains)
+    return _loop(plant, problem.x0, plan_states, plan_controls, gains)
 
 
 def wrap_angle(angle: np.ndarray) -> np.ndarray:
