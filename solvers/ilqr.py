@@ -182,8 +182,12 @@ class NumbaBackend:
 
     name = "numba"
 
-    def __init__(self, limits: np.ndarray | None = None, m: int = 2):
-        self.limits = np.full(m, np.inf) if limits is None else np.asarray(limits, dtype=float)
+    def __init__(self, limits: np.ndarray | None = None):
+        self.limits = limits
+
+    def _box(self, m: int) -> np.ndarray:
+        """The kernels' control bounds `(m,)`: infinite without limits."""
+        return np.full(m, np.inf) if self.limits is None else np.asarray(self.limits, dtype=float)
 
     def backward(self, problem, X, U, A, B, mu, ddp):
         T, m, n = U.shape[0], problem.model.m, problem.model.n
@@ -204,7 +208,7 @@ class NumbaBackend:
             fuu,
             ddp,
             U,
-            self.limits,
+            self._box(m),
             k,
             K,
             gradient,
@@ -213,11 +217,11 @@ class NumbaBackend:
 
     def line_search(self, problem, X, U, bp, alphas, armijo, best):
         """As `NumpyBackend.line_search`; backtracking stops at the first accepted step size."""
-        rollout_kernel, kernels = fast.compiled_rollout(problem.model), fast.kernels()
+        rollout_kernel, kernels, box = fast.compiled_rollout(problem.model), fast.kernels(), self._box(U.shape[1])
         Xs, Us = np.empty((len(alphas), *X.shape)), np.empty((len(alphas), *U.shape))
         reduction = np.full(len(alphas), -np.inf)
         for i, alpha in enumerate(alphas):
-            if rollout_kernel(problem.x0, X, U, bp.k, bp.K, float(alpha), problem.dt, self.limits, Xs[i], Us[i]):
+            if rollout_kernel(problem.x0, X, U, bp.k, bp.K, float(alpha), problem.dt, box, Xs[i], Us[i]):
                 reduction[i] = -kernels.cost_change(
                     X, U, Xs[i], Us[i], problem.r, problem.ur, problem.Q, problem.R, problem.Qf
                 )
