@@ -42,11 +42,14 @@ def _pad(array: np.ndarray, total: int, fill: np.ndarray | float) -> np.ndarray:
     return np.concatenate([array, pad])
 
 
-def _augmented(M: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """`[[M, c], [0, 1]]`: the affine map `y -> M y + c` as one matrix. `M: (..., n, n)`, `c: (..., n)`."""
-    n = c.shape[-1]
-    out = np.zeros((*c.shape[:-1], n + 1, n + 1))
-    out[..., :n, :n], out[..., :n, n], out[..., n, n] = M, c, 1.0
+def _augmented(M: np.ndarray, c: np.ndarray, total: int) -> np.ndarray:
+    """`[[M_k, c_k], [0, 1]]`: the affine maps `y -> M_k y + c_k` as matrices `(total, n+1, n+1)`,
+    padded past `M: (T, n, n)`, `c: (T, n)` with identities."""
+    T, n = c.shape
+    out = np.zeros((total, n + 1, n + 1))
+    out[:T, :n, :n], out[:T, :n, n] = M, c
+    out[T:, :n, :n] = np.eye(n)
+    out[:, n, n] = 1.0
     return out
 
 
@@ -58,11 +61,7 @@ def affine_scan(M: np.ndarray, c: np.ndarray, y0: np.ndarray) -> np.ndarray:
     T, n = c.shape
     L = _block_length(T)
     blocks = -(-T // L)
-    maps = np.zeros((blocks * L, n + 1, n + 1))  # the padding: identity maps
-    maps[:T, :n, :n], maps[:T, :n, n] = M, c
-    maps[T:, :n, :n] = np.eye(n)
-    maps[:, n, n] = 1.0
-    maps = maps.reshape(blocks, L, n + 1, n + 1)
+    maps = _augmented(M, c, blocks * L).reshape(blocks, L, n + 1, n + 1)
     # (1) inside every block: the composed maps from the block start to each of its states
     composed = np.empty_like(maps)
     composed[:, 0] = maps[:, 0]
@@ -157,7 +156,7 @@ def riccati_scan(
     blocks = -(-T // L)
     total, na = blocks * L, n + 1
     eye_a = np.eye(na)
-    A_a = _pad(_augmented(A, np.zeros((T, n))), total, eye_a)  # padding: steps that change nothing
+    A_a = _augmented(A, np.zeros((T, n)), total)  # padding: steps that change nothing
     B_a = _pad(np.concatenate([B, np.zeros((T, 1, m))], axis=1), total, 0.0)
     lxx_a = np.zeros((total, na, na))
     lxx_a[:T, :n, :n], lxx_a[:T, :n, n], lxx_a[:T, n, :n] = lxx, lx, lx
