@@ -58,6 +58,8 @@ def coerce(param: Param, value: Any) -> Any:
         if isinstance(value, str) and value.strip():
             return value
         raise ValueError(f"{value!r} is not a non-empty string")
+    if param.kind == "points":
+        return _points(param, value)
     if isinstance(value, bool) or not isinstance(value, int | float | str):
         raise ValueError(f"{value!r} is not a number; allowed: {param.range_text()}")
     try:
@@ -75,6 +77,22 @@ def coerce(param: Param, value: Any) -> Any:
     return number
 
 
+def _points(param: Param, value: Any) -> tuple[tuple[float, float], ...]:
+    """`[[x, y], ...]` as an immutable tuple of float pairs (hashable, like every config value)."""
+    if not isinstance(value, list | tuple):
+        raise ValueError(f"{str(value)[:40]!r} is not {param.range_text()}")
+    if not param.min <= len(value) <= param.max:
+        raise ValueError(f"has {len(value)} points; allowed: {param.range_text()}")
+    rows = []
+    for i, row in enumerate(value):
+        if not isinstance(row, list | tuple) or len(row) != 2:
+            raise ValueError(f"point {i} is not an [x, y] pair")
+        if not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in row):
+            raise ValueError(f"point {i}: x and y must be finite numbers")
+        rows.append((float(row[0]), float(row[1])))
+    return tuple(rows)
+
+
 class Config(Mapping[str, Any]):
     """An immutable, valid config: `config["cost.Q.x"]`. Build with `Config.from_mapping`,
     `load_yaml` or `config.replace(...)`; all of them validate."""
@@ -90,8 +108,13 @@ class Config(Mapping[str, Any]):
                 merged[key] = coerce(PARAMS[key], value)
             except ValueError as exc:
                 errors.append((key, str(exc)))
-        if not errors and merged["path.shape"] == FILE_SHAPE and merged["path.file"] is None:
-            errors.append(("path.file", "required when path.shape is 'file'"))
+        if (
+            not errors
+            and merged["path.shape"] == FILE_SHAPE
+            and merged["path.file"] is None
+            and merged["path.points"] is None
+        ):
+            errors.append(("path.file", "required when path.shape is 'file' (or give path.points)"))
         if not errors and merged["path.shape"] != FILE_SHAPE and merged["path.waypoints"] is None:
             errors.append(
                 (
@@ -141,7 +164,7 @@ class Config(Mapping[str, Any]):
             *parents, leaf = key.split(".")
             for part in parents:
                 node = node.setdefault(part, {})
-            node[leaf] = value
+            node[leaf] = [list(p) for p in value] if PARAMS[key].kind == "points" and value else value
         return doc
 
     @classmethod
@@ -179,7 +202,7 @@ def _flatten(doc: dict, prefix: str = "") -> tuple[dict[str, Any], list[tuple[st
         elif not prefix and name in ("version", *IGNORED_SECTIONS):
             continue
         elif key in PARAMS:
-            if isinstance(value, dict | list):
+            if isinstance(value, dict | list) and not (PARAMS[key].kind == "points" and isinstance(value, list)):
                 errors.append(
                     (key, f"expected a single value, got a {type(value).__name__}; allowed: {PARAMS[key].range_text()}")
                 )

@@ -168,7 +168,7 @@ class Dashboard:
         for group in GROUPS:
             with gui.add_folder(group):
                 for p in PARAMS.values():
-                    if p.group == group:
+                    if p.group == group and p.kind != "points":  # inline points come from an upload
                         self.controls[p.key] = Control(gui, p, self.config[p.key], self._on_change)
                         if p.key in ("path.waypoints", "dt"):
                             self.derived.append(gui.add_markdown(""))

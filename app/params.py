@@ -19,12 +19,14 @@ from solvers.plants import PLANT_KINDS
 
 FILE_SHAPE = "file"  # path.shape value that reads path.file instead of a built-in shape
 LQR_MODES = ("per_waypoint", "tvlqr")
+MAX_INLINE_POINTS = 20_000  # path.points rows
 
 
 @dataclass(frozen=True)
 class Param:
-    """One setting. `kind` is float, int, bool, choice or text; `log` asks for a log-scale
-    slider; `nullable` admits null; `group` is the dashboard folder."""
+    """One setting. `kind` is float, int, bool, choice, text or points (a list of `[x, y]`
+    pairs, `min`..`max` of them); `log` asks for a log-scale slider; `nullable` admits null;
+    `group` is the dashboard folder."""
 
     key: str
     kind: str
@@ -52,6 +54,8 @@ class Param:
             return "true or false"
         if self.kind == "text":
             return "a file path" + (" or null" if self.nullable else "")
+        if self.kind == "points":
+            return f"a list of {self.min:g} to {self.max:g} [x, y] pairs" + (" or null" if self.nullable else "")
         return f"[{self.min:g}, {self.max:g}]" + (" or null" if self.nullable else "")
 
 
@@ -109,6 +113,18 @@ def _build_table() -> list[Param]:
         ),
         Param(
             "path.file", "text", None, "Path", "waypoint file (CSV x,y or YAML list) for shape 'file'", nullable=True
+        ),
+        Param(
+            "path.points",
+            "points",
+            None,
+            "Path",
+            "the waypoints themselves, [x, y] in m (an uploaded file is kept here); when set, shape 'file' uses "
+            "them and path.file only names where they came from",
+            2,
+            MAX_INLINE_POINTS,
+            unit="m",
+            nullable=True,
         ),
     ]
     for shape_name, shape in SHAPES.items():

@@ -52,18 +52,38 @@ class Scenario:
 
 
 def config_waypoints(config: Config, base_dir: Path | None = None) -> np.ndarray:
-    """The config's waypoints `(N, 2)`: a resampled shape, or the path file."""
+    """The config's waypoints `(N, 2)` in m: a resampled shape, the inline `path.points`, or the path file."""
     shape, count = config["path.shape"], config["path.waypoints"]
     try:
         if shape == FILE_SHAPE:
-            file = Path(config["path.file"])
-            if base_dir is not None and not file.is_absolute():
-                file = base_dir / file
-            points = paths.load_waypoints(file)
+            if config["path.points"] is not None:
+                points = paths.check_waypoints(config["path.points"])
+            else:
+                file = Path(config["path.file"])
+                if base_dir is not None and not file.is_absolute():
+                    file = base_dir / file
+                points = paths.load_waypoints(file)
             return points if count is None else paths.resample(points, count)
         return paths.waypoints(shape, count, config["path.spacing"], **config.section(f"path.{shape}"))
     except paths.PathError as exc:
         raise ConfigError([("path.file" if shape == FILE_SHAPE else "path", str(exc))]) from None
+
+
+def with_uploaded_path(config: Config, name: str, data: bytes) -> Config:
+    """`config` driving the waypoint file `name` (CSV or YAML by its extension) whose bytes are
+    `data`: the points are kept inline in `path.points`, so the config is self-contained.
+    `ConfigError` naming `path.points` when the file is unusable."""
+    fmt = "yaml" if Path(name).suffix.lower() in (".yaml", ".yml") else "csv"
+    try:
+        points = paths.parse_waypoints(data.decode("utf-8"), fmt, Path(name).name or "upload")
+    except UnicodeDecodeError:
+        raise ConfigError([("path.points", f"{name}: not UTF-8 text")]) from None
+    except paths.PathError as exc:
+        raise ConfigError([("path.points", str(exc))]) from None
+    return config.replace(
+        {"path.shape": FILE_SHAPE, "path.file": Path(name).name or None, "path.points": points.tolist(),
+         "path.waypoints": None}
+    )
 
 
 def build_scenario(config: Config, base_dir: Path | None = None, waypoints: np.ndarray | None = None) -> Scenario:

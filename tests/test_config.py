@@ -151,3 +151,28 @@ def test_dump_is_complete():
     doc = yaml.safe_load(dump_yaml(Config()))
     flat = Config.from_nested(doc)
     assert set(flat) == set(PARAMS)
+
+
+def test_inline_points_round_trip_through_yaml_and_drive_the_path():
+    from app.session import build_scenario, with_uploaded_path
+
+    base = Config()
+    csv_text = b"x,y\n0,0\n1,0.5\n2,1.5\n3,1.0\n4,0\n"
+    config = with_uploaded_path(base, "my_track.csv", csv_text)
+    assert config["path.shape"] == "file" and config["path.file"] == "my_track.csv"
+    assert config["path.points"] == ((0.0, 0.0), (1.0, 0.5), (2.0, 1.5), (3.0, 1.0), (4.0, 0.0))
+    again = parse_yaml(dump_yaml(config))
+    assert again == config
+    scenario = build_scenario(again)
+    np.testing.assert_allclose(scenario.waypoints, np.array(config["path.points"]))
+
+
+def test_bad_inline_points_name_the_field():
+    from app.session import with_uploaded_path
+
+    with pytest.raises(ConfigError, match="path.points"):
+        Config({"path.points": [[0, 0], [1]]})
+    with pytest.raises(ConfigError, match="path.points: .*line 3"):
+        with_uploaded_path(Config(), "t.csv", b"0,0\n1,1\n2,oops\n")
+    with pytest.raises(ConfigError, match="path.points: .*UTF-8"):
+        with_uploaded_path(Config(), "t.csv", b"\xff\xfe0,0\n")

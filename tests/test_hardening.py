@@ -22,7 +22,7 @@ from test_cli import run
 BILLION_LAUGHS = "a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
     f"{c}: &{c} [{', '.join('*' + p for _ in range(9))}]\n" for p, c in zip("abcdefgh", "bcdefghi", strict=True)
 )
-WRONG_VALUE = {"float": "fast", "int": 2.5, "bool": 3, "choice": 7, "text": [1]}
+WRONG_VALUE = {"float": "fast", "int": 2.5, "bool": 3, "choice": 7, "text": [1], "points": "nope"}
 
 
 def _wrong_types_document() -> dict:
@@ -154,7 +154,7 @@ def _value_in_bounds(p):
     return st.floats(p.min, p.max, allow_nan=False)
 
 
-SETTABLE = [p for p in PARAMS.values() if p.kind != "text"]
+SETTABLE = [p for p in PARAMS.values() if p.kind not in ("text", "points")]
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
