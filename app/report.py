@@ -8,6 +8,7 @@ import numpy as np
 
 from solvers import ControllerResult
 
+from .controllers import CONTROLLERS
 from .session import Solution, plant_spec
 
 SCHEMA = "tracktune.solve/1"
@@ -26,7 +27,7 @@ TABLE_ROWS = (
 )
 
 
-LABELS = {"lqr": "LQR", "ilqr": "iLQR", "mpc": "MPC"}
+LABELS = {c.key: c.label for c in CONTROLLERS}
 
 
 def comparison_rows(solution: Solution) -> list[tuple[str, ...]]:

@@ -11,7 +11,9 @@ import viser
 
 from solvers import ControllerResult
 
-COLORS = {"reference": (110, 110, 110), "lqr": (31, 119, 180), "ilqr": (230, 110, 20), "mpc": (44, 160, 44)}
+from .controllers import CONTROLLERS, REFERENCE_COLOR
+
+COLORS = {"reference": REFERENCE_COLOR, **{c.key: c.color for c in CONTROLLERS}}
 HEIGHTS = {"lqr": 0.02, "ilqr": 0.03, "mpc": 0.04}  # m above the ground, so coinciding lines stay visible
 ITERATE_COLOR = (240, 180, 120)
 LINE_PX = 3.0

@@ -174,11 +174,14 @@ class Solution:
     solve_time_s: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
 
+    def controllers(self) -> dict[str, ControllerResult | None]:
+        """The controllers that ran, in `app.controllers.CONTROLLERS` order (lqr may be None)."""
+        return {"lqr": self.lqr, "ilqr": self.ilqr, **({"mpc": self.mpc} if self.mpc else {})}
+
     def results(self) -> dict:
         """Per-controller summary for the YAML `results` section and the tables."""
         out = {}
-        controllers = [("lqr", self.lqr), ("ilqr", self.ilqr)] + ([("mpc", self.mpc)] if self.mpc else [])
-        for name, result in controllers:
+        for name, result in self.controllers().items():
             if result is None:
                 out[name] = {"status": "error", "error": self.lqr_error}
                 continue

@@ -38,7 +38,7 @@ def test_initial_solve_is_on_screen(dashboard):
 
 
 def test_every_parameter_has_a_control_in_its_folder(dashboard):
-    assert set(dashboard.controls) == set(PARAMS)
+    assert set(dashboard.controls) == {k for k, p in PARAMS.items() if p.kind != "points"}  # points: by upload
     assert dashboard.controls["cost.Q.x"].log_slider is not None
     # the unicycle hides the weights of the states it lacks
     dashboard.controls["model"].main.value = "unicycle3"
