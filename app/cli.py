@@ -56,6 +56,15 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--config", help="start from this YAML config")
     serve.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1: this machine only)")
     serve.add_argument("--port", type=int, default=8080, help="port (the next free one is taken if busy)")
+    serve.add_argument(
+        "--allow-remote",
+        action="store_true",
+        help="consent to a --host other machines can reach (no authentication; Save and server paths are then off)",
+    )
+    serve.add_argument(
+        "--save-dir", help="the only folder Save may write to (default: the --config file's folder, else the cwd)"
+    )
+    serve.add_argument("--data-dir", help="the only folder a path.file typed in the browser is read from")
     solve = sub.add_parser("solve", help="solve a config and print the LQR/iLQR comparison")
     solve.add_argument("config", nargs="?", help="YAML config (default: the built-in defaults)")
     solve.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=_set_help())
@@ -153,6 +162,35 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    from .access import TUNNEL_HINT, FileAccess, is_loopback
+
+    host = getattr(args, "host", "127.0.0.1")
+    config_path = getattr(args, "config", None)
+    remote = not is_loopback(host)
+    if remote and not getattr(args, "allow_remote", False):
+        raise ConfigError(
+            [
+                (
+                    "--host",
+                    f"{host} lets other machines reach the dashboard, which has no authentication: anyone who "
+                    "reaches it can change every setting and upload configs. To use it from another machine, "
+                    f"keep the default host and tunnel: {TUNNEL_HINT}. To expose it anyway, add --allow-remote "
+                    "(Save and server file paths are then off)",
+                )
+            ]
+        )
+    for flag in ("save_dir", "data_dir"):
+        folder = getattr(args, flag, None)
+        if folder is not None and not Path(folder).is_dir():
+            raise ConfigError([(f"--{flag.replace('_', '-')}", f"{folder} is not a folder")])
+    save_dir = getattr(args, "save_dir", None) or (Path(config_path).resolve().parent if config_path else Path.cwd())
+    access = FileAccess.remote() if remote else FileAccess.local(Path(save_dir), getattr(args, "data_dir", None))
+    from .dashboard import serve
+
+    return serve(config_path=config_path, host=host, port=getattr(args, "port", 8080), access=access)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -166,13 +204,7 @@ def main(argv: list[str] | None = None) -> int:
                 return 0
             print(dump_yaml(resolve_config(args.config, args.set)[0]), end="")
             return 0
-        from .dashboard import serve
-
-        return serve(
-            config_path=getattr(args, "config", None),
-            host=getattr(args, "host", "127.0.0.1"),
-            port=getattr(args, "port", 8080),
-        )
+        return cmd_serve(args)
     except ConfigError as exc:
         for key, message in exc.errors:
             print(f"tracktune: {key}: {message}", file=sys.stderr)

@@ -26,6 +26,7 @@ import viser
 from solvers import fast
 from solvers.montecarlo import monte_carlo, summarize
 
+from .access import AccessError, FileAccess, read_path_file
 from .config import Config, ConfigError, dump_yaml, load_yaml, parse_yaml, save_yaml
 from .params import FILE_SHAPE, GROUPS, PARAMS, Param
 from .plots import Plots, chart_series
@@ -35,7 +36,6 @@ from .session import Solution, build_scenario, config_waypoints, plant_spec, sol
 from .worker import LatestWinsWorker
 
 log = logging.getLogger(__name__)
-LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 PLAYBACK_HZ = 15.0
 MARK_INTERVAL_S = 0.25  # how often playback re-sends the plots' "now" marker
 LOG_STEP = 0.01  # log10 units per log-slider step
@@ -130,9 +130,16 @@ class SolveRequest:
 class Dashboard:
     """Build the GUI and scene on `server` and keep them in step with the config."""
 
-    def __init__(self, server: viser.ViserServer, config: Config | None = None, base_dir: Path | None = None):
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        config: Config | None = None,
+        base_dir: Path | None = None,
+        access: FileAccess | None = None,
+    ):
         self.server = server
         self.base_dir = base_dir
+        self.access = access or FileAccess.local(base_dir or Path.cwd())
         self.config = config or Config()
         self.solution: Solution | None = None  # the last good solution, on screen
         self.error: str | None = None  # the message of the last rejected input or failed solve
@@ -218,7 +225,8 @@ class Dashboard:
         with self._lock:
             value = read_value()
             try:
-                candidate = self.config.replace({key: value})
+                # a new path file replaces the points read from the old one
+                candidate = self.config.replace({key: value, **({"path.points": None} if key == "path.file" else {})})
             except ConfigError as exc:
                 self._report_error(exc)
                 self._show_config(self.config, [key])
@@ -227,7 +235,7 @@ class Dashboard:
                 self._show_config(candidate, [key])  # e.g. the log slider's rounding
                 return
             try:
-                self._check_path(candidate)
+                candidate = self._check_path(candidate)
             except ConfigError as exc:
                 self._report_error(exc)
                 self._show_config(self.config, [key])
@@ -237,17 +245,20 @@ class Dashboard:
             self._apply_visibility()
             self.worker.submit(SolveRequest(candidate, time.perf_counter()))
 
-    def _check_path(self, config: Config) -> None:
-        """Reject a config whose waypoint file cannot be read or used, before it is applied."""
+    def _check_path(self, config: Config) -> Config:
+        """`config` with a browser-given path file read (from the data folder only) into
+        `path.points`; `ConfigError` for a file that cannot be read or used, before it is applied."""
+        config = self.access.inline_path(config)
         if config["path.shape"] == FILE_SHAPE:
-            config_waypoints(config, self.base_dir)
+            config_waypoints(config)
+        return config
 
     def _apply_config(self, config: Config, what: str) -> None:
         """Replace the whole config (load, reset) and re-solve; a config whose path file cannot
         be used is refused and nothing changes."""
         with self._lock:
             try:
-                self._check_path(config)
+                config = self._check_path(config)
             except ConfigError as exc:
                 self._report_error(exc)
                 return
@@ -495,9 +506,11 @@ class Dashboard:
         target.send_file_download("tracktune.yaml", payload, save_immediately=True)
 
     def _on_save(self) -> None:
-        path = Path(self.save_path.value.strip() or "tracktune.yaml")
-        if self.base_dir is not None and not path.is_absolute():
-            path = self.base_dir / path
+        try:
+            path = self.access.save_target(self.save_path.value or "tracktune.yaml")
+        except AccessError as exc:
+            self._report_error(RuntimeError(f"not saved: {exc}"))
+            return
         try:
             with self._lock:
                 solution = self.solution
@@ -530,25 +543,32 @@ class Dashboard:
         self._player.join(2.0)
 
 
-def serve(config_path: str | None = None, host: str = "127.0.0.1", port: int = 8080) -> int:
-    """Run the dashboard until Ctrl-C / SIGTERM. Binds to 127.0.0.1 unless another host is given."""
+def serve(
+    config_path: str | None = None, host: str = "127.0.0.1", port: int = 8080, access: FileAccess | None = None
+) -> int:
+    """Run the dashboard until Ctrl-C / SIGTERM. Binds to 127.0.0.1 unless another host is given;
+    `access` limits what the browser may do with this machine's files (default: save and read
+    path files in the config's folder, else the working directory)."""
     config = load_yaml(config_path) if config_path else Config()
     base_dir = Path(config_path).resolve().parent if config_path else Path.cwd()
-    if config["path.shape"] == FILE_SHAPE:
-        config_waypoints(config, base_dir)  # a missing or broken path file: refuse before serving
+    access = access or FileAccess.local(base_dir)
+    if config["path.shape"] == FILE_SHAPE and config["path.file"] is not None:
+        # the user's own --config may name any file: read it once, now, and keep its points inline
+        file = Path(config["path.file"])
+        config = read_path_file(config, file if file.is_absolute() else base_dir / file)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     if fast.AVAILABLE:  # a long-running server: compile the kernels once, then every horizon uses them
         threading.Thread(target=fast.preload, name="tracktune-kernels", daemon=True).start()
     server = viser.ViserServer(host=host, port=port, verbose=False)
-    dashboard = Dashboard(server, config, base_dir)
+    dashboard = Dashboard(server, config, base_dir, access)
     shown_host = f"[{host}]" if ":" in host else host
     print(f"tracktune dashboard: http://{shown_host}:{server.get_port()}  (Ctrl-C to stop)", flush=True)
-    if host not in LOCAL_HOSTS:
+    if not access.can_save:
         print(
             f"warning: listening on {host}: the dashboard has no authentication; anyone who can reach "
-            f"this address can change settings and save files on this machine.",
+            f"this address can change every setting and upload configs. Save and server file paths are off.",
             flush=True,
         )
     stop.wait()

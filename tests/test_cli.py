@@ -97,8 +97,8 @@ def test_config_prints_the_defaults_which_load_back():
     assert "cost.Q.x" in listing and "[0, 10000]" in listing
 
 
-@pytest.mark.parametrize("host, warns", [("127.0.0.1", False), ("127.0.0.2", True)])
-def test_serve_prints_its_url_serves_the_page_and_stops_on_sigterm(host, warns):
+@pytest.mark.parametrize("host", ["127.0.0.1", "127.0.0.2"])  # all of 127.0.0.0/8 is this machine only
+def test_serve_prints_its_url_serves_the_page_and_stops_on_sigterm(host):
     import re
     import signal
     import time
@@ -121,11 +121,10 @@ def test_serve_prints_its_url_serves_the_page_and_stops_on_sigterm(host, warns):
         assert match and match.group(1) == host, lines
         page = urllib.request.urlopen(f"http://{host}:{match.group(2)}/", timeout=30).read().decode()
         assert "<html" in page.lower()
-        warning = proc.stdout.readline() if warns else ""
-        assert ("no authentication" in warning) == warns
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=30) == 0
-        assert "shutting down" in proc.stdout.read()
+        rest = proc.stdout.read()
+        assert "shutting down" in rest and "no authentication" not in rest
     finally:
         if proc.poll() is None:
             proc.kill()

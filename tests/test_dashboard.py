@@ -93,7 +93,10 @@ def test_invalid_value_is_reported_and_changes_nothing(dashboard):
 
 
 def test_an_unusable_path_file_is_refused_and_keeps_the_last_good_result(dashboard, tmp_path):
+    from app.access import FileAccess
+
     d = dashboard
+    d.access = FileAccess.local(tmp_path)  # the folder the browser may read path files from
     solution = d.solution
     d.controls["path.file"].main.value = str(tmp_path / "missing.csv")
     d.controls["path.shape"].main.value = "file"
