@@ -74,6 +74,12 @@ def build_parser() -> argparse.ArgumentParser:
     config.add_argument("config", nargs="?", help="YAML config to resolve")
     config.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=_set_help())
     config.add_argument("--list", action="store_true", help="list every setting with its range and help")
+    export = sub.add_parser("export", help="write one solved controller as a gain schedule (JSON, CSV, NPZ, C)")
+    export.add_argument("config", nargs="?", help="YAML config (default: the built-in defaults)")
+    export.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=_set_help())
+    export.add_argument("--controller", required=True, help="ilqr, lqr or mpc (with mpc.enabled)")
+    export.add_argument("--format", required=True, help="json, csv, npz or c (a C99 header)")
+    export.add_argument("--out", required=True, metavar="FILE", help="the file to write")
     return parser
 
 
@@ -153,6 +159,31 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from .export import CONTROLLERS, FORMATS, render_policy
+    from .session import build_scenario, solve
+
+    errors = []
+    if args.controller not in CONTROLLERS:
+        errors.append(("--controller", f"{args.controller!r} is not one of {', '.join(CONTROLLERS)}"))
+    if args.format not in FORMATS:
+        errors.append(("--format", f"{args.format!r} is not one of {', '.join(FORMATS)}"))
+    folder = Path(args.out).resolve().parent
+    if not folder.is_dir():
+        errors.append(("--out", f"folder {folder} does not exist"))
+    elif Path(args.out).is_dir():
+        errors.append(("--out", f"{args.out} is a folder; expected a file name"))
+    if errors:
+        raise ConfigError(errors)
+    config, base_dir = resolve_config(args.config, args.set)
+    try:
+        _, content = render_policy(solve(build_scenario(config, base_dir)), args.controller, args.format)
+    except ConfigError as exc:  # name the CLI's argument
+        raise ConfigError([(f"--{k}" if k == "controller" else k, message) for k, message in exc.errors]) from None
+    write_atomically(args.out, content, backup=False)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -160,6 +191,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_solve(args)
         if args.command == "compare":
             return cmd_compare(args)
+        if args.command == "export":
+            return cmd_export(args)
         if args.command == "config":
             if args.list:
                 print(_list_params())

@@ -246,14 +246,14 @@ def dump_yaml(config: Config, results: Mapping[str, Any] | None = None) -> str:
     return yaml.safe_dump(doc, sort_keys=False, default_flow_style=False)
 
 
-def write_atomically(path: str | Path, text: str, backup: bool = True) -> Path | None:
-    """Write `text` to `path` through a temp file and a rename, so a failed write leaves the
-    old file intact. An existing file is first copied to `<path>.bak` (returned)."""
+def write_atomically(path: str | Path, text: str | bytes, backup: bool = True) -> Path | None:
+    """Write `text` (UTF-8) or bytes to `path` through a temp file and a rename, so a failed write
+    leaves the old file intact. An existing file is first copied to `<path>.bak` (returned)."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
+        with os.fdopen(fd, "wb") as f:
+            f.write(text.encode("utf-8") if isinstance(text, str) else text)
             f.flush()
             os.fsync(f.fileno())
         backup_path = None
