@@ -511,3 +511,52 @@ def test_a_broken_policy_file_is_refused_naming_it(tmp_path):
         (tmp_path / name).write_text(text)
         with pytest.raises(PolicyError, match=name):
             load_policy(tmp_path / name)
+
+
+def _readme_block(language: str) -> str:
+    readme = (Path(__file__).parent.parent / "README.md").read_text()
+    section = readme.split("## Taking it to the robot", 1)[1].split("\n## ", 1)[0]
+    return section.split(f"```{language}\n", 1)[1].split("```", 1)[0]
+
+
+def test_the_readme_examples_run(tmp_path, monkeypatch):
+    """The README's Python loop on a simulated robot, and its C function built with stub I/O."""
+    monkeypatch.chdir(tmp_path)
+    for fmt in ("npz", "c"):
+        assert (
+            cli_main(["export", "--controller", "ilqr", "--format", fmt, "--out", f"tracktune_ilqr_diffdrive7.{fmt}"])
+            == 0
+        )
+    Path("tracktune_ilqr_diffdrive7.c").rename("tracktune_ilqr_diffdrive7.h")
+    policy = load_policy("tracktune_ilqr_diffdrive7.npz")
+
+    class Robot:
+        def __init__(self):
+            self.x, self.visited = policy.plan_states[0].copy(), []
+
+        def read_state(self):
+            return self.x.copy()
+
+        def send(self, v, omega):
+            self.x = diffdrive7_step(self.x, np.array([v, omega]), policy.dt)
+            self.visited.append(self.x)
+
+    robot = Robot()
+    exec(_readme_block("python"), {"robot": robot})
+    np.testing.assert_allclose(robot.visited, policy.plan_states[1:], rtol=0, atol=1e-9)
+    if CC is None:
+        pytest.skip("no C compiler")
+    Path("control.c").write_text(_readme_block("c"))
+    Path("io.c").write_text(
+        "#include <stdio.h>\n"
+        "void read_state(double *x) { int i; for (i = 0; i < 7; ++i) x[i] = 0.0; }\n"
+        'void send_command(double v, double omega) { printf("%.17g %.17g\\n", v, omega); }\n'
+        "void control_tick(void);\n"
+        "int main(void) { control_tick(); control_tick(); return 0; }\n"
+    )
+    build = subprocess.run([CC, *CFLAGS, "control.c", "io.c", "-o", "robot"], capture_output=True, text=True)
+    assert build.returncode == 0 and build.stderr == "", build.stderr
+    out = subprocess.run(["./robot"], capture_output=True, text=True, timeout=30).stdout.split()
+    zero = np.zeros(7)
+    expected = [policy.control(0, zero), policy.control(1, zero)]
+    np.testing.assert_allclose(np.array(out, dtype=float).reshape(2, 2), expected, rtol=0, atol=1e-12)
