@@ -4,6 +4,7 @@ per-waypoint LQR, TVLQR and iLQR/DDP. Knows nothing of the GUI or of config file
 from .ilqr import ILQROptions, IterationInfo, forward_pass, ilqr, initial_controls
 from .lqr import LQRUndefinedError, dare_gain, linearize, per_waypoint_gains, per_waypoint_lqr, tvlqr
 from .models import MODELS, POSE, DiffDrive7, Model, Unicycle3, get_model
+from .policy import AffinePolicy, PolicyError, load_policy
 from .problem import (
     ControllerResult,
     Plant,
@@ -20,6 +21,7 @@ from .riccati import BackwardPass, backward_pass
 __all__ = [
     "MODELS",
     "POSE",
+    "AffinePolicy",
     "BackwardPass",
     "ControllerResult",
     "DiffDrive7",
@@ -28,6 +30,7 @@ __all__ = [
     "LQRUndefinedError",
     "Model",
     "Plant",
+    "PolicyError",
     "ProblemError",
     "TrackingProblem",
     "Unicycle3",
@@ -40,6 +43,7 @@ __all__ = [
     "ilqr",
     "initial_controls",
     "linearize",
+    "load_policy",
     "per_waypoint_gains",
     "per_waypoint_lqr",
     "rollout",
