@@ -250,20 +250,26 @@ def test_npz_arrays(case):
         assert json.loads(str(z["config"])) == case.doc["config"]
 
 
-@pytest.mark.parametrize("controller", ["lqr", "ilqr"])
-def test_replay_from_x0_matches_solve_json(case, controller, tmp_path):
-    ran = case.doc["controllers"][controller]
-    X_ref, U_ref = np.array(ran["states"]), case.applied(np.array(ran["controls"]))
-    x0 = np.array(case.doc["x0"])
+def assert_every_format_replays(case, controller, x0, X_ref, U_ref, folder: Path) -> None:
+    """json/csv/npz through the runtime on our model loop, the header in the C driver: all
+    within TOL of the closed loop `X_ref: (N, n)`, `U_ref: (N-1, m)` (the applied controls)."""
     for fmt in ("json", "csv", "npz"):
         X, U = replay_python(load_policy(case.files[controller, fmt]), case.model, x0)
         np.testing.assert_allclose(X, X_ref, rtol=0, atol=TOL, err_msg=fmt)
         np.testing.assert_allclose(U, U_ref, rtol=0, atol=TOL, err_msg=fmt)
     if CC is None:
         pytest.skip("no C compiler")
-    X, U = replay_c(case.files[controller, "c"], tmp_path, x0)
+    X, U = replay_c(case.files[controller, "c"], folder, x0)
     np.testing.assert_allclose(X, X_ref, rtol=0, atol=TOL, err_msg="C")
     np.testing.assert_allclose(U, U_ref, rtol=0, atol=TOL, err_msg="C")
+
+
+@pytest.mark.parametrize("controller", ["lqr", "ilqr"])
+def test_replay_from_x0_matches_solve_json(case, controller, tmp_path):
+    ran = case.doc["controllers"][controller]
+    X_ref, U_ref = np.array(ran["states"]), case.applied(np.array(ran["controls"]))
+    x0 = np.array(case.doc["x0"])
+    assert_every_format_replays(case, controller, x0, X_ref, U_ref, tmp_path)
 
 
 @pytest.fixture
@@ -313,15 +319,7 @@ def test_replay_from_a_perturbed_x0_matches_the_closed_loop(case, controller, tm
         assert np.array_equal(other["gains"], ran["gains"]) and np.array_equal(other["plan_states"], ran["plan_states"])
         np.testing.assert_allclose(other_doc["x0"], x0, rtol=0, atol=1e-12)
         np.testing.assert_allclose(other["states"], X_ref, rtol=0, atol=TOL)
-    for fmt in ("json", "csv", "npz"):
-        X, U = replay_python(load_policy(case.files[controller, fmt]), case.model, x0)
-        np.testing.assert_allclose(X, X_ref, rtol=0, atol=TOL, err_msg=fmt)
-        np.testing.assert_allclose(U, U_ref, rtol=0, atol=TOL, err_msg=fmt)
-    if CC is None:
-        pytest.skip("no C compiler")
-    X, U = replay_c(case.files[controller, "c"], tmp_path, x0)
-    np.testing.assert_allclose(X, X_ref, rtol=0, atol=TOL, err_msg="C")
-    np.testing.assert_allclose(U, U_ref, rtol=0, atol=TOL, err_msg="C")
+    assert_every_format_replays(case, controller, x0, X_ref, U_ref, tmp_path)
 
 
 def test_header_compiles_alone_and_included_without_warnings(case, c_folder):
