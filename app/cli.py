@@ -160,7 +160,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from .export import CONTROLLERS, FORMATS, render_policy
+    from .export import CONTROLLERS, FORMATS, MPC_NOTE, render_policy
     from .session import build_scenario, solve
 
     errors = []
@@ -176,11 +176,18 @@ def cmd_export(args: argparse.Namespace) -> int:
     if errors:
         raise ConfigError(errors)
     config, base_dir = resolve_config(args.config, args.set)
+    solution = solve(build_scenario(config, base_dir))
     try:
-        _, content = render_policy(solve(build_scenario(config, base_dir)), args.controller, args.format)
+        _, content = render_policy(solution, args.controller, args.format)
     except ConfigError as exc:  # name the CLI's argument
         raise ConfigError([(f"--{k}" if k == "controller" else k, message) for k, message in exc.errors]) from None
-    write_atomically(args.out, content, backup=False)
+    try:
+        write_atomically(args.out, content, backup=False)
+    except OSError as exc:
+        raise ConfigError([("--out", f"cannot write {args.out}: {exc.strerror or exc}")]) from None
+    if args.controller == "mpc":
+        print(f"tracktune: note: {MPC_NOTE}", file=sys.stderr)
+    print(f"wrote the {args.controller} gain schedule ({args.format}) to {args.out}; {solution.scenario.describe()}")
     return 0
 
 

@@ -212,7 +212,9 @@ static inline void {p}control(int k, const double *x, double *u)
     if (k < 0) k = 0;
     if (k > TRACKTUNE_N_KNOTS - 2) k = TRACKTUNE_N_KNOTS - 2;
     for (j = 0; j < TRACKTUNE_NX; ++j) dx[j] = x[j] - {p}plan_states[k][j];
-    if (TRACKTUNE_HEADING_INDEX >= 0) dx[TRACKTUNE_HEADING_INDEX] = {p}wrap(dx[TRACKTUNE_HEADING_INDEX]);
+#if TRACKTUNE_HEADING_INDEX >= 0
+    dx[TRACKTUNE_HEADING_INDEX] = {p}wrap(dx[TRACKTUNE_HEADING_INDEX]);
+#endif
     for (i = 0; i < TRACKTUNE_NU; ++i) {{
         double s = 0.0;
         for (j = 0; j < TRACKTUNE_NX; ++j) s += {p}gains[k][i][j] * dx[j];

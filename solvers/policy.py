@@ -184,7 +184,7 @@ class AffinePolicy:
 
 
 def _from_fields(fields: dict, source: str) -> AffinePolicy:
-    """A policy from the JSON / NPZ fields; errors name the file and the field."""
+    """A policy from the fields every loader gathers; errors name the file and the field."""
     try:
         limits = fields.get("limits")
         policy = AffinePolicy(

@@ -442,6 +442,7 @@ def test_mpc_exports_its_closed_loop_as_an_open_loop_schedule(tmp_path):
     for fmt, ext in (("json", "json"), ("c", "h")):
         proc = run("export", *args, "--controller", "mpc", "--format", fmt, "--out", str(tmp_path / f"mpc.{ext}"))
         assert proc.returncode == 0, proc.stderr
+        assert "zero gains" in proc.stderr, "the CLI says MPC is exported open loop"
     policy = load_policy(tmp_path / "mpc.json")
     assert not policy.gains.any() and "re-solve" in json.loads((tmp_path / "mpc.json").read_text())["note"]
     X, U = replay_python(policy, "unicycle3", np.array(doc["states"][0]))
@@ -502,6 +503,9 @@ def test_missing_output_folder_or_a_folder_exits_2(tmp_path):
         assert proc.returncode == 2 and "tracktune: --out: " in proc.stderr and says in proc.stderr, proc.stderr
         assert "Traceback" not in proc.stderr
     assert not (tmp_path / "nowhere").exists()
+    if Path("/proc/self").is_dir():  # a folder where no file can be created, even by root
+        proc = run("export", "--controller", "ilqr", "--format", "json", "--out", "/proc/tracktune.json")
+        assert proc.returncode == 2 and "tracktune: --out: cannot write" in proc.stderr, proc.stderr
 
 
 def test_a_broken_policy_file_is_refused_naming_it(tmp_path):
