@@ -15,10 +15,11 @@ import numpy as np
 from solvers.policy import C_PREFIX, HEADING_NOTE, LAW, LIMIT_NAMES, SCHEMA, AffinePolicy, csv_columns
 
 from .config import ConfigError
+from .controllers import CONTROLLERS as ALL_CONTROLLERS
 from .session import Solution, plant_spec
 
 FORMATS = {"json": ".json", "csv": ".csv", "npz": ".npz", "c": ".h"}
-CONTROLLERS = ("ilqr", "lqr", "mpc")
+CONTROLLERS = tuple(c.key for c in ALL_CONTROLLERS)
 LOOKUP_NOTE = (
     "by time: knot k = floor(t / dt) serves t in [k dt, (k+1) dt); or by path (solvers.policy."
     "AffinePolicy.control_on_path): the nearest plan point ahead of the robot"
@@ -35,7 +36,7 @@ def controller_policy(solution: Solution, controller: str) -> AffinePolicy:
     `ConfigError` (key "controller") when that controller was not run or has no valid plan."""
     if controller not in CONTROLLERS:
         raise ConfigError([("controller", f"{controller!r} is not one of {', '.join(CONTROLLERS)}")])
-    result = {"lqr": solution.lqr, "ilqr": solution.ilqr, "mpc": solution.mpc}[controller]
+    result = solution.controllers().get(controller)
     if result is None:
         reason = (
             "mpc was not run: mpc.enabled is false (set it, e.g. --set mpc.enabled=true)"

@@ -480,7 +480,7 @@ UNDEFINED_LQR = ["--set", "cost.Q.x=0", "--set", "cost.Q.y=0"]  # per-waypoint D
     ("args", "named", "says"),
     [
         (["--controller", "ilqr", "--format", "xml"], "--format", "json, csv, npz, c"),
-        (["--controller", "pid", "--format", "json"], "--controller", "ilqr, lqr, mpc"),
+        (["--controller", "pid", "--format", "json"], "--controller", "lqr, ilqr, mpc"),
         (["--controller", "mpc", "--format", "json"], "--controller", "mpc.enabled"),
         (
             ["--controller", "lqr", "--format", "c", "--set", "cost.Q.x=0", "--set", "cost.Q.y=0"],
