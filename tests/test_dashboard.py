@@ -124,14 +124,20 @@ def test_export_loads_back_with_results(dashboard):
 
 
 def test_save_to_the_server_is_atomic_with_backup(dashboard, tmp_path):
+    from app.access import FileAccess
+
     d = dashboard
+    d.access = FileAccess.local(tmp_path)  # the save folder
     target = tmp_path / "tuned.yaml"
-    d.save_path.value = str(target)
+    d.save_path.value = "tuned.yaml"
     d.save.value = True  # a button press from Python runs its on_click
     assert parse_yaml(target.read_bytes()) == d.config and "Saved" in d.status.content
     d.save.value = True
     assert (tmp_path / "tuned.yaml.bak").exists() and "previous version kept" in d.status.content
-    d.save_path.value = str(tmp_path / "no" / "such" / "dir.yaml")
+    gone = tmp_path / "gone"
+    gone.mkdir()
+    d.access = FileAccess.local(gone)
+    gone.rmdir()  # the save folder vanished: the write fails
     d.save.value = True
     assert "save to" in d.status.content and "failed" in d.status.content and "nothing was written" in d.status.content
 

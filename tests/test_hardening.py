@@ -13,6 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from viser import UploadedFile
 
+from app.access import FileAccess
 from app.config import Config, ConfigError, load_yaml, parse_yaml, save_yaml
 from app.params import FILE_SHAPE, PARAMS
 from app.session import build_scenario, solve
@@ -95,7 +96,9 @@ def test_hostile_upload_changes_nothing_in_the_dashboard(dashboard, name):
     d._on_upload(None)  # ... before it runs the on_upload callback (a real upload: test_browser.py)
     assert d.wait_idle(30)
     assert d.config == config and d.solution is solution
-    assert "Not applied" in d.status.content and EXPECTED[name] in d.status.content
+    # a server path in an uploaded config is refused before it is read (app/access.py)
+    expected = "only files inside" if "path file" in name else EXPECTED[name]
+    assert "Not applied" in d.status.content and expected in d.status.content
     assert d.controls["cost.Q.x"].main.value == config["cost.Q.x"]
     assert d.controls["path.shape"].main.value == config["path.shape"]
 
@@ -214,6 +217,7 @@ def test_waypoints_near_the_float_range_are_refused_before_anything_runs(dashboa
     """Finite coordinates whose squares overflow the cost: refused with the reason, nothing changes."""
     d = dashboard
     config, solution, points = d.config, d.solution, d.scene.rollouts["ilqr"].points.copy()
+    d.access = FileAccess.local(tmp_path)  # the folder the browser may read path files from
     huge = tmp_path / "huge.csv"
     huge.write_text("\n".join(f"{1e200 * k},{1e200 * k * k}" for k in range(6)))
     d._apply_config(Config({"path.shape": "file", "path.file": str(huge)}), "loaded huge.yaml")
