@@ -28,9 +28,9 @@ from solvers.montecarlo import monte_carlo, summarize
 
 from .config import Config, ConfigError, dump_yaml, load_yaml, parse_yaml, save_yaml
 from .params import FILE_SHAPE, GROUPS, PARAMS, Param
-from .plots import Plots, chart_series
-from .report import LABELS, comparison_rows, header_row
-from .scene import COLORS, TrackScene, hex_color
+from .plots import Plots
+from .results import legend_html, monte_carlo_markdown, results_markdown
+from .scene import TrackScene
 from .session import Solution, build_scenario, config_waypoints, plant_spec, solve
 from .worker import LatestWinsWorker
 
@@ -135,6 +135,7 @@ class Dashboard:
         self.base_dir = base_dir
         self.config = config or Config()
         self.solution: Solution | None = None  # the last good solution, on screen
+        self.solution_shown: Solution | None = None  # what the views last drew (frame the path when it moves)
         self.error: str | None = None  # the message of the last rejected input or failed solve
         self._error_at = 0.0  # time.perf_counter() of that message
         self.latencies: list[float] = []  # change -> scene updated, s
@@ -149,13 +150,7 @@ class Dashboard:
         gui = server.gui
         self.status = gui.add_markdown("Starting…")
         self.progress = gui.add_progress_bar(0.0, animated=True, visible=False)
-        legend = (("reference", "reference"), ("LQR", "lqr"), ("iLQR (ghost robot)", "ilqr"), ("MPC", "mpc"))
-        gui.add_html(
-            " ".join(
-                f'<span style="color:{hex_color(COLORS[key])};font-weight:bold">━━</span> {label}'
-                for label, key in legend
-            )
-        )
+        gui.add_html(legend_html())
         with gui.add_folder("Results"):
             self.results = gui.add_markdown("")
         with gui.add_folder("Playback"):
@@ -191,12 +186,12 @@ class Dashboard:
         self.mc_summary: dict | None = None  # the last finished Monte Carlo, for tests
         self.play.on_click(lambda _: self._toggle_play())
         self.time.on_update(lambda _: self._on_time())
-        self.show_iterates.on_update(lambda _: setattr(self.scene.iterates, "visible", self.show_iterates.value))
+        self.show_iterates.on_update(lambda _: self.scene.set_iterates_visible(self.show_iterates.value))
         self.export.on_click(self._on_export)
         self.save.on_click(lambda _: self._on_save())
         self.upload.on_upload(self._on_upload)
         self.reset.on_click(lambda _: self._apply_config(Config(), "reset to defaults"))
-        server.on_client_connect(self.scene.frame_camera)
+        server.on_client_connect(self.scene.frame_path)
 
         self._playing = False
         self._apply_visibility()
@@ -349,8 +344,11 @@ class Dashboard:
         problem = solution.scenario.problem
         with self._lock:
             self.solution = solution
-            controllers = {"lqr": solution.lqr, "ilqr": solution.ilqr, "mpc": solution.mpc}
-            self.scene.show(problem.r, controllers, iterates, problem.dt)
+            previous = self.solution_shown
+            self.solution_shown = solution
+            self.scene.show(solution, None, iterates)
+            if previous is None or not np.array_equal(previous.scenario.problem.r[:, :2], problem.r[:, :2]):
+                self.scene.frame_path()
             duration = (problem.N - 1) * problem.dt
             with self.server.atomic():
                 self.time.max = round(duration, 6)
@@ -360,13 +358,8 @@ class Dashboard:
                     self.time.value = 0.0
                     self._quiet.on = False
             k = self.scene.set_time(self.time.value)
-            self.plots.show(
-                chart_series(problem.r, problem.ur, solution.lqr, solution.ilqr, problem.dt),
-                problem.dt,
-                solution.ilqr.cost_history,
-                k,
-            )
-            self.results.content = self._results_markdown(solution)
+            self.plots.show(solution, None, k)
+            self.results.content = results_markdown(solution, None)
             self._start_monte_carlo(solution)
             for md in self.derived:
                 md.content = f"*{solution.scenario.describe()}*"
@@ -431,26 +424,8 @@ class Dashboard:
         self.mc_summary = {name: summarize(v) for name, v in values.items()}
         self.scene.show_bundles({name: v["xy"] for name, v in values.items()})
         done = len(next(iter(values.values()))["cost"])
-        lines = [
-            f"{done} runs, seeds {config['plant.seed']}..{config['plant.seed'] + done - 1}",
-            "",
-            "| | " + " | ".join(f"{LABELS[n]} mean / p95 / worst" for n in values) + " |",
-            "|---|" + "---:|" * len(values),
-        ]
-        for key in ("cost", "rms_position_error", "final_position_error", "rms_heading_error"):
-            cells = [" / ".join(f"{self.mc_summary[n][key][s]:.4g}" for s in ("mean", "p95", "worst")) for n in values]
-            lines.append(f"| {key} | " + " | ".join(cells) + " |")
-        self.mc_results.content = "\n".join(lines)
-
-    @staticmethod
-    def _results_markdown(solution: Solution) -> str:
-        header = header_row(solution)
-        lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * (len(header) - 2) + ":---:|"]
-        lines += ["| " + " | ".join(row) + " |" for row in comparison_rows(solution)]
-        undefined = solution.lqr.info.get("undefined_knots") if solution.lqr else None
-        if undefined:
-            lines.append(f"\nLQR undefined at knots {undefined} (held the previous gain)")
-        return "\n".join(lines)
+        seeds = (config["plant.seed"], config["plant.seed"] + done - 1)
+        self.mc_results.content = monte_carlo_markdown(self.mc_summary, done, seeds)
 
     # ---- playback ----------------------------------------------------------------------------
 

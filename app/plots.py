@@ -1,7 +1,11 @@
-"""uPlot charts of a solution: errors, controls and the iLQR convergence, against time in s.
+"""uPlot charts of a solution against time (s): position and heading error, v and omega (with
+the plant's limits when they are on), the cost by term, and iLQR's cost per iteration.
 
-Each chart has a "now" series, NaN except at the playback knot, that marks the current time.
-Long horizons are decimated to at most `MAX_POINTS` samples per series.
+Every series is finite (uPlot's scales turn NaN on a NaN): the applied controls `(N-1,)` are
+held over the last knot, a pinned baseline is interpolated onto the solution's time grid (held
+at its ends), and the playback time is the edge of an "elapsed" shading on a fixed 0-1 scale of
+its own instead of a NaN-padded marker. Series are decimated to `MAX_PLOT_POINTS` samples (the
+endpoints kept); the handles are updated in place, and only the charts whose data changed are sent.
 """
 
 from __future__ import annotations
@@ -11,110 +15,192 @@ import viser
 
 from solvers import ControllerResult, wrap_angle
 
-from .scene import COLORS, hex_color
+from .controllers import BY_KEY
+from .results import cost_terms
+from .scene import COLORS, draw_indices, hex_color, lighten
+from .session import Solution
 
-MAX_POINTS = 600
-_HEX = {name: hex_color(rgb) for name, rgb in COLORS.items()}
+MAX_PLOT_POINTS = 1000  # per series: every playback mark re-sends a chart's arrays
+LIMIT_COLOR = "#d62728"
+_SCALES = {"x": {"time": False}, "elapsed": {"range": [0.0, 1.0]}}
+_ELAPSED = {
+    "label": "elapsed",
+    "scale": "elapsed",
+    "stroke": "rgba(0,0,0,0)",
+    "width": 0,
+    "fill": "rgba(60,60,60,0.10)",
+    "points": {"show": False},
+}
+_TERMS = (("state", "state error", None), ("control", "control", [6, 3]), ("terminal", "terminal", [2, 3]))
 
 
-def _series(label: str, color: str, dash: bool = False) -> dict:
-    s = {"label": label, "stroke": color, "width": 2}
+def _series(label: str, color: str, width: float = 2.0, dash: list[int] | None = None) -> dict:
+    s: dict = {"label": label, "stroke": color, "width": width, "points": {"show": False}}
     if dash:
-        s["dash"] = [6, 4]
+        s["dash"] = dash
     return s
 
 
-_NOW = {"label": "now", "stroke": "#222222", "width": 0, "points": {"show": True, "size": 8, "fill": "#222222"}}
-_TIME = {"label": "t [s]"}
-_SCALES = {"x": {"time": False}}
+def _axes(y_label: str, x_label: str = "t [s]") -> tuple[dict, dict]:
+    return ({"label": x_label}, {"label": y_label, "size": 60})
 
 
-def _lines(with_reference: bool) -> tuple[dict, ...]:
-    reference = (_series("reference", _HEX["reference"], dash=True),) if with_reference else ()
-    return (*reference, _series("LQR", _HEX["lqr"]), _series("iLQR", _HEX["ilqr"]), _NOW)
-
-
-# chart key -> (title, the series after the time axis)
-CHARTS = {
-    "position_error": ("Position error [m]", _lines(False)),
-    "heading_error": ("Heading error [rad]", _lines(False)),
-    "v": ("v [m/s]", _lines(True)),
-    "omega": ("omega [rad/s]", _lines(True)),
+# chart key -> (title, y axis label); every one is against t [s]
+TIME_CHARTS = {
+    "position_error": ("Position error", "distance to the reference [m]"),
+    "heading_error": ("Heading error", "heading error [rad]"),
+    "v": ("Applied v", "v [m/s]"),
+    "omega": ("Applied omega", "omega [rad/s]"),
+    "cost_terms": ("Cost J by term, cumulative", "cumulative J [-]"),
 }
 
 
-def chart_series(
-    reference: np.ndarray,
-    reference_controls: np.ndarray,
-    lqr: ControllerResult | None,
-    ilqr: ControllerResult,
-    dt: float,
-) -> dict[str, list[np.ndarray]]:
-    """The y arrays `(N,)` of every chart (without the time axis and the "now" marker).
+def _held(U: np.ndarray) -> np.ndarray:
+    """Controls `(N-1, m)` -> `(N, m)`, the last one held over the last knot."""
+    return np.vstack([U, U[-1:]])
 
-    Controls `(N-1,)` are padded with NaN at the last knot; a missing LQR is all NaN.
-    """
-    N = len(reference)
 
-    def position_error(X):
-        return np.hypot(X[:, 0] - reference[:, 0], X[:, 1] - reference[:, 1])
-
-    def heading_error(X):
-        return wrap_angle(X[:, 2] - reference[:, 2])
-
-    def control(U, i):
-        return np.append(U[:, i], np.nan)
-
-    nan = np.full(N, np.nan)
-    lqr_states = lqr.states if lqr is not None else None
-    return {
-        "position_error": [position_error(lqr_states) if lqr else nan, position_error(ilqr.states)],
-        "heading_error": [heading_error(lqr_states) if lqr else nan, heading_error(ilqr.states)],
-        "v": [control(reference_controls, 0), control(lqr.controls, 0) if lqr else nan, control(ilqr.controls, 0)],
-        "omega": [control(reference_controls, 1), control(lqr.controls, 1) if lqr else nan, control(ilqr.controls, 1)],
+def controller_curves(problem, result: ControllerResult) -> dict[str, np.ndarray]:
+    """The `(N,)` curves of one closed loop: position error (m), heading error (rad, wrapped),
+    applied v and omega (held over the last knot), and the cumulative cost of each term."""
+    X, U = result.states, _held(result.controls)
+    r = problem.r
+    curves = {
+        "position_error": np.hypot(X[:, 0] - r[:, 0], X[:, 1] - r[:, 1]),
+        "heading_error": wrap_angle(X[:, 2] - r[:, 2]),
+        "v": U[:, 0],
+        "omega": U[:, 1],
     }
+    for term, values in cost_terms(problem, result.states, result.controls).items():
+        curves[f"cost_{term}"] = np.cumsum(values)
+    return curves
+
+
+def _on_grid(t: np.ndarray, t_source: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """`y` sampled at `t_source` (s) interpolated at `t` (held constant beyond its ends)."""
+    return np.interp(t, t_source, y)
+
+
+def chart_data(solution: Solution, baseline: Solution | None) -> dict[str, tuple[list[dict], list[np.ndarray]]]:
+    """Per time chart the series configs and the `(N,)` y arrays (before decimation, without
+    the time axis and the elapsed shading): the reference (v, omega), each controller, the
+    baseline's controllers (dashed, pale) and the limits (v, omega, when on)."""
+    problem = solution.scenario.problem
+    N, dt = problem.N, problem.dt
+    t = np.arange(N) * dt
+    out: dict[str, tuple[list[dict], list[np.ndarray]]] = {key: ([], []) for key in TIME_CHARTS}
+
+    def add(chart: str, config: dict, y: np.ndarray) -> None:
+        out[chart][0].append(config)
+        out[chart][1].append(np.asarray(y, dtype=float))
+
+    ur = _held(problem.ur)
+    add("v", _series("reference", hex_color(COLORS["reference"]), 1.5, [6, 4]), ur[:, 0])
+    add("omega", _series("reference", hex_color(COLORS["reference"]), 1.5, [6, 4]), ur[:, 1])
+    for key, result in solution.controllers().items():
+        if result is None:
+            continue
+        view, curves = BY_KEY[key], controller_curves(problem, result)
+        color = hex_color(view.color)
+        for chart in ("position_error", "heading_error", "v", "omega"):
+            add(chart, _series(view.label, color), curves[chart])
+        for term, name, dash in _TERMS:
+            add("cost_terms", _series(f"{view.label} {name}", color, 2.0, dash), curves[f"cost_{term}"])
+    if baseline is not None:
+        bp = baseline.scenario.problem
+        tb = np.arange(bp.N) * bp.dt
+        for key, result in baseline.controllers().items():
+            if result is None:
+                continue
+            view, curves = BY_KEY[key], controller_curves(bp, result)
+            color = hex_color(lighten(view.color, 0.4))
+            for chart in ("position_error", "heading_error", "v", "omega"):
+                add(chart, _series(f"{view.label} pinned", color, 1.5, [3, 3]), _on_grid(t, tb, curves[chart]))
+    config = solution.scenario.config
+    if config["plant.limits.enabled"]:
+        for chart, key, unit in (("v", "plant.limits.v_max", "m/s"), ("omega", "plant.limits.omega_max", "rad/s")):
+            limit = float(config[key])
+            add(chart, _series(f"+limit {limit:g} {unit}", LIMIT_COLOR, 1.0, [2, 2]), np.full(N, limit))
+            add(chart, _series(f"-limit {limit:g} {unit}", LIMIT_COLOR, 1.0, [2, 2]), np.full(N, -limit))
+    return out
+
+
+def elapsed(t: np.ndarray, k_time: float) -> np.ndarray:
+    """1 where `t <= k_time`, else 0: the shading whose edge marks the playback time."""
+    return (t <= k_time + 1e-9).astype(float)
 
 
 class Plots:
-    """The charts in the GUI; `show()` a solution, `mark(k)` the playback knot."""
+    """The charts, built in the caller's GUI container; `show()` a solution, `mark(k)` the
+    playback knot. Use `data(key)` to read a chart's current arrays (time axis first)."""
 
     def __init__(self, gui: viser.GuiApi):
-        empty = (np.zeros(2), np.zeros(2))
-        self.charts = {}
-        for key, (title, series) in CHARTS.items():
+        placeholder = (np.array([0.0, 1.0]), np.zeros(2), np.zeros(2))
+        self.charts: dict[str, viser.GuiUplotHandle] = {}
+        for key, (title, y_label) in TIME_CHARTS.items():
             self.charts[key] = gui.add_uplot(
-                (np.zeros(2),) * (len(series) + 1), (_TIME, *series), title=title, scales=_SCALES, aspect=1.6
+                placeholder,
+                ({"label": "t [s]"}, _series("-", "#999999"), _ELAPSED),
+                title=title,
+                scales=_SCALES,
+                axes=_axes(y_label),
+                aspect=1.5,
             )
         self.cost = gui.add_uplot(
-            empty,
-            ({"label": "iteration"}, _series("iLQR cost J", _HEX["ilqr"])),
-            title="iLQR cost per iteration",
+            placeholder[:2],
+            ({"label": "iteration"}, _series("iLQR cost J", hex_color(COLORS["ilqr"]))),
+            title="iLQR cost J per iteration",
             scales={"x": {"time": False}, "y": {"distr": 3}},
-            aspect=1.6,
+            axes=_axes("J [-]", "iteration"),
+            aspect=1.5,
         )
-        self._time = np.zeros(2)
-        self._ys: dict[str, list[np.ndarray]] = {}
-        self._stride = 1
+        # the server's (or client's) atomic(): a chart's new series and data arrive together
+        self._atomic = gui._owner.atomic  # viser 1.1: the GuiApi's owner
+        self._t = np.array([0.0, 1.0])  # the decimated time axis, s
+        self._dt = 1.0
+        self._ys: dict[str, list[np.ndarray]] = {}  # decimated y arrays per time chart
 
-    def show(self, series: dict[str, list[np.ndarray]], dt: float, cost_history: list[float], k: int) -> None:
-        N = len(next(iter(series.values()))[0])
-        self._stride = int(np.ceil(N / MAX_POINTS))
-        self._time = (np.arange(N) * dt)[:: self._stride]
-        self._ys = {key: [y[:: self._stride] for y in ys] for key, ys in series.items()}
-        history = np.asarray(cost_history, dtype=float)
-        self.cost.data = (np.arange(len(history), dtype=float), history)
-        self.mark(k)
+    def show(self, solution: Solution, baseline: Solution | None, k: int) -> None:
+        """Draw `solution` (and the pinned `baseline`, overlaid) with the playback at knot `k`."""
+        problem = solution.scenario.problem
+        keep = draw_indices(problem.N, MAX_PLOT_POINTS)
+        self._t, self._dt = keep * problem.dt, problem.dt
+        data = chart_data(solution, baseline)
+        history = np.asarray(solution.ilqr.cost_history, dtype=float)
+        if len(history) < 2:
+            history = np.full(2, history[0] if len(history) else solution.ilqr.cost)
+        positive = bool(np.all(history > 0))
+        now = elapsed(self._t, k * problem.dt)
+        with self._atomic():
+            self._ys = {}
+            for key, (configs, ys) in data.items():
+                chart = self.charts[key]
+                series = ({"label": "t [s]"}, *configs, _ELAPSED)
+                if tuple(chart.series) != series:
+                    chart.series = series
+                self._ys[key] = [y[keep] for y in ys]
+                chart.data = (self._t, *self._ys[key], now)
+            scales = {"x": {"time": False}, "y": {"distr": 3 if positive else 1}}
+            if self.cost.scales != scales:
+                self.cost.scales = scales
+            self.cost.data = (np.arange(len(history), dtype=float), history)
 
     def mark(self, k: int) -> None:
-        """Mark knot `k` (the playback time) on every time chart."""
+        """Move the playback edge to knot `k` on every time chart (sends only charts that changed)."""
         if not self._ys:
             return
-        i = min(k // self._stride, len(self._time) - 1)
-        for key, ys in self._ys.items():
-            now = np.full(len(self._time), np.nan)
-            now[i] = ys[-1][i] if np.isfinite(ys[-1][i]) else ys[-2][i]
-            self.charts[key].data = (self._time, *ys, now)
+        now = elapsed(self._t, k * self._dt)
+        with self._atomic():
+            for key, ys in self._ys.items():
+                chart = self.charts[key]
+                if not np.array_equal(chart.data[-1], now):
+                    chart.data = (self._t, *ys, now)
 
     def data(self, key: str) -> tuple[np.ndarray, ...]:
-        """Current data of a chart (time axis first)."""
+        """Current data of a chart (time axis first; `"cost"` is iLQR's cost per iteration)."""
         return tuple(self.charts[key].data) if key in self.charts else tuple(self.cost.data)
+
+    def labels(self, key: str) -> list[str]:
+        """The series labels of a chart (after the x axis)."""
+        chart = self.charts.get(key, self.cost)
+        return [s["label"] for s in chart.series[1:]]

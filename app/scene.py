@@ -1,7 +1,16 @@
-"""The 3D scene: reference path, closed-loop rollouts, iLQR iterates and the robots.
+"""The 3D scene: reference path, closed-loop rollouts, pinned baseline, iLQR iterates,
+Monte Carlo bundles, track edges and one robot per controller.
 
 All nodes are created once; a new solution only reassigns their `.points` / `.position` /
-`.wxyz` inside `server.atomic()`. z is up; the path lies in the ground plane.
+`.wxyz` / `.scale` inside `server.atomic()` (viser sends a property only when it changed).
+z is up; the path lies in the ground plane.
+
+Coinciding rollouts stay distinguishable by nesting: the controllers of `CONTROLLERS` are
+drawn from the widest (first, lowest) to the narrowest (last, highest), so each one shows as a
+coloured border around the next; the pinned baseline is a wider dashed purple band below them
+all, and each robot stands on a disc of its colour whose radius shrinks in the same order
+(concentric rings where robots overlap). What is drawn is decimated to `MAX_DRAWN` points per
+line (the endpoints kept); what is solved is not.
 """
 
 from __future__ import annotations
@@ -9,15 +18,25 @@ from __future__ import annotations
 import numpy as np
 import viser
 
-from solvers import ControllerResult
-
 from .controllers import CONTROLLERS, REFERENCE_COLOR
+from .session import Solution
 
 COLORS = {"reference": REFERENCE_COLOR, **{c.key: c.color for c in CONTROLLERS}}
-HEIGHTS = {"lqr": 0.02, "ilqr": 0.03, "mpc": 0.04}  # m above the ground, so coinciding lines stay visible
+BASELINE_COLOR = (150, 90, 200)  # the pinned baseline's dashed band
+EDGE_COLOR = (60, 60, 60)
 ITERATE_COLOR = (240, 180, 120)
-LINE_PX = 3.0
+LINE_PX = (11.0, 6.5, 2.5)  # screen px per controller, in CONTROLLERS order (nested: each one's border shows)
+BASELINE_PX = 17.0
+BUNDLE_PX = 2.0
+BUNDLE_LIGHTEN = 0.3  # Monte Carlo lines: the controller's colour this far towards white
+MAX_DRAWN = 4000  # points per drawn line (and per plot series)
 MAX_ITERATES = 12
+ROBOT_LENGTH = 0.32  # m, the robot body at scale 1
+ROBOT_FRACTION = 1 / 22  # the robot's drawn length as a fraction of the path's extent (at least scale 1)
+DASHES = 80  # dashes along the baseline's extent
+PANEL_FRACTION = 0.28  # share of the view's width covered by the control panel (on the right)
+FILL = 0.75  # share of the free view the framed path spans
+PITCH = np.deg2rad(58.0)  # camera elevation when framing the path
 
 
 def hex_color(rgb: tuple[int, int, int]) -> str:
@@ -25,10 +44,37 @@ def hex_color(rgb: tuple[int, int, int]) -> str:
     return "#{:02x}{:02x}{:02x}".format(*rgb)
 
 
-def polyline_segments(xy: np.ndarray, z: float) -> np.ndarray:
-    """Line segments `(N-1, 2, 3)` joining the points `xy: (N, 2)` at height `z` (m)."""
+def lighten(rgb: tuple[int, int, int], amount: float) -> tuple[int, int, int]:
+    """`rgb` moved `amount` (0-1) of the way towards white."""
+    return tuple(int(round(c + (255 - c) * amount)) for c in rgb)
+
+
+def line_px(index: int) -> float:
+    """Drawn width (screen px) of the controller at `index` in `CONTROLLERS`."""
+    return LINE_PX[min(index, len(LINE_PX) - 1)]
+
+
+def draw_indices(n: int, cap: int = MAX_DRAWN) -> np.ndarray:
+    """Indices of at most `cap` (>= 2) of `n` samples, evenly spread, the first and last included."""
+    if n <= cap:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, cap).round().astype(int))
+
+
+def polyline_segments(xy: np.ndarray, z: float, cap: int = MAX_DRAWN) -> np.ndarray:
+    """Line segments `(K-1, 2, 3)` joining at most `cap` of the points `xy: (N, 2)` (m) at height `z` (m)."""
+    xy = xy[draw_indices(len(xy), cap)]
     p = np.column_stack([xy, np.full(len(xy), z)]).astype(np.float32)
     return np.stack([p[:-1], p[1:]], axis=1)
+
+
+def dashed_segments(xy: np.ndarray, z: float, dash: float) -> np.ndarray:
+    """Every other `dash` m (arc length) of `polyline_segments(xy, z)`; never empty."""
+    segments = polyline_segments(xy, z)
+    middle = 0.5 * (segments[:, 0, :2] + segments[:, 1, :2])
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(middle, axis=0), axis=1))])
+    kept = segments[(np.floor(s / max(dash, 1e-9)) % 2) == 0]
+    return kept if len(kept) else segments
 
 
 def yaw_quaternion(theta: float) -> np.ndarray:
@@ -36,23 +82,27 @@ def yaw_quaternion(theta: float) -> np.ndarray:
     return np.array([np.cos(theta / 2), 0.0, 0.0, np.sin(theta / 2)])
 
 
-def _add_robot(scene: viser.SceneApi, name: str, color: tuple[int, int, int], opacity: float | None):
-    """A differential-drive robot (body, two wheels, caster, heading marker) under `name`."""
+def _add_robot(scene: viser.SceneApi, name: str, color: tuple[int, int, int], index: int) -> viser.FrameHandle:
+    """A differential-drive robot (body, two wheels, caster, heading marker) on a disc of its colour
+    under `name`; the disc shrinks with `index` so robots at one spot show as concentric rings."""
     root = scene.add_frame(name, show_axes=False)
     dark = tuple(int(c * 0.45) for c in color)
-    scene.add_box(f"{name}/body", color, (0.32, 0.24, 0.10), position=(0.0, 0.0, 0.09), opacity=opacity)
+    scene.add_cylinder(
+        f"{name}/disc", 0.36 - 0.07 * index, 0.01, color, position=(0.0, 0.0, 0.005 + 0.004 * index)
+    )
+    scene.add_box(f"{name}/body", color, (0.32, 0.24, 0.10), position=(0.0, 0.0, 0.09))
     wheel_axis = (np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0)  # cylinder axis z -> robot y
     for side, y in (("left", 0.15), ("right", -0.15)):
-        scene.add_cylinder(
-            f"{name}/wheel_{side}", 0.065, 0.04, dark, position=(0.04, y, 0.065), wxyz=wheel_axis, opacity=opacity
-        )
-    scene.add_icosphere(f"{name}/caster", 0.03, dark, position=(-0.12, 0.0, 0.03), opacity=opacity)
-    scene.add_box(f"{name}/heading", (250, 250, 250), (0.14, 0.035, 0.02), position=(0.12, 0.0, 0.15), opacity=opacity)
+        scene.add_cylinder(f"{name}/wheel_{side}", 0.065, 0.04, dark, position=(0.04, y, 0.065), wxyz=wheel_axis)
+    scene.add_icosphere(f"{name}/caster", 0.03, dark, position=(-0.12, 0.0, 0.03))
+    scene.add_box(f"{name}/heading", (250, 250, 250), (0.14, 0.035, 0.02), position=(0.12, 0.0, 0.15))
     return root
 
 
 class TrackScene:
-    """Scene nodes of the dashboard; `show(solution)` and `set_time(t)` update them in place."""
+    """Scene nodes of the dashboard. `show(solution, baseline, iterates)` draws a solution,
+    `set_time(t)` moves the robots, `show_bundles` draws Monte Carlo paths, `frame_path` points
+    the cameras at the path."""
 
     def __init__(self, server: viser.ViserServer):
         self.server = server
@@ -61,10 +111,14 @@ class TrackScene:
         scene.configure_environment_map(None)  # the default HDRI stalls software WebGL
         scene.configure_default_lights(enabled=True, cast_shadow=False)
         empty = np.zeros((1, 2, 3), np.float32)
+
+        def line(name: str, color, px: float) -> viser.LineSegmentsHandle:
+            return scene.add_line_segments(name, empty, color, thickness=px, thickness_units="screen", visible=False)
+
         self.grid = scene.add_grid("/grid", 20.0, 20.0, cell_size=0.5, section_size=1.0, shadow_opacity=0.0)
-        self.reference = scene.add_line_segments(
-            "/reference/path", empty, COLORS["reference"], thickness=2.0, thickness_units="screen"
-        )
+        self.edges = (line("/track/left", EDGE_COLOR, 2.0), line("/track/right", EDGE_COLOR, 2.0))
+        self.reference = line("/reference/path", COLORS["reference"], 2.0)
+        self.reference.visible = True
         self.waypoints = scene.add_point_cloud(
             "/reference/waypoints",
             np.zeros((1, 3), np.float32),
@@ -73,71 +127,94 @@ class TrackScene:
             point_shape="circle",
             precision="float32",
         )
-        self.rollouts = {
-            name: scene.add_line_segments(
-                f"/{name}/rollout", empty, COLORS[name], thickness=LINE_PX, thickness_units="screen", visible=False
-            )
-            for name in HEIGHTS
+        self.baseline = line("/baseline/path", BASELINE_COLOR, BASELINE_PX)
+        self.rollouts = {c.key: line(f"/{c.key}/rollout", c.color, line_px(i)) for i, c in enumerate(CONTROLLERS)}
+        self.bundles = {
+            c.key: line(f"/{c.key}/bundle", lighten(c.color, BUNDLE_LIGHTEN), BUNDLE_PX) for c in CONTROLLERS
         }
-        self.bundles = {  # Monte Carlo closed loops, pale
-            name: scene.add_line_segments(
-                f"/{name}/bundle",
-                empty,
-                tuple(int(c + (255 - c) * 0.6) for c in COLORS[name]),
-                thickness=1.0,
-                thickness_units="screen",
-                visible=False,
-            )
-            for name in ("lqr", "ilqr")
-        }
-        self.iterates = scene.add_line_segments(
-            "/ilqr/iterates", empty, ITERATE_COLOR, thickness=1.0, thickness_units="screen", visible=False
-        )
-        self.robots = {
-            "lqr": _add_robot(scene, "/robots/lqr", COLORS["lqr"], None),
-            "ilqr": _add_robot(scene, "/robots/ilqr", COLORS["ilqr"], 0.45),
-        }
+        self.iterates = line("/ilqr/iterates", ITERATE_COLOR, 1.0)
+        self._iterates_wanted = False
+        self.robots = {c.key: _add_robot(scene, f"/robots/{c.key}", c.color, i) for i, c in enumerate(CONTROLLERS)}
+        for robot in self.robots.values():
+            robot.visible = False
         self.reference_pose = scene.add_frame("/robots/reference", axes_length=0.3, axes_radius=0.012)
         self._states: dict[str, np.ndarray] = {}
         self._reference: np.ndarray | None = None
+        self._bounds: tuple[np.ndarray, np.ndarray] | None = None  # (lo, hi) xy of what is framed, m
         self.dt = 0.1
 
+    @staticmethod
+    def height(index: int) -> float:
+        """z (m) of the rollout of the controller at `index` in `CONTROLLERS`: later ones on top."""
+        return 0.02 + 0.01 * index
+
     def show(
-        self, reference: np.ndarray, results: dict[str, ControllerResult | None], iterates: list[np.ndarray], dt: float
+        self,
+        solution: Solution,
+        baseline: Solution | None,
+        iterates: list[np.ndarray],
+        edges: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
-        """Draw a solution: `reference: (N, n)` states, each controller's closed loop, and the
-        iLQR iterates (a list of `(N, n)` state arrays)."""
-        self._reference, self.dt = reference, dt
+        """Draw `solution` (reference and every controller's closed loop), the pinned `baseline`'s
+        closed loops as a dashed band (None hides it), the iLQR `iterates` (`(N, >=2)` state arrays;
+        shown when `set_iterates_visible(True)`) and the track `edges` (left, right `(M, 2)` m)."""
+        problem = solution.scenario.problem
+        reference = problem.r
+        self._reference, self.dt = reference, problem.dt
         xy = reference[:, :2]
+        shown = [xy, *(edges or ())]
+        lo = np.min([p.min(axis=0) for p in shown], axis=0)
+        hi = np.max([p.max(axis=0) for p in shown], axis=0)
+        self._bounds = (lo, hi)
+        extent = float(max(hi - lo))
+        results = solution.controllers()
         with self.server.atomic():
             self.reference.points = polyline_segments(xy, 0.005)
-            self.waypoints.points = np.column_stack([xy, np.full(len(xy), 0.01)]).astype(np.float32)
-            for name, handle in self.rollouts.items():
-                result = results.get(name)
-                handle.visible = result is not None
+            self.waypoints.points = np.column_stack([xy, np.full(len(xy), 0.01)])[draw_indices(len(xy))].astype(
+                np.float32
+            )
+            for handle, edge in zip(self.edges, edges or (None, None), strict=True):
+                handle.visible = edge is not None
+                if edge is not None:
+                    handle.points = polyline_segments(np.asarray(edge, dtype=float), 0.004)
+            self._states = {}
+            for i, c in enumerate(CONTROLLERS):
+                result = results.get(c.key)
+                self.rollouts[c.key].visible = self.robots[c.key].visible = result is not None
                 if result is not None:
-                    self._states[name] = result.states
-                    handle.points = polyline_segments(result.states[:, :2], HEIGHTS[name])
-                else:
-                    self._states.pop(name, None)
-                if name in self.robots:
-                    self.robots[name].visible = result is not None
+                    self._states[c.key] = result.states
+                    self.rollouts[c.key].points = polyline_segments(result.states[:, :2], self.height(i))
+            ghosts = [] if baseline is None else [r for r in baseline.controllers().values() if r is not None]
+            self.baseline.visible = bool(ghosts)
+            if ghosts:
+                dash = extent / DASHES
+                self.baseline.points = np.concatenate([dashed_segments(r.states[:, :2], 0.012, dash) for r in ghosts])
             if iterates:
                 chosen = iterates[:: max(1, len(iterates) // MAX_ITERATES)][:MAX_ITERATES]
-                self.iterates.points = np.concatenate([polyline_segments(X[:, :2], 0.015) for X in chosen])
-            lo, hi = xy.min(axis=0), xy.max(axis=0)
-            size = float(np.ceil(max(hi - lo) + 4.0))
+                cap = max(100, MAX_DRAWN // len(chosen))
+                self.iterates.points = np.concatenate([polyline_segments(X[:, :2], 0.015, cap) for X in chosen])
+            self.iterates.visible = self._iterates_wanted and bool(iterates)
+            scale = max(1.0, extent * ROBOT_FRACTION / ROBOT_LENGTH)
+            for robot in (*self.robots.values(), self.reference_pose):
+                robot.scale = scale
+            size = float(np.ceil(extent + 4.0))
             self.grid.position = (float((lo[0] + hi[0]) / 2), float((lo[1] + hi[1]) / 2), 0.0)
             self.grid.width = self.grid.height = size
 
+    def set_iterates_visible(self, visible: bool) -> None:
+        """Show or hide the iLQR iterates (kept across `show`)."""
+        self._iterates_wanted = visible
+        self.iterates.visible = visible and self.iterates.points.shape[0] > 1
+
     def show_bundles(self, paths: dict[str, np.ndarray] | None) -> None:
-        """Draw each controller's Monte Carlo paths `(K, N, 2)`; None hides them."""
+        """Draw each controller's Monte Carlo xy paths `(runs, N, 2)` (m) by key; None hides them."""
         with self.server.atomic():
-            for name, handle in self.bundles.items():
-                xy = None if paths is None else paths.get(name)
+            for key, handle in self.bundles.items():
+                xy = None if paths is None else paths.get(key)
                 handle.visible = xy is not None and len(xy) > 0
                 if handle.visible:
-                    handle.points = np.concatenate([polyline_segments(p, 0.01) for p in xy])
+                    cap = max(100, MAX_DRAWN // len(xy))
+                    handle.points = np.concatenate([polyline_segments(p, 0.008, cap) for p in xy])
 
     def set_time(self, t: float) -> int:
         """Move the robots and the reference marker to time `t` (s); returns the knot index."""
@@ -145,22 +222,50 @@ class TrackScene:
             return 0
         k = int(np.clip(round(t / self.dt), 0, len(self._reference) - 1))
         with self.server.atomic():
-            for name, states in self._states.items():
-                if name in self.robots and k < len(states):
-                    self.robots[name].position = (float(states[k, 0]), float(states[k, 1]), 0.0)
-                    self.robots[name].wxyz = yaw_quaternion(float(states[k, 2]))
+            for key, states in self._states.items():
+                i = min(k, len(states) - 1)
+                self.robots[key].position = (float(states[i, 0]), float(states[i, 1]), 0.0)
+                self.robots[key].wxyz = yaw_quaternion(float(states[i, 2]))
             self.reference_pose.position = (float(self._reference[k, 0]), float(self._reference[k, 1]), 0.0)
             self.reference_pose.wxyz = yaw_quaternion(float(self._reference[k, 2]))
         return k
 
-    def frame_camera(self, client: viser.ClientHandle) -> None:
-        """Point a client's camera at the path from above and behind."""
-        if self._reference is None:
-            return
-        xy = self._reference[:, :2]
-        center = (xy.min(axis=0) + xy.max(axis=0)) / 2
-        extent = float(max(xy.max(axis=0) - xy.min(axis=0)) + 1.0)
-        aim_x = float(center[0] + 0.25 * extent)  # the control panel covers the right of the view
-        client.camera.position = (aim_x, float(center[1] - 0.9 * extent), 0.9 * extent)
-        client.camera.look_at = (aim_x, float(center[1]), 0.0)
-        client.camera.up_direction = (0.0, 0.0, 1.0)
+    def camera_pose(self, aspect: float, fov: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """Camera position and look-at point (m) framing the path (and edges) for a view of
+        `aspect` (width / height) and vertical field of view `fov` (rad); None before `show`."""
+        if self._bounds is None:
+            return None
+        lo, hi = self._bounds
+        center = (lo + hi) / 2
+        width, depth = max(float(hi[0] - lo[0]), 0.5), max(float(hi[1] - lo[1]), 0.5)
+        half_v = np.tan(fov / 2)
+        half_h = half_v * aspect
+        free = 1.0 - PANEL_FRACTION
+        distance = max(width / (2 * half_h * free * FILL), depth * np.sin(PITCH) / (2 * half_v * FILL))
+        # the panel covers the right of the view: aim right of the path's centre
+        shift = (0.5 - free / 2) * 2 * half_h * distance
+        look_at = np.array([center[0] + shift, center[1], 0.0])
+        position = look_at + distance * np.array([0.0, -np.cos(PITCH), np.sin(PITCH)])
+        return position, look_at
+
+    def frame_path(self, client: viser.ClientHandle | None = None) -> None:
+        """Point `client`'s camera (None: every connected client's, and the initial camera of
+        clients still to come) at the path from above and in front."""
+        clients = list(self.server.get_clients().values()) if client is None else [client]
+        if client is None:
+            pose = self.camera_pose(16 / 10, self.server.initial_camera.fov)
+            if pose is not None:
+                self.server.initial_camera.position, self.server.initial_camera.look_at = pose
+                self.server.initial_camera.up = (0.0, 0.0, 1.0)
+        for c in clients:
+            camera = c.camera
+            try:
+                aspect, fov = camera.aspect, camera.fov
+            except (AssertionError, ZeroDivisionError):  # the browser has not reported its camera yet
+                aspect, fov = 16 / 10, self.server.initial_camera.fov
+            pose = self.camera_pose(aspect, fov)
+            if pose is None:
+                return
+            with c.atomic():
+                camera.up_direction = (0.0, 0.0, 1.0)
+                camera.position, camera.look_at = pose

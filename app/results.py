@@ -1,0 +1,274 @@
+"""What the dashboard says about a solution: the results table (values, differences, "better"
+beyond a stated threshold, deltas against a pinned baseline), the Monte Carlo table, the
+legend, the cost split by term and the trajectories as CSV.
+
+Controllers are iterated from `Solution.controllers()` (in `app.controllers.CONTROLLERS`
+order); metric labels come from the one table `METRICS`, with a readable fallback for keys it
+does not know.
+"""
+
+from __future__ import annotations
+
+import io
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+from solvers import TrackingProblem
+
+from .controllers import BY_KEY, CONTROLLERS, REFERENCE_COLOR
+from .scene import BASELINE_COLOR, hex_color, line_px
+from .session import Solution
+
+BETTER_THRESHOLD = 0.01  # "better" only when the lowest value beats every other by more than this (relative)
+
+
+@dataclass(frozen=True)
+class Metric:
+    """How a metric is shown: `label` with its `unit` (may be empty), a format spec (`".4f"`),
+    and whether lower is better (None: not compared)."""
+
+    label: str
+    unit: str
+    spec: str
+    lower_is_better: bool | None = True
+
+    @property
+    def title(self) -> str:
+        return f"{self.label} [{self.unit}]" if self.unit else self.label
+
+
+METRICS: dict[str, Metric] = {
+    "cost": Metric("cost J", "", ".6g"),
+    "cost_state": Metric("J: state error", "", ".4f"),
+    "cost_control": Metric("J: control", "", ".4f"),
+    "cost_terminal": Metric("J: terminal", "", ".4f"),
+    "rms_position_error": Metric("RMS position error", "m", ".4f"),
+    "max_position_error": Metric("max position error", "m", ".4f"),
+    "final_position_error": Metric("final position error", "m", ".4f"),
+    "rms_heading_error": Metric("RMS heading error", "rad", ".4f"),
+    "control_effort": Metric("control effort Σu²·dt", "m²/s, rad²/s", ".3f"),
+    "iterations": Metric("iterations", "", "d", None),
+    "solve_time_s": Metric("solve time", "ms", ".1f", None),
+}
+_WORDS = {"rms": "RMS", "k0": "knot 0", "ilqr": "iLQR", "lqr": "LQR", "mpc": "MPC", "p95": "p95"}
+_NOT_SHOWN = ("status", "error")
+
+
+def metric(key: str) -> Metric:
+    """The display of results key `key`; unknown keys get a label from their words
+    (`max_position_error_after_k0` -> "max position error after knot 0 [m]")."""
+    if key in METRICS:
+        return METRICS[key]
+    label = " ".join(_WORDS.get(w, w) for w in key.split("_") if w)
+    unit = "m" if "position" in key else "rad" if "heading" in key else ""
+    lower = True if re.search(r"error|cost|effort", key) else None
+    return Metric(label, unit, ".4f" if unit else ".4g", lower)
+
+
+def cost_terms(problem: TrackingProblem, X: np.ndarray, U: np.ndarray) -> dict[str, np.ndarray]:
+    """J split by term and knot, each `(N,)`: `state` = 1/2 dx_k' Q dx_k and `control` =
+    1/2 du_k' R du_k for k < N-1 (0 at the last knot), `terminal` = 1/2 dx' Qf dx at the last
+    knot (0 before). Their total is `problem.cost(X, U)`. `X: (N, n)`, `U: (N-1, m)`."""
+    dX, dU = X - problem.r, U - problem.ur
+    N = len(X)
+    state, control, terminal = np.zeros(N), np.zeros(N), np.zeros(N)
+    state[:-1] = 0.5 * np.einsum("ki,ij,kj->k", dX[:-1], problem.Q, dX[:-1])
+    control[:-1] = 0.5 * np.einsum("ki,ij,kj->k", dU, problem.R, dU)
+    terminal[-1] = 0.5 * dX[-1] @ problem.Qf @ dX[-1]
+    return {"state": state, "control": control, "terminal": terminal}
+
+
+def _values(solution: Solution) -> dict[str, dict[str, float]]:
+    """Per controller that ran: its results (`Solution.results()`) and its cost by term."""
+    problem = solution.scenario.problem
+    out = {}
+    for key, result in solution.controllers().items():
+        if result is None:
+            continue
+        terms = {f"cost_{t}": float(v.sum()) for t, v in cost_terms(problem, result.states, result.controls).items()}
+        res = solution.results()[key]
+        out[key] = {k: v for k, v in res.items() if k not in _NOT_SHOWN} | terms
+    return out
+
+
+def _order(keys) -> list[str]:
+    """Known metrics in `METRICS` order, then the others as given."""
+    keys = list(dict.fromkeys(keys))
+    return [k for k in METRICS if k in keys] + [k for k in keys if k not in METRICS]
+
+
+def _fmt(m: Metric, value: float) -> str:
+    scale = 1e3 if m.unit == "ms" else 1.0
+    return format(int(value), "d") if m.spec == "d" else format(value * scale, m.spec)
+
+
+def _delta(m: Metric, value: float, base: float) -> str:
+    """`value - base` and its relative size, or "=" when both print equal."""
+    if _fmt(m, value) == _fmt(m, base):
+        return "="
+    scale = 1e3 if m.unit == "ms" else 1.0
+    spec = "+d" if m.spec == "d" else "+" + m.spec.replace("6g", "4g")
+    diff = format(int(value - base), spec) if m.spec == "d" else format((value - base) * scale, spec)
+    rel = f"{100 * (value - base) / abs(base):+.1f}%" if base != 0 else "n/a"
+    return f"{diff}<br>{rel}"
+
+
+def better(m: Metric, values: dict[str, float], threshold: float = BETTER_THRESHOLD) -> str:
+    """The label of the controller whose value is lowest by more than `threshold` (relative) than
+    every other's, never between values that print equal; "≈" when none is; "" when not compared."""
+    if m.lower_is_better is None or len(values) < 2:
+        return ""
+    best = min(values, key=values.get)
+    for key, value in values.items():
+        if key == best:
+            continue
+        gap = (value - values[best]) / max(abs(value), abs(values[best]), 1e-300)
+        if gap <= threshold or _fmt(m, value) == _fmt(m, values[best]):
+            return "≈"
+    return BY_KEY[best].label
+
+
+def _table(
+    rows: list[tuple[str, Metric, dict[str, float], dict[str, float] | None]],
+    controllers: list[str],
+    pinned: bool,
+    first_header: tuple[str, ...] = ("metric",),
+) -> list[str]:
+    """Markdown rows: per row its leading cells, each controller's value (and delta against the
+    pin), the difference of each later controller from the first, and "better"."""
+    base = controllers[0]
+    header = [*first_header]
+    for key in controllers:
+        header.append(BY_KEY[key].label)
+        if pinned:
+            header.append(f"{BY_KEY[key].label} vs pin")
+    header += [f"{BY_KEY[key].label} − {BY_KEY[base].label}" for key in controllers[1:]]
+    header.append("better")
+    align = "|" + "---|" * len(first_header) + "---:|" * (len(header) - len(first_header) - 1) + ":---:|"
+    lines = ["| " + " | ".join(header) + " |", align]
+    for lead, m, values, pins in rows:
+        cells = [lead] if isinstance(lead, str) else list(lead)
+        for key in controllers:
+            cells.append(_fmt(m, values[key]) if key in values else "-")
+            if pinned:
+                ok = pins is not None and key in pins and key in values and m.lower_is_better is not None
+                cells.append(_delta(m, values[key], pins[key]) if ok else "")
+        compared = m.lower_is_better is not None and base in values
+        for key in controllers[1:]:
+            cells.append(_delta(m, values[key], values[base]) if compared and key in values else "")
+        cells.append(better(m, {k: v for k, v in values.items() if k in controllers}))
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def _caption(threshold: float) -> str:
+    return (
+        f"<small>differences: later controller − first (relative to the first); vs pin: current − pinned; "
+        f"**better**: lowest by more than {100 * threshold:g}% of every other value (≈: within it)</small>"
+    )
+
+
+def results_markdown(solution: Solution, baseline: Solution | None, threshold: float = BETTER_THRESHOLD) -> str:
+    """The results table of `solution`: per metric (every key of the controllers' metrics, plus
+    J split by term) the value per controller, the difference and relative difference from the
+    first controller, "better" beyond `threshold`; with a pinned `baseline`, each controller's
+    delta (and %) against it."""
+    values = _values(solution)
+    pins = _values(baseline) if baseline is not None else None
+    controllers = list(values)
+    title = []
+    if solution.lqr_error:
+        title.append(f"⚠ LQR: {solution.lqr_error}")
+    if not controllers:
+        return "\n\n".join(title)
+    keys = _order(k for v in values.values() for k in v)
+    rows = []
+    for key in keys:
+        m = metric(key)
+        per = {c: values[c][key] for c in controllers if key in values[c]}
+        pin = {c: pins[c][key] for c in pins if key in pins[c]} if pins is not None else None
+        rows.append((m.title, m, per, pin))
+    lines = _table(rows, controllers, pins is not None)
+    status = " · ".join(f"{BY_KEY[k].label}: {r.status}" for k, r in solution.controllers().items() if r is not None)
+    lines += ["", f"<small>status: {status}</small>", "", _caption(threshold)]
+    undefined = solution.lqr.info.get("undefined_knots") if solution.lqr else None
+    if undefined:
+        lines.append(f"\nLQR undefined at knots {undefined} (held the previous gain)")
+    return "\n".join(title + lines)
+
+
+def monte_carlo_markdown(
+    summary: dict[str, dict],
+    runs: int,
+    seeds: tuple[int, int],
+    baseline_summary: dict | None = None,
+    threshold: float = BETTER_THRESHOLD,
+) -> str:
+    """The Monte Carlo table: `summary[controller][metric]` = {"mean", "p95", "worst"} (as from
+    `solvers.montecarlo.summarize`) of `runs` runs with seeds `seeds[0]..seeds[1]`; per metric
+    and statistic the value per controller, the difference from the first, "better" beyond
+    `threshold`, and with `baseline_summary` each controller's delta against it."""
+    controllers = [c.key for c in CONTROLLERS if c.key in summary]
+    if not controllers:
+        return ""
+    keys = _order(k for key in controllers for k in summary[key])
+    rows = []
+    for key in keys:
+        m = metric(key)
+        for i, stat in enumerate(("mean", "p95", "worst")):
+            per = {c: summary[c][key][stat] for c in controllers if key in summary[c]}
+            pin = None
+            if baseline_summary is not None:
+                pin = {c: baseline_summary[c][key][stat] for c in baseline_summary if key in baseline_summary[c]}
+            rows.append(((m.title if i == 0 else "", stat), m, per, pin))
+    head = f"**Monte Carlo**: {runs} runs on the noisy plant, seeds {seeds[0]}..{seeds[1]}"
+    lines = _table(rows, controllers, baseline_summary is not None, ("metric", "stat"))
+    return "\n".join([head, "", *lines, "", _caption(threshold)])
+
+
+def legend_html() -> str:
+    """The scene's legend: reference, each controller (its nested line width), the pinned
+    baseline and the Monte Carlo bundles."""
+    def bar(color: str, px: float, style: str = "solid") -> str:
+        return (
+            f'<span style="display:inline-block;width:26px;height:0;border-top:{max(2.0, px / 2):.0f}px {style} '
+            f'{color};vertical-align:middle;margin:0 4px 0 8px"></span>'
+        )
+
+    items = [bar(hex_color(REFERENCE_COLOR), 2) + "reference"]
+    items += [bar(hex_color(c.color), line_px(i)) + c.label for i, c in enumerate(CONTROLLERS)]
+    items.append(bar(hex_color(BASELINE_COLOR), 8, "dashed") + "pinned")
+    return '<div style="font-size:0.85em;line-height:1.9">' + "".join(items) + "</div>"
+
+
+def trajectories_csv(solution: Solution, baseline: Solution | None) -> bytes:
+    """The trajectories as CSV (UTF-8): `t` (s), the reference states `ref_<state>` and controls
+    `ref_u_<control>`, each controller's closed-loop states `<key>_<state>` and applied controls
+    `<key>_u_<control>`, and with a `baseline` its time `pinned_t` and `pinned_<key>_...` columns.
+    One row per knot; controls (N-1 of them) and a shorter baseline leave their last cells empty."""
+    problem = solution.scenario.problem
+    columns: list[tuple[str, np.ndarray]] = [("t", np.arange(problem.N) * problem.dt)]
+
+    def add(prefix: str, p: TrackingProblem, X: np.ndarray, U: np.ndarray) -> None:
+        columns.extend((f"{prefix}{name}", X[:, i]) for i, name in enumerate(p.model.state_names))
+        columns.extend((f"{prefix}u_{name}", U[:, i]) for i, name in enumerate(p.model.control_names))
+
+    add("ref_", problem, problem.r, problem.ur)
+    for key, result in solution.controllers().items():
+        if result is not None:
+            add(f"{key}_", problem, result.states, result.controls)
+    if baseline is not None:
+        bp = baseline.scenario.problem
+        columns.append(("pinned_t", np.arange(bp.N) * bp.dt))
+        for key, result in baseline.controllers().items():
+            if result is not None:
+                add(f"pinned_{key}_", bp, result.states, result.controls)
+    rows = max(len(v) for _, v in columns)
+    out = io.StringIO()
+    out.write(",".join(name for name, _ in columns) + "\n")
+    cells = [[repr(float(x)) for x in v] + [""] * (rows - len(v)) for _, v in columns]
+    for row in zip(*cells, strict=True):
+        out.write(",".join(row) + "\n")
+    return out.getvalue().encode()
