@@ -83,12 +83,12 @@ def cost_terms(problem: TrackingProblem, X: np.ndarray, U: np.ndarray) -> dict[s
 def _values(solution: Solution) -> dict[str, dict[str, float]]:
     """Per controller that ran: its results (`Solution.results()`) and its cost by term."""
     problem = solution.scenario.problem
-    out = {}
+    out, results = {}, solution.results()
     for key, result in solution.controllers().items():
         if result is None:
             continue
         terms = {f"cost_{t}": float(v.sum()) for t, v in cost_terms(problem, result.states, result.controls).items()}
-        res = solution.results()[key]
+        res = results[key]
         out[key] = {k: v for k, v in res.items() if k not in _NOT_SHOWN} | terms
     return out
 
@@ -134,6 +134,7 @@ def _table(
     rows: list[tuple[str, Metric, dict[str, float], dict[str, float] | None]],
     controllers: list[str],
     pinned: bool,
+    threshold: float,
     first_header: tuple[str, ...] = ("metric",),
 ) -> list[str]:
     """Markdown rows: per row its leading cells, each controller's value (and delta against the
@@ -158,7 +159,7 @@ def _table(
         compared = m.lower_is_better is not None and base in values
         for key in controllers[1:]:
             cells.append(_delta(m, values[key], values[base]) if compared and key in values else "")
-        cells.append(better(m, {k: v for k, v in values.items() if k in controllers}))
+        cells.append(better(m, {k: v for k, v in values.items() if k in controllers}, threshold))
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
@@ -190,7 +191,7 @@ def results_markdown(solution: Solution, baseline: Solution | None, threshold: f
         per = {c: values[c][key] for c in controllers if key in values[c]}
         pin = {c: pins[c][key] for c in pins if key in pins[c]} if pins is not None else None
         rows.append((m.title, m, per, pin))
-    lines = _table(rows, controllers, pins is not None)
+    lines = _table(rows, controllers, pins is not None, threshold)
     status = " · ".join(f"{BY_KEY[k].label}: {r.status}" for k, r in solution.controllers().items() if r is not None)
     lines += ["", f"<small>status: {status}</small>", "", _caption(threshold)]
     undefined = solution.lqr.info.get("undefined_knots") if solution.lqr else None
@@ -224,7 +225,7 @@ def monte_carlo_markdown(
                 pin = {c: baseline_summary[c][key][stat] for c in baseline_summary if key in baseline_summary[c]}
             rows.append(((m.title if i == 0 else "", stat), m, per, pin))
     head = f"**Monte Carlo**: {runs} runs on the noisy plant, seeds {seeds[0]}..{seeds[1]}"
-    lines = _table(rows, controllers, baseline_summary is not None, ("metric", "stat"))
+    lines = _table(rows, controllers, baseline_summary is not None, threshold, ("metric", "stat"))
     return "\n".join([head, "", *lines, "", _caption(threshold)])
 
 

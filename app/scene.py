@@ -9,7 +9,8 @@ Coinciding rollouts stay distinguishable by nesting: the controllers of `CONTROL
 drawn from the widest (first, lowest) to the narrowest (last, highest), so each one shows as a
 coloured border around the next; the pinned baseline is a wider dashed purple band below them
 all, and each robot stands on a disc of its colour whose radius shrinks in the same order
-(concentric rings where robots overlap). What is drawn is decimated to `MAX_DRAWN` points per
+(concentric rings where robots overlap). Monte Carlo bundles are thin lines above the rollouts,
+so the spread shows over the nominal closed loop. What is drawn is decimated to `MAX_DRAWN` points per
 line (the endpoints kept); what is solved is not.
 """
 
@@ -27,15 +28,15 @@ EDGE_COLOR = (60, 60, 60)
 ITERATE_COLOR = (240, 180, 120)
 LINE_PX = (11.0, 6.5, 2.5)  # screen px per controller, in CONTROLLERS order (nested: each one's border shows)
 BASELINE_PX = 17.0
-BUNDLE_PX = 2.0
+BUNDLE_PX = 2.5
 BUNDLE_LIGHTEN = 0.3  # Monte Carlo lines: the controller's colour this far towards white
 MAX_DRAWN = 4000  # points per drawn line (and per plot series)
 MAX_ITERATES = 12
 ROBOT_LENGTH = 0.32  # m, the robot body at scale 1
-ROBOT_FRACTION = 1 / 22  # the robot's drawn length as a fraction of the path's extent (at least scale 1)
+ROBOT_FRACTION = 1 / 14  # the robot's drawn length as a fraction of the path's extent (at least scale 1)
 DASHES = 80  # dashes along the baseline's extent
 PANEL_FRACTION = 0.28  # share of the view's width covered by the control panel (on the right)
-FILL = 0.75  # share of the free view the framed path spans
+FILL = 0.8  # share of the free view (width or height) the framed path's bounding box spans
 PITCH = np.deg2rad(58.0)  # camera elevation when framing the path
 
 
@@ -68,9 +69,9 @@ def polyline_segments(xy: np.ndarray, z: float, cap: int = MAX_DRAWN) -> np.ndar
     return np.stack([p[:-1], p[1:]], axis=1)
 
 
-def dashed_segments(xy: np.ndarray, z: float, dash: float) -> np.ndarray:
-    """Every other `dash` m (arc length) of `polyline_segments(xy, z)`; never empty."""
-    segments = polyline_segments(xy, z)
+def dashed_segments(xy: np.ndarray, z: float, dash: float, cap: int = MAX_DRAWN) -> np.ndarray:
+    """Every other `dash` m (arc length) of `polyline_segments(xy, z, cap)`; never empty."""
+    segments = polyline_segments(xy, z, cap)
     middle = 0.5 * (segments[:, 0, :2] + segments[:, 1, :2])
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(middle, axis=0), axis=1))])
     kept = segments[(np.floor(s / max(dash, 1e-9)) % 2) == 0]
@@ -123,7 +124,7 @@ class TrackScene:
             "/reference/waypoints",
             np.zeros((1, 3), np.float32),
             COLORS["reference"],
-            point_size=0.05,
+            point_size=0.035,
             point_shape="circle",
             precision="float32",
         )
@@ -188,7 +189,10 @@ class TrackScene:
             self.baseline.visible = bool(ghosts)
             if ghosts:
                 dash = extent / DASHES
-                self.baseline.points = np.concatenate([dashed_segments(r.states[:, :2], 0.012, dash) for r in ghosts])
+                cap = MAX_DRAWN // len(ghosts)
+                self.baseline.points = np.concatenate(
+                    [dashed_segments(r.states[:, :2], 0.012, dash, cap) for r in ghosts]
+                )
             if iterates:
                 chosen = iterates[:: max(1, len(iterates) // MAX_ITERATES)][:MAX_ITERATES]
                 cap = max(100, MAX_DRAWN // len(chosen))
@@ -214,7 +218,8 @@ class TrackScene:
                 handle.visible = xy is not None and len(xy) > 0
                 if handle.visible:
                     cap = max(100, MAX_DRAWN // len(xy))
-                    handle.points = np.concatenate([polyline_segments(p, 0.008, cap) for p in xy])
+                    z = self.height(len(CONTROLLERS)) + 0.005 * list(self.bundles).index(key)  # above the rollouts
+                    handle.points = np.concatenate([polyline_segments(p, z, cap) for p in xy])
 
     def set_time(self, t: float) -> int:
         """Move the robots and the reference marker to time `t` (s); returns the knot index."""
@@ -232,21 +237,37 @@ class TrackScene:
 
     def camera_pose(self, aspect: float, fov: float) -> tuple[np.ndarray, np.ndarray] | None:
         """Camera position and look-at point (m) framing the path (and edges) for a view of
-        `aspect` (width / height) and vertical field of view `fov` (rad); None before `show`."""
+        `aspect` (width / height) and vertical field of view `fov` (rad), pitched `PITCH` down from
+        the south: the closest distance at which the path's bounding box spans at most `FILL` of
+        the view left of the panel, centred there; None before `show`."""
         if self._bounds is None:
             return None
         lo, hi = self._bounds
-        center = (lo + hi) / 2
-        width, depth = max(float(hi[0] - lo[0]), 0.5), max(float(hi[1] - lo[1]), 0.5)
-        half_v = np.tan(fov / 2)
-        half_h = half_v * aspect
+        corners = np.array([[x, y, 0.0] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])])
+        center = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, 0.0])
+        forward = np.array([0.0, np.cos(PITCH), -np.sin(PITCH)])
+        right, up = np.array([1.0, 0.0, 0.0]), np.array([0.0, np.sin(PITCH), np.cos(PITCH)])
+        tan_v = np.tan(fov / 2)
+        tan_h = tan_v * aspect
         free = 1.0 - PANEL_FRACTION
-        distance = max(width / (2 * half_h * free * FILL), depth * np.sin(PITCH) / (2 * half_v * FILL))
-        # the panel covers the right of the view: aim right of the path's centre
-        shift = (0.5 - free / 2) * 2 * half_h * distance
-        look_at = np.array([center[0] + shift, center[1], 0.0])
-        position = look_at + distance * np.array([0.0, -np.cos(PITCH), np.sin(PITCH)])
-        return position, look_at
+        target_x = -1.0 + free  # the middle of the free view in normalized screen coordinates
+
+        def project(distance: float, look_at: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            v = corners - (look_at - distance * forward)
+            depth = v @ forward
+            return v @ right / (depth * tan_h), v @ up / (depth * tan_v), depth
+
+        extent = max(float(max(hi - lo)), 0.5)
+        for distance in np.geomspace(0.3 * extent, 30 * extent, 300):
+            look_at = center.copy()
+            for _ in range(4):  # centre the box in the free view (the shifts barely change the depths)
+                x, y, depth = project(distance, look_at)
+                look_at[0] += ((x.min() + x.max()) / 2 - target_x) * depth.mean() * tan_h
+                look_at[1] += (y.min() + y.max()) / 2 * depth.mean() * tan_v / np.sin(PITCH)
+            x, y, _ = project(distance, look_at)
+            if x.max() - x.min() <= 2 * free * FILL and y.max() - y.min() <= 2 * FILL:
+                break
+        return look_at - distance * forward, look_at
 
     def frame_path(self, client: viser.ClientHandle | None = None) -> None:
         """Point `client`'s camera (None: every connected client's, and the initial camera of

@@ -6,7 +6,7 @@ import yaml
 
 from app.config import Config, parse_yaml
 from app.params import PARAMS
-from app.plots import chart_series
+from app.plots import controller_curves
 from app.scene import polyline_segments
 
 from conftest import failing_after, wait_until
@@ -27,11 +27,10 @@ def test_initial_solve_is_on_screen(dashboard):
     scene_matches(d)
     assert "Solved" in d.status.content and "| cost J |" in d.results.content
     p = d.solution.scenario.problem
-    series = chart_series(p.r, p.ur, d.solution.lqr, d.solution.ilqr, p.dt)
     data = d.plots.data("position_error")
     np.testing.assert_allclose(data[0], np.arange(p.N) * p.dt)
-    np.testing.assert_allclose(data[1], series["position_error"][0])
-    np.testing.assert_allclose(data[2], series["position_error"][1])
+    np.testing.assert_allclose(data[1], controller_curves(p, d.solution.lqr)["position_error"])
+    np.testing.assert_allclose(data[2], controller_curves(p, d.solution.ilqr)["position_error"])
     np.testing.assert_allclose(d.plots.data("cost")[1], d.solution.ilqr.cost_history)
     assert "nominal speed 1.232 m/s" in d.derived[0].content
     assert d.time.max == pytest.approx(9.9)
@@ -141,8 +140,8 @@ def test_playback_moves_the_robots_along_the_rollouts(dashboard):
         np.testing.assert_allclose(
             d.scene.robots[name].position[:2], getattr(d.solution, name).states[k, :2], atol=1e-6
         )
-    marker = d.plots.data("position_error")[-1]
-    assert np.flatnonzero(np.isfinite(marker)).tolist() == [k]
+    elapsed = d.plots.data("position_error")[-1]  # 1 up to the playback knot, then 0
+    assert np.flatnonzero(elapsed).tolist() == list(range(k + 1))
     d.play.value = True
     assert d.play.label == "Pause"
     wait_until(lambda: d.time.value > 5.2, timeout=10, message="playback to advance")

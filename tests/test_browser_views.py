@@ -1,0 +1,234 @@
+"""The views (scene, plots, tables) in a real headless Chromium at 1440x900, measured on pixels.
+
+Screenshots land in tests/artifacts/views_*.png. In CI (CI=true) a missing chromium fails these
+tests instead of skipping them.
+"""
+
+import io
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.controllers import CONTROLLERS
+from app.scene import BUNDLE_LIGHTEN, PANEL_FRACTION, lighten
+
+from conftest import wait_until
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+ARTIFACTS = Path(__file__).parent / "artifacts"
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+WIDTH, HEIGHT = 1440, 900
+FREE = int(WIDTH * (1 - PANEL_FRACTION))  # the 3D view left of the control panel, px
+
+# every uPlot chart in the page: its scales' bounds and data finite; the elapsed series' count of 1s
+CHARTS_JS = """() => {
+  const charts = Object.values(window.__viserTestpoints?.uplots || {}).map(t => t.chart);
+  return charts.map(c => ({
+    title: c.root.querySelector('.u-title')?.innerText || '',
+    scales: Object.fromEntries(Object.entries(c.scales).map(([k, s]) => [k, [s.min, s.max]])),
+    finite: c.data.every(a => Array.from(a).every(Number.isFinite)),
+    labels: c.series.map(s => s.label),
+    elapsed: c.series.findIndex(s => s.label === 'elapsed') > 0
+      ? Array.from(c.data[c.series.findIndex(s => s.label === 'elapsed')]).reduce((a, b) => a + b, 0) : null,
+    points: c.data[0].length,
+  }));
+}"""
+CLOSE_TOASTS = "() => document.querySelectorAll('.mantine-Notification-closeButton').forEach(b => b.click())"
+
+
+def _launch(pw, profile):
+    return pw.chromium.launch_persistent_context(
+        profile,
+        executable_path=CHROMIUM,
+        headless=True,
+        args=CHROMIUM_ARGS,
+        viewport={"width": WIDTH, "height": HEIGHT},
+    )
+
+
+def _open(context, server):
+    page = context.new_page()
+    page.goto(f"http://127.0.0.1:{server.get_port()}")
+    page.wait_for_function("() => !document.body.innerText.includes('Connecting')", timeout=60_000)
+    return page
+
+
+@pytest.fixture(scope="module")
+def views_page():
+    if not os.path.exists(CHROMIUM):
+        message = "Debian's chromium is not installed (apt-get install -y chromium)"
+        if os.environ.get("CI"):
+            pytest.fail(message)
+        pytest.skip(message)
+    import viser
+    from playwright.sync_api import sync_playwright
+
+    from app.dashboard import Dashboard
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    dash = Dashboard(server)
+    assert dash.wait_idle(60)
+    with sync_playwright() as pw, tempfile.TemporaryDirectory() as profile:
+        context = _launch(pw, profile)
+        page = _open(context, server)
+        wait_until(lambda: len(server.get_clients()) == 1, message="the browser to connect")
+        wait_until(
+            lambda: page.evaluate(CLOSE_TOASTS) is None and page.locator(".mantine-Notification-root").count() == 0,
+            timeout=20,
+            message="the notifications to close",
+        )
+        yield dash, page, context
+        context.close()
+    dash.close()
+    server.stop()
+
+
+def screenshot(page, name: str | None = None) -> np.ndarray:
+    """The page once two consecutive screenshots agree (the scene has rendered), `(H, W, 3)` uint8."""
+    from PIL import Image
+
+    previous = None
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        png = page.screenshot()
+        if png == previous:
+            break
+        previous = png
+        time.sleep(0.3)
+    if name:
+        ARTIFACTS.mkdir(exist_ok=True)
+        (ARTIFACTS / f"{name}.png").write_bytes(png)
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+
+
+def hue(rgb) -> float:
+    """Hue (deg) of an RGB colour (0-255)."""
+    import colorsys
+
+    return 360.0 * colorsys.rgb_to_hsv(*(c / 255 for c in rgb))[0]
+
+
+def color_pixels(image: np.ndarray, rgb, min_saturation: float = 0.5, tolerance: float = 12.0) -> np.ndarray:
+    """Mask of the 3D view's pixels (left of the panel) of `rgb`'s hue (within `tolerance` deg;
+    the renderer's colour conversion shifts RGB values, not hues) and at least `min_saturation`."""
+    view = image[:, :FREE].astype(float) / 255
+    top, bottom = view.max(axis=-1), view.min(axis=-1)
+    saturation = np.where(top > 0, (top - bottom) / np.maximum(top, 1e-9), 0)
+    r, g, b = view[..., 0], view[..., 1], view[..., 2]
+    span = np.maximum(top - bottom, 1e-9)
+    h = np.where(top == r, (g - b) / span % 6, np.where(top == g, (b - r) / span + 2, (r - g) / span + 4)) * 60
+    gap = np.abs((h - hue(rgb) + 180) % 360 - 180)
+    return (gap <= tolerance) & (saturation >= min_saturation) & (top > 0.3)
+
+
+def bbox(mask: np.ndarray) -> tuple[int, int]:
+    """Width and height (px) of the mask's bounding box (0, 0 when empty)."""
+    ys, xs = np.nonzero(mask)
+    return (int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)) if len(xs) else (0, 0)
+
+
+def charts_ok(page, expected_elapsed: int | None = None) -> list[dict] | None:
+    """The charts when every one has finite scales and data (and, for the time charts, the
+    playback edge at `expected_elapsed` knots shaded); None otherwise."""
+    charts = page.evaluate(CHARTS_JS)
+    if len(charts) < 6:
+        return None
+    for c in charts:
+        bounds = [v for pair in c["scales"].values() for v in pair]
+        if not c["finite"] or not all(isinstance(v, (int, float)) and np.isfinite(v) for v in bounds):
+            return None
+        if expected_elapsed is not None and c["elapsed"] is not None and c["elapsed"] != expected_elapsed:
+            return None
+    return charts
+
+
+def test_default_view_shows_every_controller_and_frames_the_path(views_page):
+    dash, page, _ = views_page
+    image = screenshot(page, "views_default")
+    solution = dash.solution
+    gap = np.hypot(*(solution.lqr.states[:, :2] - solution.ilqr.states[:, :2]).T)
+    assert np.median(gap) < 0.02  # LQR and iLQR coincide on the default exact plant
+    counts = {c.key: int(color_pixels(image, c.color).sum()) for c in CONTROLLERS if c.key in solution.controllers()}
+    print("pixels per controller colour (default):", counts)
+    assert all(n >= 1500 for n in counts.values()), counts
+    path = np.zeros(image.shape[:2], bool)[:, :FREE]
+    for c in CONTROLLERS:
+        path |= color_pixels(image, c.color)
+    w, h = bbox(path)
+    print(f"path bounding box {w} x {h} px of the free view {FREE} x {HEIGHT}")
+    assert w > 0.6 * FREE and (w * h) / (FREE * HEIGHT) > 0.3
+
+
+def test_robots_are_large_at_the_default_zoom(views_page):
+    dash, page, _ = views_page
+    dash.time.value = dash.time.max / 2
+    with_robots = screenshot(page, "views_mid")
+    for robot in dash.scene.robots.values():
+        robot.visible = False
+    try:
+        without = screenshot(page)
+    finally:
+        for key in dash.solution.controllers():
+            dash.scene.robots[key].visible = True
+    changed = np.any(np.abs(with_robots.astype(int) - without.astype(int)) > 30, axis=-1)[:, :FREE]
+    w, h = bbox(changed)
+    print(f"robots at mid time: {w} x {h} px")
+    assert max(w, h) >= 45
+
+
+def test_charts_stay_finite_through_playback_resolve_and_a_late_tab(views_page):
+    dash, page, context = views_page
+    k = dash.scene.set_time(dash.time.max / 2)
+    dash.time.value = k * dash.solution.scenario.problem.dt
+    charts = wait_until(lambda: charts_ok(page, k + 1), timeout=30, message="finite charts at mid playback")
+    assert any("MPC" not in c["labels"] for c in charts)
+    published = dash.published
+    dash.controls["mpc.enabled"].main.value = True  # a re-solve that also adds the MPC series
+    wait_until(lambda: dash.published > published and dash.worker.idle(), timeout=120, message="the re-solve")
+    k = dash.scene.set_time(dash.time.value)
+    charts = wait_until(lambda: charts_ok(page, k + 1), timeout=30, message="finite charts after the re-solve")
+    with_mpc = [c for c in charts if "MPC" in c["labels"]]
+    assert len(with_mpc) >= 4, [c["labels"] for c in charts]
+    late = _open(context, dash.server)  # a tab opened after the re-solve
+    try:
+        wait_until(lambda: charts_ok(late, k + 1), timeout=60, message="finite charts in a late tab")
+    finally:
+        late.close()
+    dash.controls["mpc.enabled"].main.value = False
+    assert dash.wait_idle(120)
+
+
+def test_monte_carlo_bundles_are_visible(views_page):
+    dash, page, _ = views_page
+    for key, value in (("plant.kind", "continuous"), ("plant.process_noise.x", 0.02), ("plant.process_noise.y", 0.02)):
+        dash.controls[key].main.value = value
+        assert dash.wait_idle(120)
+    dash.controls["montecarlo.runs"].main.value = 20
+    assert dash.wait_idle(120)
+    dash.mc_summary = None
+    dash.controls["montecarlo.enabled"].main.value = True
+    wait_until(lambda: dash.mc_summary is not None and dash.scene.bundles["lqr"].visible, timeout=180, message="MC")
+    dash.time.value = 0.0
+    image = screenshot(page, "views_montecarlo")
+    counts = {
+        key: int(color_pixels(image, lighten(c.color, BUNDLE_LIGHTEN), min_saturation=0.3).sum())
+        for c in CONTROLLERS
+        if (key := c.key) in dash.mc_summary
+    }
+    print("Monte Carlo bundle pixels:", counts)
+    assert all(n >= 1500 for n in counts.values()), counts
+    dash.controls["montecarlo.enabled"].main.value = False
+    assert dash.wait_idle(60)
