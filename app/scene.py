@@ -28,12 +28,12 @@ EDGE_COLOR = (60, 60, 60)
 ITERATE_COLOR = (240, 180, 120)
 LINE_PX = (11.0, 6.5, 2.5)  # screen px per controller, in CONTROLLERS order (nested: each one's border shows)
 BASELINE_PX = 17.0
-BUNDLE_PX = 2.5
-BUNDLE_LIGHTEN = 0.3  # Monte Carlo lines: the controller's colour this far towards white
+BUNDLE_PX = 2.0
+BUNDLE_LIGHTEN = 0.35  # Monte Carlo lines: the controller's colour this far towards white
 MAX_DRAWN = 4000  # points per drawn line (and per plot series)
 MAX_ITERATES = 12
 ROBOT_LENGTH = 0.32  # m, the robot body at scale 1
-ROBOT_FRACTION = 1 / 14  # the robot's drawn length as a fraction of the path's extent (at least scale 1)
+ROBOT_FRACTION = 1 / 16  # the robot's drawn length as a fraction of the path's extent (at least scale 1)
 DASHES = 80  # dashes along the baseline's extent
 PANEL_FRACTION = 0.28  # share of the view's width covered by the control panel (on the right)
 FILL = 0.8  # share of the free view (width or height) the framed path's bounding box spans
@@ -83,21 +83,35 @@ def yaw_quaternion(theta: float) -> np.ndarray:
     return np.array([np.cos(theta / 2), 0.0, 0.0, np.sin(theta / 2)])
 
 
-def _add_robot(scene: viser.SceneApi, name: str, color: tuple[int, int, int], index: int) -> viser.FrameHandle:
+class Robot:
     """A differential-drive robot (body, two wheels, caster, heading marker) on a disc of its colour
-    under `name`; the disc shrinks with `index` so robots at one spot show as concentric rings."""
-    root = scene.add_frame(name, show_axes=False)
-    dark = tuple(int(c * 0.45) for c in color)
-    scene.add_cylinder(
-        f"{name}/disc", 0.36 - 0.07 * index, 0.01, color, position=(0.0, 0.0, 0.005 + 0.004 * index)
-    )
-    scene.add_box(f"{name}/body", color, (0.32, 0.24, 0.10), position=(0.0, 0.0, 0.09))
-    wheel_axis = (np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0)  # cylinder axis z -> robot y
-    for side, y in (("left", 0.15), ("right", -0.15)):
-        scene.add_cylinder(f"{name}/wheel_{side}", 0.065, 0.04, dark, position=(0.04, y, 0.065), wxyz=wheel_axis)
-    scene.add_icosphere(f"{name}/caster", 0.03, dark, position=(-0.12, 0.0, 0.03))
-    scene.add_box(f"{name}/heading", (250, 250, 250), (0.14, 0.035, 0.02), position=(0.12, 0.0, 0.15))
-    return root
+    under `name`; the disc shrinks with `index` so robots at one spot show as concentric rings.
+    viser scales a frame's own axes only, so `scale` scales each part and its offset."""
+
+    def __init__(self, scene: viser.SceneApi, name: str, color: tuple[int, int, int], index: int):
+        self.root = scene.add_frame(name, show_axes=False)
+        dark = tuple(int(c * 0.45) for c in color)
+        wheel_axis = (np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0)  # cylinder axis z -> robot y
+        disc = (0.0, 0.0, 0.005 + 0.004 * index)
+        self.parts = [
+            (scene.add_cylinder(f"{name}/disc", 0.36 - 0.07 * index, 0.01, color, position=disc), disc),
+            (scene.add_box(f"{name}/body", color, (0.32, 0.24, 0.10), position=(0.0, 0.0, 0.09)), (0.0, 0.0, 0.09)),
+        ]
+        for side, y in (("left", 0.15), ("right", -0.15)):
+            wheel = scene.add_cylinder(
+                f"{name}/wheel_{side}", 0.065, 0.04, dark, position=(0.04, y, 0.065), wxyz=wheel_axis
+            )
+            self.parts.append((wheel, (0.04, y, 0.065)))
+        self.parts.append(
+            (scene.add_icosphere(f"{name}/caster", 0.03, dark, position=(-0.12, 0.0, 0.03)), (-0.12, 0.0, 0.03))
+        )
+        heading = scene.add_box(f"{name}/heading", (250, 250, 250), (0.14, 0.035, 0.02), position=(0.12, 0.0, 0.15))
+        self.parts.append((heading, (0.12, 0.0, 0.15)))
+
+    def scale(self, factor: float) -> None:
+        for handle, offset in self.parts:
+            handle.scale = factor
+            handle.position = tuple(factor * c for c in offset)
 
 
 class TrackScene:
@@ -135,7 +149,8 @@ class TrackScene:
         }
         self.iterates = line("/ilqr/iterates", ITERATE_COLOR, 1.0)
         self._iterates_wanted = False
-        self.robots = {c.key: _add_robot(scene, f"/robots/{c.key}", c.color, i) for i, c in enumerate(CONTROLLERS)}
+        self._robots = {c.key: Robot(scene, f"/robots/{c.key}", c.color, i) for i, c in enumerate(CONTROLLERS)}
+        self.robots = {key: robot.root for key, robot in self._robots.items()}  # the frames that move
         for robot in self.robots.values():
             robot.visible = False
         self.reference_pose = scene.add_frame("/robots/reference", axes_length=0.3, axes_radius=0.012)
@@ -199,8 +214,9 @@ class TrackScene:
                 self.iterates.points = np.concatenate([polyline_segments(X[:, :2], 0.015, cap) for X in chosen])
             self.iterates.visible = self._iterates_wanted and bool(iterates)
             scale = max(1.0, extent * ROBOT_FRACTION / ROBOT_LENGTH)
-            for robot in (*self.robots.values(), self.reference_pose):
-                robot.scale = scale
+            for robot in self._robots.values():
+                robot.scale(scale)
+            self.reference_pose.scale = scale
             size = float(np.ceil(extent + 4.0))
             self.grid.position = (float((lo[0] + hi[0]) / 2), float((lo[1] + hi[1]) / 2), 0.0)
             self.grid.width = self.grid.height = size

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from app.controllers import CONTROLLERS
-from app.scene import BUNDLE_LIGHTEN, PANEL_FRACTION, lighten
+from app.scene import BASELINE_COLOR, BUNDLE_LIGHTEN, PANEL_FRACTION, lighten
 
 from conftest import wait_until
 
@@ -189,6 +189,26 @@ def test_robots_are_large_at_the_default_zoom(views_page):
     assert max(w, h) >= 45
 
 
+def test_pinned_baseline_is_a_dashed_band_under_the_rollouts(views_page):
+    dash, page, _ = views_page
+    pinned = dash.solution
+    dash.time.value = 0.0
+    dash.scene.show(pinned, pinned, [])  # pinned = current: the band shows around the coinciding lines
+    same = screenshot(page)
+    dash.controls["cost.Q.y"].main.value = 1.0  # a worse tuning: the current lines leave the pin
+    assert dash.wait_idle(60)
+    dash.scene.show(dash.solution, pinned, [])
+    image = screenshot(page, "views_pinned")
+    counts = {name: int(color_pixels(im, BASELINE_COLOR).sum()) for name, im in (("same", same), ("changed", image))}
+    print("pinned band pixels:", counts)
+    assert min(counts.values()) >= 1500
+    for c in CONTROLLERS:
+        if c.key in dash.solution.controllers():
+            assert color_pixels(image, c.color).sum() >= 1500, c.key
+    dash.controls["cost.Q.y"].main.value = 10.0
+    assert dash.wait_idle(60)
+
+
 def test_charts_stay_finite_through_playback_resolve_and_a_late_tab(views_page):
     dash, page, context = views_page
     k = dash.scene.set_time(dash.time.max / 2)
@@ -199,12 +219,15 @@ def test_charts_stay_finite_through_playback_resolve_and_a_late_tab(views_page):
     dash.controls["mpc.enabled"].main.value = True  # a re-solve that also adds the MPC series
     wait_until(lambda: dash.published > published and dash.worker.idle(), timeout=120, message="the re-solve")
     k = dash.scene.set_time(dash.time.value)
-    charts = wait_until(lambda: charts_ok(page, k + 1), timeout=30, message="finite charts after the re-solve")
-    with_mpc = [c for c in charts if "MPC" in c["labels"]]
-    assert len(with_mpc) >= 4, [c["labels"] for c in charts]
+
+    def with_mpc(p):
+        charts = charts_ok(p, k + 1)
+        return charts if charts and sum("MPC" in c["labels"] for c in charts) == 4 else None
+
+    wait_until(lambda: with_mpc(page), timeout=30, message="finite charts with MPC after the re-solve")
     late = _open(context, dash.server)  # a tab opened after the re-solve
     try:
-        wait_until(lambda: charts_ok(late, k + 1), timeout=60, message="finite charts in a late tab")
+        wait_until(lambda: with_mpc(late), timeout=60, message="finite charts in a late tab")
     finally:
         late.close()
     dash.controls["mpc.enabled"].main.value = False
