@@ -148,7 +148,7 @@ class TrackScene:
             c.key: line(f"/{c.key}/bundle", lighten(c.color, BUNDLE_LIGHTEN), BUNDLE_PX) for c in CONTROLLERS
         }
         self.iterates = line("/ilqr/iterates", ITERATE_COLOR, 1.0)
-        self._iterates_wanted = False
+        self._iterates_wanted, self._has_iterates = False, False
         self._robots = {c.key: Robot(scene, f"/robots/{c.key}", c.color, i) for i, c in enumerate(CONTROLLERS)}
         self.robots = {key: robot.root for key, robot in self._robots.items()}  # the frames that move
         for robot in self.robots.values():
@@ -212,7 +212,8 @@ class TrackScene:
                 chosen = iterates[:: max(1, len(iterates) // MAX_ITERATES)][:MAX_ITERATES]
                 cap = max(100, MAX_DRAWN // len(chosen))
                 self.iterates.points = np.concatenate([polyline_segments(X[:, :2], 0.015, cap) for X in chosen])
-            self.iterates.visible = self._iterates_wanted and bool(iterates)
+            self._has_iterates = bool(iterates)
+            self.iterates.visible = self._iterates_wanted and self._has_iterates
             scale = max(1.0, extent * ROBOT_FRACTION / ROBOT_LENGTH)
             for robot in self._robots.values():
                 robot.scale(scale)
@@ -224,7 +225,7 @@ class TrackScene:
     def set_iterates_visible(self, visible: bool) -> None:
         """Show or hide the iLQR iterates (kept across `show`)."""
         self._iterates_wanted = visible
-        self.iterates.visible = visible and self.iterates.points.shape[0] > 1
+        self.iterates.visible = visible and self._has_iterates
 
     def show_bundles(self, paths: dict[str, np.ndarray] | None) -> None:
         """Draw each controller's Monte Carlo xy paths `(runs, N, 2)` (m) by key; None hides them."""

@@ -6,10 +6,8 @@ tests instead of skipping them.
 
 import io
 import os
-import shutil
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,18 +16,8 @@ from app.controllers import CONTROLLERS
 from app.scene import BASELINE_COLOR, BUNDLE_LIGHTEN, PANEL_FRACTION, lighten
 
 from conftest import wait_until
+from test_browser import ARTIFACTS, CHROMIUM, CHROMIUM_ARGS
 
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-ARTIFACTS = Path(__file__).parent / "artifacts"
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 WIDTH, HEIGHT = 1440, 900
 FREE = int(WIDTH * (1 - PANEL_FRACTION))  # the 3D view left of the control panel, px
 
@@ -68,18 +56,16 @@ def _open(context, server):
 
 @pytest.fixture(scope="module")
 def views_page():
-    if not os.path.exists(CHROMIUM):
-        message = "Debian's chromium is not installed (apt-get install -y chromium)"
-        if os.environ.get("CI"):
-            pytest.fail(message)
-        pytest.skip(message)
+    """A dashboard and one Chromium page on it at 1440x900 (the context opens more tabs)."""
+    if not os.path.exists(CHROMIUM):  # CI must have it
+        (pytest.fail if os.environ.get("CI") else pytest.skip)("Debian's chromium is not installed")
     import viser
     from playwright.sync_api import sync_playwright
 
     from app.dashboard import Dashboard
 
-    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    dash = Dashboard(server)
+    dash = Dashboard(viser.ViserServer(host="127.0.0.1", port=0, verbose=False))
+    server = dash.server
     assert dash.wait_idle(60)
     with sync_playwright() as pw, tempfile.TemporaryDirectory() as profile:
         context = _launch(pw, profile)
