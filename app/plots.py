@@ -169,7 +169,7 @@ class Plots:
         history = np.asarray(solution.ilqr.cost_history, dtype=float)
         if len(history) < 2:
             history = np.full(2, history[0] if len(history) else solution.ilqr.cost)
-        positive = bool(np.all(history > 0))
+        log = bool(np.all(history > 0)) and history.max() > 10 * history.min()  # log scale over a decade
         now = elapsed(self._t, k * problem.dt)
         with self._atomic():
             self._ys = {}
@@ -180,7 +180,7 @@ class Plots:
                     chart.series = series
                 self._ys[key] = [y[keep] for y in ys]
                 chart.data = (self._t, *self._ys[key], now)
-            scales = {"x": {"time": False}, "y": {"distr": 3 if positive else 1}}
+            scales = {"x": {"time": False}, "y": {"distr": 3 if log else 1}}
             if self.cost.scales != scales:
                 self.cost.scales = scales
             self.cost.data = (np.arange(len(history), dtype=float), history)

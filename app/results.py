@@ -116,18 +116,21 @@ def _delta(m: Metric, value: float, base: float) -> str:
 
 
 def better(m: Metric, values: dict[str, float], threshold: float = BETTER_THRESHOLD) -> str:
-    """The label of the controller whose value is lowest by more than `threshold` (relative) than
-    every other's, never between values that print equal; "≈" when none is; "" when not compared."""
+    """The labels of the controllers with the lowest value (those within `threshold` (relative) of
+    it or printing equal to it tie), when they beat every other value by more than `threshold` and
+    do not print equal to it; "≈" when no controller does; "" when the metric is not compared."""
     if m.lower_is_better is None or len(values) < 2:
         return ""
-    best = min(values, key=values.get)
-    for key, value in values.items():
-        if key == best:
-            continue
-        gap = (value - values[best]) / max(abs(value), abs(values[best]), 1e-300)
-        if gap <= threshold or _fmt(m, value) == _fmt(m, values[best]):
-            return "≈"
-    return BY_KEY[best].label
+    lowest = min(values.values())
+
+    def close(value: float) -> bool:
+        gap = (value - lowest) / max(abs(value), abs(lowest), 1e-300)
+        return gap <= threshold or _fmt(m, value) == _fmt(m, lowest)
+
+    best = [key for key, value in values.items() if close(value)]
+    if len(best) == len(values):
+        return "≈"
+    return ", ".join(BY_KEY[key].label for key in best)
 
 
 def _table(
@@ -167,7 +170,8 @@ def _table(
 def _caption(threshold: float) -> str:
     return (
         f"<small>differences: later controller − first (relative to the first); vs pin: current − pinned; "
-        f"**better**: lowest by more than {100 * threshold:g}% of every other value (≈: within it)</small>"
+        f"**better**: lowest by more than {100 * threshold:g}% of every other value "
+        f"(ties listed; ≈: all within it)</small>"
     )
 
 

@@ -211,6 +211,10 @@ def test_charts_stay_finite_through_playback_resolve_and_a_late_tab(views_page):
         return charts if charts and sum("MPC" in c["labels"] for c in charts) == 4 else None
 
     wait_until(lambda: with_mpc(page), timeout=30, message="finite charts with MPC after the re-solve")
+    image = screenshot(page, "views_mpc")  # three coinciding closed loops: each colour still shows
+    counts = {c.key: int(color_pixels(image, c.color).sum()) for c in CONTROLLERS}
+    print("pixels per controller colour (MPC on):", counts)
+    assert all(n >= 1000 for n in counts.values()), counts
     late = _open(context, dash.server)  # a tab opened after the re-solve
     try:
         wait_until(lambda: with_mpc(late), timeout=60, message="finite charts in a late tab")

@@ -102,7 +102,8 @@ def test_better_only_beyond_the_stated_threshold(default):
     m = METRICS["rms_position_error"]
     assert better(m, {"lqr": 1.0, "ilqr": 0.995}) == "≈"  # 0.5 % < 1 %
     assert better(m, {"lqr": 1.0, "ilqr": 0.95}) == "iLQR"
-    assert better(m, {"lqr": 1.0, "ilqr": 0.95, "mpc": 0.955}, threshold=0.01) == "≈"  # MPC within 1 % of iLQR
+    assert better(m, {"lqr": 1.0, "ilqr": 0.95, "mpc": 0.955}, threshold=0.01) == "iLQR, MPC"  # a tie for best
+    assert better(m, {"lqr": 0.96, "ilqr": 0.95, "mpc": 0.955}, threshold=0.02) == "≈"  # all within 2 %
     assert better(METRICS["iterations"], {"lqr": 0, "ilqr": 3}) == ""  # not compared
     assert better(m, {"lqr": 0.10001, "ilqr": 0.10003}, threshold=0.0) == "≈"  # they print equal
     gap = 1 - default.ilqr.metrics["rms_position_error"] / default.lqr.metrics["rms_position_error"]
