@@ -18,7 +18,7 @@ import numpy as np
 from solvers import TrackingProblem
 
 from .controllers import BY_KEY, CONTROLLERS, REFERENCE_COLOR
-from .scene import BASELINE_COLOR, hex_color, line_px
+from .scene import BASELINE_COLOR, BUNDLE_LIGHTEN, hex_color, lighten, line_px
 from .session import Solution
 
 BETTER_THRESHOLD = 0.01  # "better" only when the lowest value beats every other by more than this (relative)
@@ -26,13 +26,16 @@ BETTER_THRESHOLD = 0.01  # "better" only when the lowest value beats every other
 
 @dataclass(frozen=True)
 class Metric:
-    """How a metric is shown: `label` with its `unit` (may be empty), a format spec (`".4f"`),
-    and whether lower is better (None: not compared)."""
+    """How a metric is shown: `label` with its `unit` (may be empty), format specs of the value
+    (`".4f"`) and of differences (default: the value's), whether lower is better (None: not
+    compared), and the factor from the stored value to the shown unit (s -> ms: 1e3)."""
 
     label: str
     unit: str
     spec: str
     lower_is_better: bool | None = True
+    delta_spec: str | None = None
+    scale: float = 1.0
 
     @property
     def title(self) -> str:
@@ -40,7 +43,7 @@ class Metric:
 
 
 METRICS: dict[str, Metric] = {
-    "cost": Metric("cost J", "", ".6g"),
+    "cost": Metric("cost J", "", ".6g", delta_spec=".4g"),
     "cost_state": Metric("J: state error", "", ".4f"),
     "cost_control": Metric("J: control", "", ".4f"),
     "cost_terminal": Metric("J: terminal", "", ".4f"),
@@ -50,7 +53,7 @@ METRICS: dict[str, Metric] = {
     "rms_heading_error": Metric("RMS heading error", "rad", ".4f"),
     "control_effort": Metric("control effort Σu²·dt", "m²/s, rad²/s", ".3f"),
     "iterations": Metric("iterations", "", "d", None),
-    "solve_time_s": Metric("solve time", "ms", ".1f", None),
+    "solve_time_s": Metric("solve time", "ms", ".1f", None, scale=1e3),
 }
 _WORDS = {"rms": "RMS", "k0": "knot 0", "ilqr": "iLQR", "lqr": "LQR", "mpc": "MPC", "p95": "p95"}
 _NOT_SHOWN = ("status", "error")
@@ -99,18 +102,16 @@ def _order(keys) -> list[str]:
     return [k for k in METRICS if k in keys] + [k for k in keys if k not in METRICS]
 
 
-def _fmt(m: Metric, value: float) -> str:
-    scale = 1e3 if m.unit == "ms" else 1.0
-    return format(int(value), "d") if m.spec == "d" else format(value * scale, m.spec)
+def _fmt(m: Metric, value: float, spec: str | None = None) -> str:
+    spec = spec or m.spec
+    return format(int(value), spec) if spec.endswith("d") else format(value * m.scale, spec)
 
 
 def _delta(m: Metric, value: float, base: float) -> str:
     """`value - base` and its relative size, or "=" when both print equal."""
     if _fmt(m, value) == _fmt(m, base):
         return "="
-    scale = 1e3 if m.unit == "ms" else 1.0
-    spec = "+d" if m.spec == "d" else "+" + m.spec.replace("6g", "4g")
-    diff = format(int(value - base), spec) if m.spec == "d" else format((value - base) * scale, spec)
+    diff = _fmt(m, value - base, "+" + (m.delta_spec or m.spec))
     rel = f"{100 * (value - base) / abs(base):+.1f}%" if base != 0 else "n/a"
     return f"{diff}<br>{rel}"
 
@@ -134,7 +135,7 @@ def better(m: Metric, values: dict[str, float], threshold: float = BETTER_THRESH
 
 
 def _table(
-    rows: list[tuple[str, Metric, dict[str, float], dict[str, float] | None]],
+    rows: list[tuple[str | tuple[str, ...], Metric, dict[str, float], dict[str, float] | None]],
     controllers: list[str],
     pinned: bool,
     threshold: float,
@@ -245,6 +246,7 @@ def legend_html() -> str:
     items = [bar(hex_color(REFERENCE_COLOR), 2) + "reference"]
     items += [bar(hex_color(c.color), line_px(i)) + c.label for i, c in enumerate(CONTROLLERS)]
     items.append(bar(hex_color(BASELINE_COLOR), 8, "dashed") + "pinned")
+    items.append(bar(hex_color(lighten(CONTROLLERS[0].color, BUNDLE_LIGHTEN)), 2) + "Monte Carlo runs (thin)")
     return '<div style="font-size:0.85em;line-height:1.9">' + "".join(items) + "</div>"
 
 
