@@ -18,10 +18,12 @@ from typing import Any
 
 import yaml
 
+from paths import INLINE_COLUMNS, NoAliasLoader
+
 from .params import DEFAULTS, FILE_SHAPE, PARAMS, Param
 
 VERSION = 1
-MAX_CONFIG_BYTES = 1_000_000
+MAX_CONFIG_BYTES = 4_000_000  # 20,000 inline path points with speed and half-widths fit
 IGNORED_SECTIONS = ("results",)  # written on export for people to read, ignored on load
 
 
@@ -77,19 +79,22 @@ def coerce(param: Param, value: Any) -> Any:
     return number
 
 
-def _points(param: Param, value: Any) -> tuple[tuple[float, float], ...]:
-    """`[[x, y], ...]` as an immutable tuple of float pairs (hashable, like every config value)."""
+def _points(param: Param, value: Any) -> tuple[tuple[float, ...], ...]:
+    """`[[x, y], ...]` (or rows with the speed and half-widths, `paths.INLINE_COLUMNS`) as an
+    immutable tuple of float tuples (hashable, like every config value)."""
     if not isinstance(value, list | tuple):
         raise ValueError(f"{str(value)[:40]!r} is not {param.range_text()}")
     if not param.min <= len(value) <= param.max:
         raise ValueError(f"has {len(value)} points; allowed: {param.range_text()}")
     rows = []
     for i, row in enumerate(value):
-        if not isinstance(row, list | tuple) or len(row) != 2:
-            raise ValueError(f"point {i} is not an [x, y] pair")
+        if not isinstance(row, list | tuple) or len(row) not in INLINE_COLUMNS:
+            raise ValueError(f"point {i} is not a row of 2 to 5 numbers [x, y, ...]")
+        if len(row) != len(value[0]):
+            raise ValueError(f"point {i} has {len(row)} values, point 0 has {len(value[0])}")
         if not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in row):
-            raise ValueError(f"point {i}: x and y must be finite numbers")
-        rows.append((float(row[0]), float(row[1])))
+            raise ValueError(f"point {i}: every value must be a finite number")
+        rows.append(tuple(float(v) for v in row))
     return tuple(rows)
 
 
@@ -115,11 +120,13 @@ class Config(Mapping[str, Any]):
             and merged["path.points"] is None
         ):
             errors.append(("path.file", "required when path.shape is 'file' (or give path.points)"))
-        if not errors and merged["path.shape"] != FILE_SHAPE and merged["path.waypoints"] is None:
+        by_speed = merged["path.speed"] > 0 or merged["path.speed_profile"] != "constant"
+        if not errors and merged["path.shape"] != FILE_SHAPE and merged["path.waypoints"] is None and not by_speed:
             errors.append(
                 (
                     "path.waypoints",
-                    f"null is only allowed for path.shape 'file'; allowed: {PARAMS['path.waypoints'].range_text()}",
+                    "null is only allowed for path.shape 'file' or with path.speed; allowed: "
+                    + PARAMS["path.waypoints"].range_text(),
                 )
             )
         if errors:
@@ -220,16 +227,6 @@ def _flatten(doc: dict, prefix: str = "") -> tuple[dict[str, Any], list[tuple[st
     return flat, errors
 
 
-class _NoAliasLoader(yaml.SafeLoader):
-    """safe_load without anchors and aliases (no 'billion laughs' expansion)."""
-
-    def compose_node(self, parent, index):
-        if self.check_event(yaml.AliasEvent):
-            event = self.peek_event()
-            raise yaml.composer.ComposerError(None, None, "YAML aliases are not allowed", event.start_mark)
-        return super().compose_node(parent, index)
-
-
 def parse_yaml(data: bytes | str, source: str = "config") -> Config:
     """A config from YAML text; `ConfigError` for anything unreadable or invalid."""
     if len(data) > MAX_CONFIG_BYTES:
@@ -240,7 +237,7 @@ def parse_yaml(data: bytes | str, source: str = "config") -> Config:
         except UnicodeDecodeError as exc:
             raise ConfigError([(source, f"not UTF-8 text (byte {exc.start})")]) from None
     try:
-        doc = yaml.load(data, Loader=_NoAliasLoader)  # noqa: S506 - a SafeLoader subclass
+        doc = yaml.load(data, Loader=NoAliasLoader)  # noqa: S506 - a SafeLoader subclass
     except yaml.YAMLError as exc:
         raise ConfigError([(source, f"not valid YAML: {exc}")]) from None
     except RecursionError:

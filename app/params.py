@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from paths import SHAPES, SPACINGS
+from paths import CLOSED_MODES, MAX_WAYPOINTS, SHAPES, SPACINGS, SPEED_PROFILES
 from solvers import MODELS
 from solvers.ilqr import INITS
 from solvers.plants import PLANT_KINDS
@@ -55,7 +55,9 @@ class Param:
         if self.kind == "text":
             return "a file path" + (" or null" if self.nullable else "")
         if self.kind == "points":
-            return f"a list of {self.min:g} to {self.max:g} [x, y] pairs" + (" or null" if self.nullable else "")
+            return f"a list of {self.min:g} to {self.max:g} rows [x, y] (2 to 5 numbers, all of one length)" + (
+                " or null" if self.nullable else ""
+            )
         return f"[{self.min:g}, {self.max:g}]" + (" or null" if self.nullable else "")
 
 
@@ -97,9 +99,9 @@ def _build_table() -> list[Param]:
             "int",
             100,
             "Path",
-            "number of waypoints N (null: a file as given)",
+            "number of waypoints N (null: a file as given; unused when path.speed or path.speed_profile sets it)",
             3,
-            5000,
+            MAX_WAYPOINTS,
             1,
             nullable=True,
         ),
@@ -112,6 +114,65 @@ def _build_table() -> list[Param]:
             choices=SPACINGS,
         ),
         Param(
+            "path.speed",
+            "float",
+            0.0,
+            "Path",
+            "nominal speed: the waypoint count follows from the length and dt (0: N from path.waypoints); "
+            "the cap of the curvature profile",
+            0.0,
+            50.0,
+            0.01,
+            unit="m/s",
+        ),
+        Param(
+            "path.speed_profile",
+            "choice",
+            "constant",
+            "Path",
+            "constant: path.speed; curvature: min(path.speed, sqrt(max_lateral_accel/|kappa|)) with |dv/dt| <= "
+            "max_accel; file: the file's speed column times speed_scale",
+            choices=SPEED_PROFILES,
+        ),
+        Param(
+            "path.max_lateral_accel",
+            "float",
+            1.0,
+            "Path",
+            "curvature profile: v^2 |kappa| limit",
+            0.01,
+            20.0,
+            0.01,
+            unit="m/s²",
+        ),
+        Param(
+            "path.max_accel", "float", 0.5, "Path", "curvature profile: |dv/dt| limit", 0.01, 20.0, 0.01, unit="m/s²"
+        ),
+        Param("path.speed_scale", "float", 1.0, "Path", "factor on the file's speed column", 0.001, 10.0, 0.001),
+        Param(
+            "path.scale", "float", 1.0, "Path", "factor on a file's coordinates and half-widths", 1e-4, 1e4, log=True
+        ),
+        Param(
+            "path.closed",
+            "choice",
+            "auto",
+            "Path",
+            "closed track: the end joins the start (auto: when the ends are within 2 point spacings)",
+            choices=CLOSED_MODES,
+        ),
+        Param("path.laps", "int", 1, "Path", "laps of a closed track", 1, 100, 1),
+        Param(
+            "path.smoothing",
+            "float",
+            0.0,
+            "Path",
+            "fit a cubic spline to the path within this RMS distance of its points (0: the points as given)",
+            0.0,
+            10.0,
+            0.001,
+            unit="m",
+        ),
+        Param(
             "path.file", "text", None, "Path", "waypoint file (CSV x,y or YAML list) for shape 'file'", nullable=True
         ),
         Param(
@@ -119,7 +180,8 @@ def _build_table() -> list[Param]:
             "points",
             None,
             "Path",
-            "the waypoints themselves, [x, y] in m (an uploaded file is kept here); when set, shape 'file' uses "
+            "the path's points themselves, [x, y] (an uploaded file is kept here; rows [x, y, v], [x, y, w_right, "
+            "w_left] or [x, y, v, w_right, w_left] keep its speed and half-widths); when set, shape 'file' uses "
             "them and path.file only names where they came from",
             2,
             MAX_INLINE_POINTS,

@@ -30,66 +30,135 @@ from solvers.plants import Plant, PlantSpec
 from solvers.problem import evaluate_controller
 
 from .config import Config, ConfigError
-from .params import FILE_SHAPE
+from .params import FILE_SHAPE, MAX_INLINE_POINTS
 
 
 @dataclass(frozen=True)
 class Scenario:
-    """What is being tracked: the waypoints `(N, 2)`, their kinematics and the problem."""
+    """What is being tracked: the waypoints `(N, 2)`, their kinematics and the problem; a closed
+    track's `laps`; with half-widths in the path file, the track `edges` (left, right; `(N, 2)`
+    m each) and `half_widths` `(N, 2)` m (right, left) at the waypoints."""
 
     config: Config
     waypoints: np.ndarray
     kinematics: paths.PathKinematics
     problem: TrackingProblem
+    closed: bool = False
+    laps: int = 1
+    half_widths: np.ndarray | None = None
+
+    @property
+    def edges(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The left and right track edges `(N, 2)` m at the waypoints, or None."""
+        if self.half_widths is None:
+            return None
+        return paths.track_edges(self.kinematics.positions, self.kinematics.headings, self.half_widths)
+
+    def track_metrics(self, states: np.ndarray) -> dict[str, float]:
+        """With track bounds: `max_track_fraction` (largest distance from the centre line over the
+        half-width on that side; 1 = on the edge) and `knots_outside_track` of the closed-loop
+        `states: (N, n)`; empty without bounds."""
+        if self.half_widths is None:
+            return {}
+        fraction, outside = paths.track_excursion(states[:, :2], self.kinematics.positions, self.half_widths)
+        return {"max_track_fraction": fraction, "knots_outside_track": float(outside)}
 
     def describe(self) -> str:
         k = self.kinematics
         stops = f", stops at knots {k.stops}" if k.stops else ""
+        closed = f", closed{f' ({self.laps} laps)' if self.laps > 1 else ''}" if self.closed else ""
         return (
-            f"{len(self.waypoints)} waypoints, {k.length:.2f} m in {k.duration:.1f} s: "
-            f"nominal speed {k.mean_speed:.3f} m/s (max {k.speeds.max():.3f}){stops}"
+            f"{len(self.waypoints)} waypoints, {k.length:.2f} m in {k.duration:.1f} s: nominal speed "
+            f"{k.mean_speed:.3f} m/s (range {k.speeds.min():.3f}..{k.speeds.max():.3f}){closed}{stops}"
         )
 
 
-def config_waypoints(config: Config, base_dir: Path | None = None) -> np.ndarray:
-    """The config's waypoints `(N, 2)` in m: a resampled shape, the inline `path.points`, or the path file."""
-    shape, count = config["path.shape"], config["path.waypoints"]
+def config_track(config: Config, base_dir: Path | None = None) -> paths.Track:
+    """The path file's (or inline `path.points`') track, times `path.scale`; `ConfigError`
+    naming `path.file` / `path.points` when it cannot be used."""
+    key = "path.points" if config["path.points"] is not None else "path.file"
+    try:
+        if config["path.points"] is not None:
+            track = paths.Track.from_rows(config["path.points"])
+        else:
+            file = Path(config["path.file"])
+            if base_dir is not None and not file.is_absolute():
+                file = base_dir / file
+            track = paths.load_track(file)
+    except paths.PathError as exc:
+        raise ConfigError([(key, str(exc))]) from None
+    if config["path.scale"] == 1.0:
+        return track
+    track = track.scaled(config["path.scale"])
+    try:
+        paths.check_waypoints(track.points)
+    except paths.PathError as exc:
+        raise ConfigError([("path.scale", f"{track.source} scaled: {exc}")]) from None
+    return track
+
+
+def _timing(config: Config) -> paths.Timing:
+    return paths.Timing(
+        dt=config["dt"],
+        count=config["path.waypoints"],
+        speed=config["path.speed"] or None,
+        profile=config["path.speed_profile"],
+        max_lateral_accel=config["path.max_lateral_accel"],
+        max_accel=config["path.max_accel"],
+        speed_scale=config["path.speed_scale"],
+    )
+
+
+def config_path(config: Config, base_dir: Path | None = None) -> paths.DrivenPath:
+    """The config's path driven one waypoint per dt: a shape (resampled by `path.waypoints`, or
+    at `path.speed`) or the path file / inline points; `ConfigError` naming the `path.*` key."""
+    shape, timing = config["path.shape"], _timing(config)
+    closed = {"auto": None, "closed": True, "open": False}[config["path.closed"]]
     try:
         if shape == FILE_SHAPE:
-            if config["path.points"] is not None:
-                points = paths.check_waypoints(config["path.points"])
-            else:
-                file = Path(config["path.file"])
-                if base_dir is not None and not file.is_absolute():
-                    file = base_dir / file
-                points = paths.load_waypoints(file)
-            return points if count is None else paths.resample(points, count)
-        return paths.waypoints(shape, count, config["path.spacing"], **config.section(f"path.{shape}"))
+            track = config_track(config, base_dir)
+        elif config["path.spacing"] == "parameter" or (not timing.by_speed and config["path.laps"] == 1):
+            if config["path.spacing"] == "parameter" and (timing.by_speed or config["path.laps"] > 1):
+                raise paths.PathError("path.spacing: 'parameter' places path.waypoints by count; use arc_length")
+            points = paths.waypoints(shape, timing.count, config["path.spacing"], **config.section(f"path.{shape}"))
+            points = paths.check_waypoints(points)
+            return paths.DrivenPath(points, None, None, paths.is_closed(points) if closed is None else closed, 1)
+        else:
+            track = paths.shape_track(shape, **config.section(f"path.{shape}"))
+        return paths.drive(track, timing, closed, config["path.laps"], config["path.smoothing"])
     except paths.PathError as exc:
-        raise ConfigError([("path.file" if shape == FILE_SHAPE else "path", str(exc))]) from None
+        key, _, message = str(exc).partition(": ")
+        if not key.startswith("path."):  # a message about the points themselves
+            key, message = ("path.waypoints" if shape != FILE_SHAPE else "path.file"), str(exc)
+        raise ConfigError([(key, message)]) from None
+
+
+def config_waypoints(config: Config, base_dir: Path | None = None) -> np.ndarray:
+    """The config's waypoints `(N, 2)` in m, one per dt (see `config_path`)."""
+    return config_path(config, base_dir).waypoints
 
 
 def with_uploaded_path(config: Config, name: str, data: bytes) -> Config:
-    """`config` driving the waypoint file `name` (CSV or YAML by its extension) whose bytes are
-    `data`: the points are kept inline in `path.points`, so the config is self-contained.
+    """`config` driving the path file `name` (YAML by its extension, else delimited text: see
+    `paths.files`) whose bytes are `data`: its points (with the speed and half-width columns
+    when it has them) are kept inline in `path.points`, so the config is self-contained.
     `ConfigError` naming `path.points` when the file is unusable."""
-    fmt = "yaml" if Path(name).suffix.lower() in (".yaml", ".yml") else "csv"
+    source = Path(name).name or "upload"
     try:
-        points = paths.parse_waypoints(data.decode("utf-8"), fmt, Path(name).name or "upload")
-    except UnicodeDecodeError:
-        raise ConfigError([("path.points", f"{name}: not UTF-8 text")]) from None
+        track = paths.parse_track(paths.decode(data, source), paths.file_format(source), source)
     except paths.PathError as exc:
         raise ConfigError([("path.points", str(exc))]) from None
+    if len(track.points) > MAX_INLINE_POINTS:
+        raise ConfigError([("path.points", f"{source}: {len(track.points)} points; at most {MAX_INLINE_POINTS}")])
     return config.replace(
-        {"path.shape": FILE_SHAPE, "path.file": Path(name).name or None, "path.points": points.tolist(),
-         "path.waypoints": None}
+        {"path.shape": FILE_SHAPE, "path.file": source, "path.points": track.rows(), "path.waypoints": None}
     )
 
 
 def build_scenario(config: Config, base_dir: Path | None = None, waypoints: np.ndarray | None = None) -> Scenario:
-    """The tracking problem of a config (the waypoints may be given, e.g. from an upload)."""
-    points = config_waypoints(config, base_dir) if waypoints is None else waypoints
-    kin = paths.kinematics(points, config["dt"])
+    """The tracking problem of a config (the waypoints `(N, 2)` may be given, e.g. from an upload)."""
+    driven = config_path(config, base_dir) if waypoints is None else paths.DrivenPath(waypoints, None, None, False, 1)
+    kin = paths.kinematics(driven.waypoints, config["dt"])
     model = get_model(config["model"])
     r, ur = model.lift_reference(kin.positions, kin.headings, kin.speeds, kin.turn_rates)
     x0 = r[0].copy()
@@ -108,7 +177,7 @@ def build_scenario(config: Config, base_dir: Path | None = None, waypoints: np.n
         Qf=weights("Qf", model.state_names),
         x0=x0,
     )
-    return Scenario(config, points, kin, problem)
+    return Scenario(config, kin.positions, kin, problem, driven.closed, driven.laps, driven.half_widths)
 
 
 def plant_spec(config: Config, seed_offset: int = 0) -> PlantSpec:
@@ -173,6 +242,12 @@ class Solution:
     mpc: ControllerResult | None = None  # when mpc.enabled
     solve_time_s: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        # the track-bound metrics of each closed loop, where the path file has half-widths
+        for result in self.controllers().values():
+            if result is not None:
+                result.metrics.update(self.scenario.track_metrics(result.states))
 
     def controllers(self) -> dict[str, ControllerResult | None]:
         """The controllers that ran, in `app.controllers.CONTROLLERS` order (lqr may be None)."""

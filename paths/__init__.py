@@ -1,8 +1,21 @@
-"""Reference paths: shapes, arc-length resampling, waypoint files and path kinematics.
-Pure geometry and timing; knows nothing of models or controllers."""
+"""Reference paths: shapes, track files, closed tracks, speed profiles, arc-length resampling
+and path kinematics. Pure geometry and timing; knows nothing of models or controllers."""
 
-from .files import load_waypoints, parse_waypoints
+from .files import (
+    INLINE_COLUMNS,
+    NoAliasLoader,
+    Track,
+    decode,
+    file_format,
+    load_track,
+    load_waypoints,
+    parse_track,
+    parse_waypoints,
+)
 from .shapes import (
+    DUPLICATE_TOLERANCE,
+    MAX_WAYPOINTS,
+    MIN_LENGTH,
     SHAPES,
     SPACINGS,
     PathError,
@@ -11,21 +24,55 @@ from .shapes import (
     ShapeParameter,
     check_waypoints,
     kinematics,
+    merge_duplicates,
     resample,
     waypoints,
 )
+from .timing import (
+    CLOSED_MODES,
+    SPEED_PROFILES,
+    DrivenPath,
+    Timing,
+    curvature,
+    drive,
+    is_closed,
+    shape_track,
+    track_edges,
+    track_excursion,
+)
 
 __all__ = [
+    "CLOSED_MODES",
+    "DUPLICATE_TOLERANCE",
+    "INLINE_COLUMNS",
+    "MAX_WAYPOINTS",
+    "MIN_LENGTH",
     "SHAPES",
     "SPACINGS",
+    "SPEED_PROFILES",
+    "DrivenPath",
+    "NoAliasLoader",
     "PathError",
     "PathKinematics",
     "Shape",
     "ShapeParameter",
+    "Timing",
+    "Track",
     "check_waypoints",
+    "curvature",
+    "decode",
+    "drive",
+    "file_format",
+    "is_closed",
     "kinematics",
+    "load_track",
     "load_waypoints",
+    "merge_duplicates",
+    "parse_track",
     "parse_waypoints",
     "resample",
+    "shape_track",
+    "track_edges",
+    "track_excursion",
     "waypoints",
 ]

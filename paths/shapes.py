@@ -113,6 +113,9 @@ SHAPES: dict[str, Shape] = {
 }
 SPACINGS = ("arc_length", "parameter")
 MAX_COORDINATE = 1e6  # m; farther is a unit or file error (and squares of 1e200 overflow the cost)
+MAX_WAYPOINTS = 20_000  # knots of one reference (the horizon of every solver)
+MIN_LENGTH = 1e-3  # m: a shorter path is all one point for a robot
+DUPLICATE_TOLERANCE = 1e-6  # a segment shorter than this times the median segment is a repeated point
 
 
 def resample(points: np.ndarray, count: int) -> np.ndarray:
@@ -132,13 +135,19 @@ def waypoints(shape: str, count: int, spacing: str = "arc_length", **parameters:
         raise PathError(f"path.spacing: unknown spacing {spacing!r}; allowed: {', '.join(SPACINGS)}")
     if count < 3:
         raise PathError(f"path.waypoints: a path needs at least 3 points, got {count}")
+    if spacing == "parameter":
+        return sample(shape, np.linspace(0.0, 1.0, count), **parameters)
+    return resample(sample(shape, max(4000, 20 * count), **parameters), count)
+
+
+def sample(shape: str, t: np.ndarray | int, **parameters: float) -> np.ndarray:
+    """The shape's points `(M, 2)` at parameters `t: (M,)` in [0, 1], or at `t` evenly spaced
+    values and its corners when `t` is a count (defaults for the parameters not given)."""
     spec = SHAPES[shape]
     values = {name: p.default for name, p in spec.parameters.items()} | parameters
-    if spacing == "parameter":
-        return check_waypoints(spec.curve(np.linspace(0.0, 1.0, count), **values))
-    t = np.union1d(np.linspace(0.0, 1.0, max(4000, 20 * count)), spec.corners)
-    dense = spec.curve(t, **values)
-    return resample(dense, count)
+    if isinstance(t, int):
+        t = np.union1d(np.linspace(0.0, 1.0, t), spec.corners)
+    return check_waypoints(spec.curve(t, **values))
 
 
 def check_waypoints(points) -> np.ndarray:
@@ -153,13 +162,30 @@ def check_waypoints(points) -> np.ndarray:
         raise PathError(f"a path needs at least 3 points, got {arr.shape[0]}")
     bad = np.flatnonzero(~np.isfinite(arr).all(axis=1))
     if bad.size:
-        raise PathError(f"waypoint {bad[0]} is not finite: {arr[bad[0]].tolist()}")
+        raise PathError(f"waypoint {bad[0]} is not finite")
     far = np.flatnonzero((np.abs(arr) > MAX_COORDINATE).any(axis=1))
     if far.size:
-        raise PathError(f"waypoint {far[0]} is beyond ±{MAX_COORDINATE:g} m: {arr[far[0]].tolist()}")
-    if not np.any(np.hypot(*np.diff(arr, axis=0).T) > 0.0):
-        raise PathError("the path has no length: all waypoints are the same point")
+        raise PathError(f"waypoint {far[0]} is beyond ±{MAX_COORDINATE:g} m")
+    length = float(np.hypot(*np.diff(arr, axis=0).T).sum())
+    if not length >= MIN_LENGTH:
+        raise PathError(
+            f"the path has no length: all {len(arr)} points lie within {length:.3g} m (at least {MIN_LENGTH:g} m)"
+        )
     return arr
+
+
+def merge_duplicates(points: np.ndarray) -> np.ndarray:
+    """`points: (N, 2)` with every segment shorter than `DUPLICATE_TOLERANCE` times the median
+    moving segment collapsed onto its start: a repeated point (a stop), not a sideways jump."""
+    points = np.array(points, dtype=float)
+    lengths = np.hypot(*np.diff(points, axis=0).T)
+    moving = lengths[lengths > 0.0]
+    if moving.size == 0:
+        return points
+    short = np.flatnonzero(lengths < DUPLICATE_TOLERANCE * np.median(moving))
+    for i in short:  # few; in order, so a run of near-duplicates collapses onto its first point
+        points[i + 1] = points[i]
+    return points
 
 
 @dataclass(frozen=True)
@@ -199,8 +225,9 @@ class PathKinematics:
 
 
 def kinematics(points: np.ndarray, dt: float) -> PathKinematics:
-    """Headings, speeds and turn rates of `points: (N, 2)` traversed one waypoint per `dt` (s)."""
-    points = check_waypoints(points)
+    """Headings, speeds and turn rates of `points: (N, 2)` traversed one waypoint per `dt` (s);
+    near-duplicate points (see `merge_duplicates`) are repeated points."""
+    points = merge_duplicates(check_waypoints(points))
     segments = np.diff(points, axis=0)
     lengths = np.hypot(segments[:, 0], segments[:, 1])
     moving = lengths > 0.0

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import yaml
 
-from app.config import Config, ConfigError, dump_yaml, load_yaml, parse_yaml, save_yaml
+from app.config import MAX_CONFIG_BYTES, Config, ConfigError, dump_yaml, load_yaml, parse_yaml, save_yaml
 from app.params import PARAMS
 from app.session import build_scenario, solve
 
@@ -90,7 +90,7 @@ def test_bytes_and_size_limits():
     with pytest.raises(ConfigError, match="not UTF-8"):
         parse_yaml(b"dt: 0.1\n\xff\xfe")
     with pytest.raises(ConfigError, match="larger than"):
-        parse_yaml(b"#" * 2_000_000)
+        parse_yaml(b"#" * (MAX_CONFIG_BYTES + 1))
     with pytest.raises(ConfigError, match="is empty"):
         parse_yaml(b"  \n# only a comment\n")
 

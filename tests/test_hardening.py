@@ -46,7 +46,7 @@ HOSTILE = {
     "list at the top": b"- dt\n- 0.1\n",
     "deeply nested": b"cost: " + b"[" * 20000 + b"]" * 20000,
     "YAML aliases that expand hugely": BILLION_LAUGHS.encode(),
-    "huge file": b"# padding\n" * 200_000,
+    "huge file": b"# padding\n" * 500_000,
     "python object tag": b"!!python/object/apply:os.system ['touch /tmp/tracktune-pwned']\n",
     "every field with a wrong type": WRONG_TYPES.encode(),
     "NaN and infinity": b"dt: .nan\ncost: {Q: {x: .inf}, R: {v: -.inf}}\n",
@@ -61,7 +61,7 @@ EXPECTED = {  # what the user is told (a part of the message)
     "list at the top": "expected a mapping of sections, got list",
     "deeply nested": "nested too deeply",
     "YAML aliases that expand hugely": "aliases are not allowed",
-    "huge file": "larger than 1000000 bytes",
+    "huge file": "larger than 4000000 bytes",
     "python object tag": "not valid YAML",
     "every field with a wrong type": "is not one of",
     "NaN and infinity": "not finite",
@@ -148,6 +148,8 @@ def _value_in_bounds(p):
     if p.kind == "int":
         hi = 400 if p.key == "path.waypoints" else min(int(p.max), 60)  # keep each example fast
         return st.integers(int(p.min), hi)
+    if p.key == "path.speed":  # 0 (count from path.waypoints) or fast enough for few waypoints
+        return st.one_of(st.just(0.0), st.floats(2.0, p.max))
     if p.log:
         lo = np.log10(p.min) if p.min > 0 else np.log10(p.max) - 7
         return st.one_of(st.just(p.min), st.floats(lo, np.log10(p.max)).map(lambda e: float(10**e)))
@@ -165,7 +167,12 @@ SETTABLE = [p for p in PARAMS.values() if p.kind not in ("text", "points")]
 )
 def test_any_values_within_the_bounds_solve_to_finite_results_or_a_named_error(values):
     config = Config(values)
-    solution = solve(build_scenario(config))
+    try:
+        scenario = build_scenario(config)
+    except ConfigError as exc:  # a path the values make undrivable (laps of an open path, > 20,000 waypoints)
+        assert all(key.startswith("path.") and message for key, message in exc.errors), exc.errors
+        return
+    solution = solve(scenario)
     for result in (solution.lqr, solution.ilqr):
         if result is None:
             assert solution.lqr_error.startswith("cost.Q: ")
@@ -218,6 +225,6 @@ def test_waypoints_near_the_float_range_are_refused_before_anything_runs(dashboa
     huge.write_text("\n".join(f"{1e200 * k},{1e200 * k * k}" for k in range(6)))
     d._apply_config(Config({"path.shape": "file", "path.file": str(huge)}), "loaded huge.yaml")
     assert d.wait_idle(60)
-    assert "path.file" in d.status.content and "waypoint 1 is beyond ±1e+06 m" in d.status.content
+    assert "path.file" in d.status.content and "line 2: a coordinate is beyond ±1e+06" in d.status.content
     assert d.config == config and d.solution is solution
     np.testing.assert_array_equal(d.scene.rollouts["ilqr"].points, points)
