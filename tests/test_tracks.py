@@ -381,3 +381,29 @@ def test_solutions_on_a_real_track_pass_the_reference_checks():
     assert np.abs(cost_gradient(problem, solution.ilqr.plan_controls)).max() < 1e-5
     assert solution.ilqr.cost <= solution.lqr.cost
     assert solution.results()["ilqr"]["knots_outside_track"] == 0
+
+
+@pytest.mark.parametrize("name", sorted(FORMATS))
+def test_every_format_solves_from_the_cli(tmp_path, capsys, name):
+    from app.cli import main
+
+    file = tmp_path / name
+    file.write_text(FORMATS[name])
+    out = tmp_path / "out.json"
+    sets = ["path.shape=file", f"path.file={file}", "path.speed=2.0", "path.speed_profile=curvature"]
+    code = main(["solve", *[a for s in sets for a in ("--set", s)], "--quiet", "--json", str(out)])
+    assert code == 0, capsys.readouterr().err
+    doc = yaml.safe_load(out.read_text())
+    assert doc["config"]["path"]["speed"] == 2.0
+    assert len(doc["reference"]["states"]) > 100
+
+
+def test_a_bad_track_file_is_exit_2_naming_the_line(tmp_path, capsys):
+    from app.cli import main
+
+    file = tmp_path / "bad.csv"
+    file.write_text("x,y\n0,0\n1,secret\n2,0\n")
+    code = main(["solve", "--set", "path.shape=file", "--set", f"path.file={file}", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "path.file" in err and "line 3: expected a number in column 2" in err
+    assert "secret" not in err and "Traceback" not in err
