@@ -238,9 +238,9 @@ class Dashboard:
             self.worker.submit(SolveRequest(candidate, time.perf_counter()))
 
     def _check_path(self, config: Config) -> None:
-        """Reject a config whose waypoint file cannot be read or used, before it is applied."""
-        if config["path.shape"] == FILE_SHAPE:
-            config_waypoints(config, self.base_dir)
+        """Reject a config whose path cannot be used (a bad file, too many waypoints for path.speed,
+        laps of an open path), before it is applied."""
+        config_waypoints(config, self.base_dir)
 
     def _apply_config(self, config: Config, what: str) -> None:
         """Replace the whole config (load, reset) and re-solve; a config whose path file cannot

@@ -67,7 +67,7 @@ def main() -> None:
     if not args.track.is_file():
         sys.exit(f"{args.track}: no such track file (pass --track)")
     print(f"track {args.track.name}, dt {DT} s, diffdrive7, default weights and offset\n")
-    print("| waypoints | command | LQR ms | iLQR ms | iLQR its | iLQR J | wall s | x baseline |")
+    print("| waypoints | command | LQR J | iLQR ms | iLQR its | iLQR J | wall s | x baseline |")
     print("|---:|---|---:|---:|---:|---:|---:|---:|")
     baseline = None
     for count in args.sizes:
@@ -79,7 +79,7 @@ def main() -> None:
             N = len(doc["reference"]["states"])
             label = "tracktune solve (numba)" if numba else "tracktune solve (core install)"
             print(
-                f"| {N} | {label} | {1e3 * lqr.get('solve_time_s', float('nan')):.0f} | "
+                f"| {N} | {label} | {lqr['cost']:.10g} | "
                 f"{1e3 * il['solve_time_s']:.0f} | {il['iterations']} | {il['cost']:.10g} | {seconds:.2f} | "
                 f"{seconds / baseline:.2f} |",
                 flush=True,
