@@ -129,7 +129,8 @@ def config_path(config: Config, base_dir: Path | None = None) -> paths.DrivenPat
     except paths.PathError as exc:
         key, _, message = str(exc).partition(": ")
         if not key.startswith("path."):  # a message about the points themselves
-            key, message = ("path.waypoints" if shape != FILE_SHAPE else "path.file"), str(exc)
+            source = "path.file" if config["path.points"] is None else "path.points"
+            key, message = ("path.waypoints" if shape != FILE_SHAPE else source), str(exc)
         raise ConfigError([(key, message)]) from None
 
 

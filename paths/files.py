@@ -10,7 +10,7 @@ never quote the file's content (the file may be a server file someone points the
 from __future__ import annotations
 
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
@@ -92,7 +92,7 @@ class Track:
         return tuple(tuple(float(v) for v in row) for row in np.hstack(parts))
 
     @classmethod
-    def from_rows(cls, rows, source: str = "path.points") -> Track:
+    def from_rows(cls, rows: Sequence[Sequence[float]], source: str = "path.points") -> Track:
         """The inverse of `rows()`: rows of 2 to 5 numbers, all of one length."""
         arr = np.asarray(rows, dtype=float)
         if arr.ndim != 2 or arr.shape[1] not in INLINE_COLUMNS:
@@ -126,7 +126,7 @@ def _number(cell: str) -> float | None:
 def _column_names(cells: list[str]) -> list[str]:
     names = []
     for cell in cells:
-        name = re.sub(r"\s+", "_", cell.strip().lower())
+        name = re.sub(r"\s+", "_", cell.strip().strip("\"'").lower())
         names.append(re.sub(r"\[.*\]$", "", name).strip("_") or f"column{len(names) + 1}")
     return names
 

@@ -214,7 +214,9 @@ def drive(
     return DrivenPath(waypoints, speeds, widths, closed, laps)
 
 
-def _profile(track: Track, timing: Timing, points: np.ndarray, u: np.ndarray, s: np.ndarray, closed: bool):
+def _profile(
+    track: Track, timing: Timing, points: np.ndarray, u: np.ndarray, s: np.ndarray, closed: bool
+) -> np.ndarray:
     """The profile's speeds `(M,)` m/s at the nodes."""
     if timing.profile == "file":
         file_speeds = track.speeds
