@@ -18,7 +18,7 @@ from types import MappingProxyType
 import numpy as np
 import yaml
 
-from .shapes import MAX_COORDINATE, PathError, check_waypoints
+from .shapes import PathError, check_waypoints
 
 MAX_FILE_BYTES = 5_000_000
 X_NAMES = ("x", "x_m")
@@ -225,9 +225,9 @@ def _parse_yaml(text: str, source: str) -> Track:
         raise PathError(f"{source}: expected a YAML list of [x, y] rows or a nav_msgs/Path (poses: ...)")
     for i, p in enumerate(data):
         if len(p) != 2:
-            raise PathError(f"{source}: row {i}: expected 2 values [x, y], got {len(p)}")
+            raise PathError(f"{source}, row {i}: expected 2 values [x, y], got {len(p)}")
         if not all(_is_number(v) for v in p):
-            raise PathError(f"{source}: row {i}: every coordinate must be a number")
+            raise PathError(f"{source}, row {i}: every coordinate must be a number")
     return _track(np.array(data, dtype=float).reshape(-1, 2), {}, source)
 
 
@@ -237,20 +237,15 @@ def _track(points: np.ndarray, columns: dict, source: str, lines: list[int] | No
     def where(i: int) -> str:
         return f"line {lines[i]}" if lines is not None else f"row {i}"
 
-    bad = np.flatnonzero(~np.isfinite(points).all(axis=1))
-    if bad.size:
-        raise PathError(f"{source}, {where(bad[0])}: x and y must be finite")
-    far = np.flatnonzero((np.abs(points) > MAX_COORDINATE).any(axis=1))
-    if far.size:
-        raise PathError(f"{source}, {where(far[0])}: a coordinate is beyond ±{MAX_COORDINATE:g} (file units)")
+    try:
+        points = check_waypoints(points, where)
+    except PathError as exc:
+        message = str(exc)
+        raise PathError(f"{source}{', ' if message.startswith(('line ', 'row ')) else ': '}{message}") from None
     for name, values in columns.items():
         bad = np.flatnonzero(~np.isfinite(values))
         if bad.size and name in (*SPEED_NAMES, RIGHT_WIDTH, LEFT_WIDTH):
             raise PathError(f"{source}, {where(bad[0])}: column {name!r} must be finite")
-    try:
-        points = check_waypoints(points)
-    except PathError as exc:
-        raise PathError(f"{source}: {exc}") from None
     return Track(points, columns, source)
 
 

@@ -150,8 +150,9 @@ def sample(shape: str, t: np.ndarray | int, **parameters: float) -> np.ndarray:
     return check_waypoints(spec.curve(t, **values))
 
 
-def check_waypoints(points) -> np.ndarray:
-    """The points as a float array `(N, 2)`, or a `PathError` saying what is wrong."""
+def check_waypoints(points, label: Callable[[int], str] = "waypoint {}".format) -> np.ndarray:
+    """The points as a float array `(N, 2)`, or a `PathError` saying what is wrong; `label(i)`
+    names point i in the message (a file reader names its line)."""
     try:
         arr = np.asarray(points, dtype=float)
     except (TypeError, ValueError) as exc:
@@ -162,10 +163,10 @@ def check_waypoints(points) -> np.ndarray:
         raise PathError(f"a path needs at least 3 points, got {arr.shape[0]}")
     bad = np.flatnonzero(~np.isfinite(arr).all(axis=1))
     if bad.size:
-        raise PathError(f"waypoint {bad[0]} is not finite")
+        raise PathError(f"{label(bad[0])}: x and y must be finite")
     far = np.flatnonzero((np.abs(arr) > MAX_COORDINATE).any(axis=1))
     if far.size:
-        raise PathError(f"waypoint {far[0]} is beyond ±{MAX_COORDINATE:g} m")
+        raise PathError(f"{label(far[0])}: a coordinate is beyond ±{MAX_COORDINATE:g} m")
     length = float(np.hypot(*np.diff(arr, axis=0).T).sum())
     if not length >= MIN_LENGTH:
         raise PathError(

@@ -42,6 +42,18 @@ def assert_closed_loop_consistent(problem, result):
     assert result.cost == pytest.approx(float(problem.cost(X, U)), rel=1e-14)
 
 
+def assert_gains_match_scipy_dare(problem, gains, every, rtol=1e-10):
+    """Per-waypoint LQR gains `(N-1, m, n)` (and the batched DARE) against scipy's DARE at every `every`-th knot."""
+    A, B = linearize(problem, problem.r, problem.ur)
+    S_batch, converged = dare_reduced(A, B, problem.Q, problem.R)
+    assert converged.all()
+    for k in range(0, problem.N - 1, every):
+        S = scipy.linalg.solve_discrete_are(A[k], B[k], problem.Q, problem.R)
+        K = np.linalg.solve(problem.R + B[k].T @ S @ B[k], B[k].T @ S @ A[k])
+        np.testing.assert_allclose(gains[k], -K, rtol=rtol, atol=1e-12)
+        np.testing.assert_allclose(S_batch[k], S, rtol=rtol, atol=1e-12)
+
+
 def test_reference_is_dynamically_consistent(reference):
     problem, data = reference
     X = rollout(problem, problem.ur, x0=problem.r[0])
@@ -70,14 +82,7 @@ def test_ilqr_reaches_the_ipopt_optimum_from_the_nominal_start(reference, ddp, b
 def test_per_waypoint_lqr_matches_scipy_dare_and_reference_cost(reference):
     problem, data = reference
     result = per_waypoint_lqr(problem)
-    A, B = linearize(problem, problem.r, problem.ur)
-    S_batch, converged = dare_reduced(A, B, problem.Q, problem.R)
-    assert converged.all()
-    for k in range(0, problem.N - 1, 7):
-        S = scipy.linalg.solve_discrete_are(A[k], B[k], problem.Q, problem.R)
-        K = np.linalg.solve(problem.R + B[k].T @ S @ B[k], B[k].T @ S @ A[k])
-        np.testing.assert_allclose(result.gains[k], -K, rtol=1e-10, atol=1e-12)
-        np.testing.assert_allclose(S_batch[k], S, rtol=1e-10, atol=1e-12)
+    assert_gains_match_scipy_dare(problem, result.gains, every=7)
     assert result.info["undefined_knots"] == data["lqr"]["undefined_knots"] == []
     assert result.cost == pytest.approx(data["lqr"]["cost"], rel=1e-10)
     np.testing.assert_array_equal(result.plan_states, problem.r)

@@ -7,16 +7,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import scipy.linalg
 import yaml
 
 import paths
 from app.config import Config, ConfigError, dump_yaml, parse_yaml
 from app.session import build_scenario, config_path, solve, with_uploaded_path
-from solvers import cost_gradient, linearize, rollout
-from solvers.lqr import dare_reduced
+from solvers import cost_gradient, rollout
 
-from test_solvers import assert_closed_loop_consistent
+from test_solvers import assert_closed_loop_consistent, assert_gains_match_scipy_dare
 
 # CI runs in a fresh clone with a copy of shared/ beside it; locally the worktree sits beside it too
 SHARED_TRACKS = next(
@@ -368,13 +366,7 @@ def test_solutions_on_a_real_track_pass_the_reference_checks():
     X = rollout(problem, problem.ur, x0=problem.r[0])
     assert np.abs(X - problem.r).max() < 1e-9, "the reference is a trajectory of the model"
     solution = solve(scenario)
-    A, B = linearize(problem, problem.r, problem.ur)
-    S_batch, converged = dare_reduced(A, B, problem.Q, problem.R)
-    assert converged.all()
-    for k in range(0, problem.N - 1, 97):
-        S = scipy.linalg.solve_discrete_are(A[k], B[k], problem.Q, problem.R)
-        K = np.linalg.solve(problem.R + B[k].T @ S @ B[k], B[k].T @ S @ A[k])
-        np.testing.assert_allclose(solution.lqr.gains[k], -K, rtol=1e-8, atol=1e-10)
+    assert_gains_match_scipy_dare(problem, solution.lqr.gains, every=97, rtol=1e-8)
     for result in (solution.lqr, solution.ilqr):
         assert_closed_loop_consistent(problem, result)
     assert solution.ilqr.status == "converged", solution.ilqr.info
