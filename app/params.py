@@ -166,14 +166,20 @@ def _build_table() -> list[Param]:
             "float",
             0.0,
             "Path",
-            "fit a cubic spline to the path within this RMS distance of its points (0: the points as given)",
+            "fit a cubic spline to a path file within this RMS distance of its points (0: the points as given)",
             0.0,
             10.0,
             0.001,
             unit="m",
         ),
         Param(
-            "path.file", "text", None, "Path", "waypoint file (CSV x,y or YAML list) for shape 'file'", nullable=True
+            "path.file",
+            "text",
+            None,
+            "Path",
+            "track file for shape 'file': delimited text (comma, semicolon, tab, space; # comments, a header), "
+            "a YAML list of [x, y] or a ROS nav_msgs/Path",
+            nullable=True,
         ),
         Param(
             "path.points",

@@ -5,6 +5,7 @@ This is the one place where paths and solvers meet; the CLI and the dashboard bo
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -111,7 +112,21 @@ def _timing(config: Config) -> paths.Timing:
 
 def config_path(config: Config, base_dir: Path | None = None) -> paths.DrivenPath:
     """The config's path driven one waypoint per dt: a shape (resampled by `path.waypoints`, or
-    at `path.speed`) or the path file / inline points; `ConfigError` naming the `path.*` key."""
+    at `path.speed`) or the path file / inline points; `ConfigError` naming the `path.*` key.
+    Paths that do not read a file are remembered by their settings (the dashboard checks a
+    change's path, then builds it)."""
+    if config["path.shape"] == FILE_SHAPE and config["path.points"] is None:
+        return _config_path(config, base_dir)  # the file may change on disk
+    settings = tuple((k, v) for k, v in config.items() if k.startswith("path.") or k == "dt")
+    return _remembered_path(settings)
+
+
+@functools.lru_cache(maxsize=8)
+def _remembered_path(settings: tuple) -> paths.DrivenPath:
+    return _config_path(Config(dict(settings)))
+
+
+def _config_path(config: Config, base_dir: Path | None = None) -> paths.DrivenPath:
     shape, timing = config["path.shape"], _timing(config)
     closed = {"auto": None, "closed": True, "open": False}[config["path.closed"]]
     try:
@@ -125,7 +140,8 @@ def config_path(config: Config, base_dir: Path | None = None) -> paths.DrivenPat
             return paths.DrivenPath(points, None, None, paths.is_closed(points) if closed is None else closed, 1)
         else:
             track = paths.shape_track(shape, **config.section(f"path.{shape}"))
-        return paths.drive(track, timing, closed, config["path.laps"], config["path.smoothing"])
+        smoothing = config["path.smoothing"] if shape == FILE_SHAPE else 0.0  # shapes are exact curves
+        return paths.drive(track, timing, closed, config["path.laps"], smoothing)
     except paths.PathError as exc:
         key, _, message = str(exc).partition(": ")
         if not key.startswith("path."):  # a message about the points themselves

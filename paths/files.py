@@ -38,7 +38,8 @@ class NoAliasLoader(yaml.SafeLoader):
         return super().compose_node(parent, index)
 
 
-def _frozen(a: np.ndarray) -> np.ndarray:
+def frozen(a: np.ndarray) -> np.ndarray:
+    """A read-only float copy of `a`."""
     a = np.array(a, dtype=float)
     a.flags.writeable = False
     return a
@@ -54,8 +55,8 @@ class Track:
     source: str = "waypoints"
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "points", _frozen(self.points))
-        object.__setattr__(self, "columns", MappingProxyType({k: _frozen(v) for k, v in self.columns.items()}))
+        object.__setattr__(self, "points", frozen(self.points))
+        object.__setattr__(self, "columns", MappingProxyType({k: frozen(v) for k, v in self.columns.items()}))
 
     @property
     def speed_column(self) -> str | None:

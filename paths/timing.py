@@ -20,7 +20,7 @@ import numpy as np
 from scipy.interpolate import splev, splprep
 from scipy.spatial import cKDTree
 
-from .files import Track
+from .files import Track, frozen
 from .shapes import DUPLICATE_TOLERANCE, MAX_WAYPOINTS, PathError, merge_duplicates, resample, sample
 
 SPEED_PROFILES = ("constant", "curvature", "file")
@@ -58,6 +58,11 @@ class DrivenPath:
     half_widths: np.ndarray | None
     closed: bool
     laps: int
+
+    def __post_init__(self) -> None:  # read-only: a driven path is shared (app.session remembers them)
+        for name in ("waypoints", "speeds", "half_widths"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, frozen(getattr(self, name)))
 
 
 def is_closed(points: np.ndarray) -> bool:
@@ -157,9 +162,18 @@ def _nodes(track: Track, closed: bool, smoothing: float) -> tuple[np.ndarray, np
         if len(points) < 4 + closed:
             raise PathError("path.smoothing: a spline fit needs at least 4 distinct points")
         # the smoothing condition bounds the sum of squared distances: RMS deviation <= smoothing
-        tck, u = splprep(points.T, s=len(points) * smoothing**2, per=int(closed), k=3, quiet=2)
+        try:
+            tck, u = splprep(points.T, s=len(points) * smoothing**2, per=int(closed), k=3, quiet=2)
+        except (ValueError, TypeError) as exc:
+            raise PathError(f"path.smoothing: the spline fit failed ({type(exc).__name__})") from None
         dense_u = np.linspace(0.0, 1.0, max(DENSE_SAMPLES, 10 * len(points)))
         dense = np.column_stack(splev(dense_u, tck))
+        before, after = arc_length(points)[-1], arc_length(dense)[-1]
+        if not after >= 0.5 * before:
+            raise PathError(
+                f"path.smoothing: {smoothing:g} m smooths the path away ({after:.3g} m long of {before:.3g} m); "
+                "use a smaller tolerance"
+            )
         if closed:
             dense[-1] = dense[0]
         return dense, np.interp(dense_u, u, index)

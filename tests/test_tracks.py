@@ -309,6 +309,8 @@ def test_smoothing_stays_within_its_tolerance():
     d = np.array([np.hypot(*(fine - p).T).min() for p in noisy])
     assert np.sqrt(np.mean(d**2)) <= 0.0101 and d.max() < 0.05
     assert np.abs(smooth.kinematics.turn_rates).max() < 0.5 * np.abs(rough.kinematics.turn_rates).max()
+    with pytest.raises(ConfigError, match="path.smoothing: 10 m smooths the path away"):
+        build_scenario(Config({"path.shape": "file", "path.points": rows, "path.speed": 1.0, "path.smoothing": 10.0}))
 
 
 def test_shapes_by_count_are_unchanged_and_closed_shapes_are_detected():
