@@ -17,17 +17,10 @@ from solvers import cost_gradient, rollout
 from test_solvers import assert_closed_loop_consistent, assert_gains_match_scipy_dare
 
 # CI runs in a fresh clone with a copy of shared/ beside it; locally the worktree sits beside it too
-SHARED_TRACKS = next(
-    (
-        p
-        for p in (Path(__file__).resolve().parents[1] / ".." / "shared" / "tracks", Path("/work/shared/tracks"))
-        if p.is_dir()
-    ),
-    None,
-)
-needs_tracks = pytest.mark.skipif(SHARED_TRACKS is None, reason="shared/tracks is not beside the clone")
+SHARED_TRACKS = Path(__file__).resolve().parents[1].parent / "shared" / "tracks"
+needs_tracks = pytest.mark.skipif(not SHARED_TRACKS.is_dir(), reason="shared/tracks is not beside the clone")
 
-# a small closed track: a rounded rectangle 8 x 4 m, ~0.2 m spacing, the last point one spacing short of the first
+# a small closed track: an oval about 8.6 x 4 m, 120 points ~0.16 m apart, the last one a spacing short of the first
 _u = np.linspace(0.0, 2 * np.pi, 121)[:-1]
 RING = np.column_stack([4.0 * np.cos(_u) + 0.3 * np.cos(3 * _u), 2.0 * np.sin(_u)])
 RIGHT, LEFT = 0.5 + 0.1 * np.sin(_u), 0.7 + 0.0 * _u
