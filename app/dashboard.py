@@ -242,10 +242,10 @@ class Dashboard:
 
     def _check_path(self, config: Config) -> Config:
         """`config` with a browser-given path file read (from the data folder only) into
-        `path.points`; `ConfigError` for a file that cannot be read or used, before it is applied."""
+        `path.points`; `ConfigError` for a path that cannot be used (a bad file, too many
+        waypoints for path.speed, laps of an open path), before it is applied."""
         config = self.access.inline_path(config)
-        if config["path.shape"] == FILE_SHAPE:
-            config_waypoints(config)
+        config_waypoints(config)
         return config
 
     def _apply_config(self, config: Config, what: str) -> None:
@@ -357,7 +357,7 @@ class Dashboard:
             self.solution = solution
             previous = self.solution_shown
             self.solution_shown = solution
-            self.scene.show(solution, None, iterates)
+            self.scene.show(solution, None, iterates, edges=solution.scenario.edges)
             if previous is None or not np.array_equal(previous.scenario.problem.r[:, :2], problem.r[:, :2]):
                 self.scene.frame_path()
             duration = (problem.N - 1) * problem.dt
