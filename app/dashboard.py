@@ -1,9 +1,14 @@
-"""The tracktune dashboard: a viser server whose controls are built from the parameter table.
+"""The tracktune dashboard: composes the state (`app.state`), the settings panel (`app.panel`),
+the jobs (`app.jobs`) and the views (scene, plots, tables) on a viser server.
 
-Every accepted change re-solves LQR and iLQR on one background worker (latest change wins,
-stale iLQR solves are stopped through the iteration callback); the last good solution stays on
-screen until a newer one is ready. Invalid input is reported in the status line, names the
-field and its range, and the controls snap back to the last valid config.
+Every accepted change re-solves on a background worker (latest change wins; a newer change
+stops a running iLQR, MPC or Monte Carlo); the last good solution stays on screen until a newer
+one is ready, and all views are rendered from it in one `server.atomic()`. Invalid input is
+refused at its control and in the status line, naming the field and its range.
+
+Layout: the settings in the main panel (docked left, in tabs: Tune, Path, Plant, File); a
+panel docked right with the status, legend, history buttons and the results (always visible),
+the Monte Carlo table and the plots.
 
     python -m app.dashboard            # or: tracktune serve --port 8080
 """
@@ -11,11 +16,9 @@ field and its range, and the controls snap back to the last valid config.
 from __future__ import annotations
 
 import logging
-import math
 import signal
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,509 +27,394 @@ import numpy as np
 import viser
 
 from solvers import fast
-from solvers.montecarlo import monte_carlo, summarize
 
 from .config import Config, ConfigError, dump_yaml, load_yaml, parse_yaml, save_yaml
-from .params import FILE_SHAPE, GROUPS, PARAMS, Param
-from .plots import Plots, chart_series
-from .report import LABELS, comparison_rows, header_row
-from .scene import COLORS, TrackScene, hex_color
-from .session import Solution, build_scenario, config_waypoints, plant_spec, solve
-from .worker import LatestWinsWorker
+from .jobs import Jobs, MonteCarloResult, SolveRequest, monte_carlo_refusal
+from .panel import Panel, format_value
+from .params import DEFAULTS, FILE_SHAPE, PARAMS
+from .session import Solution, config_waypoints, with_uploaded_path
+from .state import DashboardState, Outcome, Verdict
+from .views_adapter import Plots, TrackScene, legend_html, monte_carlo_markdown, results_markdown, trajectories_csv
 
 log = logging.getLogger(__name__)
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 PLAYBACK_HZ = 15.0
 MARK_INTERVAL_S = 0.25  # how often playback re-sends the plots' "now" marker
-LOG_STEP = 0.01  # log10 units per log-slider step
-MC_PATHS = 20  # Monte Carlo paths drawn per controller
-SCIENTIFIC_BELOW = 1e-5  # log parameters whose range reaches below this get a text box (1e-09)
-
-
-def _log_bounds(p: Param) -> tuple[float, float]:
-    """Slider range in log10 units; a zero minimum maps to 7 decades below the maximum."""
-    hi = math.log10(p.max)
-    return (math.log10(p.min) if p.min > 0 else hi - 7.0), hi
-
-
-class Control:
-    """The GUI handles of one parameter (a log slider comes with a number box, or a text box
-    in scientific notation for tolerances)."""
-
-    def __init__(self, gui: viser.GuiApi, p: Param, value: Any, on_change):
-        self.param = p
-        hint = f"{p.help}. Allowed: {p.range_text()}"
-        self.handles: list = []
-        if p.kind == "bool":
-            self.main = gui.add_checkbox(p.label, bool(value), hint=hint)
-        elif p.kind == "choice":
-            self.main = gui.add_dropdown(p.label, p.choices, initial_value=value, hint=hint)
-        elif p.kind == "text":
-            self.main = gui.add_text(p.label, value or "", hint=hint)
-        elif p.log:
-            lo, hi = _log_bounds(p)
-            self.log_slider = gui.add_slider(f"{p.label} log₁₀", lo, hi, LOG_STEP, self._to_log(value), hint=hint)
-            if self._scientific:  # a number box rounds to fixed decimals: show 1e-09 as text
-                self.main = gui.add_text(p.label, f"{value:.4g}", hint=hint)
-            else:
-                self.main = gui.add_number(p.label, float(value), step=10 ** (math.floor(lo) - 1), hint=hint)
-            self.log_slider.on_update(lambda _: on_change(p.key, lambda: float(f"{10**self.log_slider.value:.4g}")))
-            self.handles.append(self.log_slider)
-        elif p.kind == "int":
-            self.main = gui.add_slider(
-                p.label, int(p.min), int(p.max), 1, int(value if value is not None else p.min), hint=hint
-            )
-        else:
-            self.main = gui.add_slider(p.label, p.min, p.max, p.step, float(value), hint=hint)
-        self.handles.insert(0, self.main)
-        self.main.on_update(lambda _: on_change(p.key, lambda: self._from_gui(self.main.value)))
-
-    @property
-    def _scientific(self) -> bool:
-        return self.param.log and self.param.min > 0 and self.param.min < SCIENTIFIC_BELOW
-
-    def _to_log(self, value: float) -> float:
-        lo, hi = _log_bounds(self.param)
-        return float(np.clip(math.log10(value) if value > 0 else lo, lo, hi))
-
-    def _from_gui(self, value: Any) -> Any:
-        if self.param.kind == "text":
-            return value.strip() or None
-        return value  # a scientific text box gives a string: the config parses and checks it
-
-    def show(self, value: Any) -> None:
-        """Display `value` (the caller suppresses the echo callbacks)."""
-        if self.param.kind == "text":
-            shown = value or ""
-        elif self.param.kind == "int" and value is None:
-            shown = int(self.param.min)
-        elif self._scientific:
-            shown = f"{value:.4g}"
-        else:
-            shown = value
-        if self.main.value != shown:
-            self.main.value = shown
-        if self.param.log:
-            log_value = self._to_log(value)
-            if abs(self.log_slider.value - log_value) > 0.5 * LOG_STEP:  # leave a dragged slider where it is
-                self.log_slider.value = log_value
-
-    @property
-    def visible(self) -> bool:
-        return self.main.visible
-
-    @visible.setter
-    def visible(self, flag: bool) -> None:
-        for handle in self.handles:
-            handle.visible = flag
+RESULTS_WIDTH = 520  # px, the right panel
 
 
 @dataclass
-class SolveRequest:
-    config: Config
-    changed_at: float  # time.perf_counter() when the change arrived (for latency)
+class Playback:
+    """Whether the playback runs; changed only under its lock."""
+
+    playing: bool = False
 
 
 class Dashboard:
-    """Build the GUI and scene on `server` and keep them in step with the config."""
+    """Build the GUI and scene on `server` and keep them in step with the state."""
 
     def __init__(self, server: viser.ViserServer, config: Config | None = None, base_dir: Path | None = None):
         self.server = server
         self.base_dir = base_dir
-        self.config = config or Config()
-        self.solution: Solution | None = None  # the last good solution, on screen
-        self.error: str | None = None  # the message of the last rejected input or failed solve
-        self._error_at = 0.0  # time.perf_counter() of that message
-        self.latencies: list[float] = []  # change -> scene updated, s
+        self.state = DashboardState(config or Config(), self._check_path)
+        self.latencies: list[float] = []  # change -> views updated, s
         self.published = 0
-        self._lock = threading.RLock()
-        self._quiet = threading.local()  # set while the dashboard itself writes to the controls
+        self.mc_summary: dict | None = None  # the last finished Monte Carlo (tests)
+        self._view_lock = threading.Lock()  # one render at a time
+        self._play_lock = threading.Lock()
+        self._playback = Playback()
         self._last_mark = 0.0
+        self._iterates: list[np.ndarray] = []
         self._closed = threading.Event()
-
-        server.gui.configure_theme(show_share_button=False, control_width="large")
-        self.scene = TrackScene(server)
         gui = server.gui
-        self.status = gui.add_markdown("Starting…")
-        self.progress = gui.add_progress_bar(0.0, animated=True, visible=False)
-        legend = (("reference", "reference"), ("LQR", "lqr"), ("iLQR (ghost robot)", "ilqr"), ("MPC", "mpc"))
-        gui.add_html(
-            " ".join(
-                f'<span style="color:{hex_color(COLORS[key])};font-weight:bold">━━</span> {label}'
-                for label, key in legend
-            )
-        )
-        with gui.add_folder("Results"):
+        gui.configure_theme(show_share_button=False, control_width="large")
+        self.scene = TrackScene(server)
+
+        # the answer: status, legend, history, results; always visible on the right
+        self.results_panel = gui.add_panel()
+        with self.results_panel.add_tab("Results", viser.Icon.TABLE):
+            self.status = gui.add_markdown("Starting…")
+            self.progress = gui.add_progress_bar(0.0, animated=True, visible=False)
+            gui.add_html(legend_html())
+            self.history = gui.add_button_group("history", ("Undo", "Redo", "Pin baseline", "Unpin"))
             self.results = gui.add_markdown("")
-        with gui.add_folder("Playback"):
-            self.play = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
-            self.time = gui.add_slider("time [s]", 0.0, 1.0, 0.01, 0.0)
-            self.speed = gui.add_slider("speed ×", 0.1, 5.0, 0.1, 1.0)
-            self.show_iterates = gui.add_checkbox("show iLQR iterates", False)
-        self.controls: dict[str, Control] = {}
-        self.derived: list = []
-        for group in GROUPS:
-            with gui.add_folder(group):
-                for p in PARAMS.values():
-                    if p.group == group and p.kind != "points":  # inline points come from an upload
-                        self.controls[p.key] = Control(gui, p, self.config[p.key], self._on_change)
-                        if p.key in ("path.waypoints", "dt"):
-                            self.derived.append(gui.add_markdown(""))
-                if group == "Monte Carlo":
-                    self.mc_progress = gui.add_progress_bar(0.0, visible=False)
-                    self.mc_cancel = gui.add_button("Cancel Monte Carlo", icon=viser.Icon.X, visible=False)
-                    self.mc_results = gui.add_markdown("")
-        with gui.add_folder("File"):
+            self.derived = gui.add_markdown("")
+            with gui.add_folder("Monte Carlo"):
+                self.mc_progress = gui.add_progress_bar(0.0, visible=False)
+                self.mc_cancel = gui.add_button("Cancel Monte Carlo", icon=viser.Icon.X, visible=False)
+                self.mc_results = gui.add_markdown("")
+            with gui.add_folder("Playback"):
+                self.play = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
+                self.time = gui.add_slider("time [s]", 0.0, 1.0, 0.01, 0.0)
+                self.speed = gui.add_slider("speed ×", 0.1, 5.0, 0.1, 1.0)
+                self.show_iterates = gui.add_checkbox("show iLQR iterates", False)
+                self.frame = gui.add_button("Frame path", icon=viser.Icon.FOCUS_CENTERED)
+        with self.results_panel.add_tab("Plots", viser.Icon.CHART_LINE):
+            self.plots = Plots(gui)
+        self.results_panel.dock_right()
+        self.results_panel.set_width(RESULTS_WIDTH)
+        server.gui.main_panel.dock_left()
+
+        # the settings
+        self.panel = Panel(gui, self.state.config, self._on_value)
+        self.controls = self.panel.controls
+        with self.panel.extra_controls["Path"]:
+            self.upload_path = gui.add_upload_button("Upload path (CSV x,y / YAML)", icon=viser.Icon.ROUTE, mime_type="*/*")
+        with self.panel.tabs.add_tab("File"):
             self.export = gui.add_button("Export YAML", icon=viser.Icon.DOWNLOAD)
+            self.upload = gui.add_upload_button("Load YAML", icon=viser.Icon.UPLOAD, mime_type="*/*")
+            self.csv = gui.add_button("Download trajectories CSV", icon=viser.Icon.FILE_SPREADSHEET)
             self.save_path = gui.add_text("save to (server path)", "tracktune.yaml")
             self.save = gui.add_button("Save", icon=viser.Icon.DEVICE_FLOPPY)
-            self.upload = gui.add_upload_button("Load YAML", icon=viser.Icon.UPLOAD, mime_type="*/*")
-            self.reset = gui.add_button("Reset to defaults", icon=viser.Icon.REFRESH)
-        with gui.add_folder("Plots"):
-            self.plots = Plots(gui)
+            self.reset = gui.add_button("Reset to defaults…", icon=viser.Icon.REFRESH)
+        for label, hotkey in (("Undo", "Z"), ("Redo", "Y")):
+            command = gui.add_command(f"{label} last change", hotkey=hotkey, modifier="cmd/ctrl+shift")
+            command.on_trigger(lambda _, label=label: self._on_history(label))
 
-        self.mc_cancel.on_click(lambda _: self._mc_stop.set())
-        self._mc_stop = threading.Event()
-        self._mc_thread: threading.Thread | None = None
-        self.mc_summary: dict | None = None  # the last finished Monte Carlo, for tests
-        self.play.on_click(lambda _: self._toggle_play())
+        self.jobs = Jobs(
+            base_dir,
+            self.state.is_current,
+            self._on_solution,
+            self._on_failure,
+            self._on_progress,
+            self._on_monte_carlo,
+            self._on_mc_progress,
+        )
+        self.mc_cancel.on_click(lambda _: self.jobs.cancel_monte_carlo())
+        self.history.on_click(lambda event: self._on_history(event.target.value))
+        self.play.on_click(lambda _: self.set_playing(None))
         self.time.on_update(lambda _: self._on_time())
-        self.show_iterates.on_update(lambda _: setattr(self.scene.iterates, "visible", self.show_iterates.value))
+        self.show_iterates.on_update(lambda _: self.scene.set_iterates_visible(self.show_iterates.value))
+        self.frame.on_click(lambda _: self.scene.frame_path())
         self.export.on_click(self._on_export)
+        self.csv.on_click(self._on_csv)
         self.save.on_click(lambda _: self._on_save())
         self.upload.on_upload(self._on_upload)
-        self.reset.on_click(lambda _: self._apply_config(Config(), "reset to defaults"))
-        server.on_client_connect(self.scene.frame_camera)
+        self.upload_path.on_upload(self._on_upload_path)
+        self.reset.on_click(self._on_reset)
+        server.on_client_connect(self.scene.frame_path)
 
-        self._playing = False
-        self._apply_visibility()
-        self.worker: LatestWinsWorker[SolveRequest] = LatestWinsWorker(self._solve_job)
+        self._render_inputs(list(self.controls))
         self._player = threading.Thread(target=self._playback_loop, name="tracktune-playback", daemon=True)
         self._player.start()
-        self.worker.submit(SolveRequest(self.config, time.perf_counter()))
+        self.jobs.solve(SolveRequest(self.state.config, self.state.revision, time.perf_counter()))
+
+    # ---- convenience for tests and benchmarks ----------------------------------------------------
+
+    @property
+    def config(self) -> Config:
+        return self.state.config
+
+    @property
+    def solution(self) -> Solution | None:
+        return self.state.solution
+
+    @property
+    def worker(self):
+        return self.jobs.solver
+
+    def wait_idle(self, timeout: float = 60.0) -> bool:
+        """Block until no solve is queued or running (tests, benchmarks)."""
+        return self.jobs.wait_idle(timeout)
 
     # ---- input -------------------------------------------------------------------------------
 
-    def _on_change(self, key: str, read_value: Callable[[], Any]) -> None:
-        """A control moved: validate, then re-solve; on error report and snap back.
-
-        viser runs callbacks concurrently in a thread pool, so the handle is read under the
-        lock: whichever callback runs last applies the newest value.
-        """
-        if getattr(self._quiet, "on", False):
-            return
-        with self._lock:
-            value = read_value()
-            try:
-                candidate = self.config.replace({key: value})
-            except ConfigError as exc:
-                self._report_error(exc)
-                self._show_config(self.config, [key])
-                return
-            if candidate == self.config:
-                self._show_config(candidate, [key])  # e.g. the log slider's rounding
-                return
-            try:
-                self._check_path(candidate)
-            except ConfigError as exc:
-                self._report_error(exc)
-                self._show_config(self.config, [key])
-                return
-            self.config = candidate
-            self._show_config(candidate, [key])
-            self._apply_visibility()
-            self.worker.submit(SolveRequest(candidate, time.perf_counter()))
-
     def _check_path(self, config: Config) -> None:
-        """Reject a config whose waypoint file cannot be read or used, before it is applied."""
+        """Refuse a config whose waypoint file cannot be read or used, before it is applied."""
         if config["path.shape"] == FILE_SHAPE:
             config_waypoints(config, self.base_dir)
 
+    def _on_value(self, key: str, value: Any, how: str) -> None:
+        """A control's value arrived: "live" (slider, checkbox, dropdown), "enter" or "blur" (typed)."""
+        with self.state.lock:
+            outcome = self.state.propose({key: value}, "")
+            self._after(outcome, [key])
+            if outcome.verdict is Verdict.REFUSED and how == "blur":
+                self.panel.revert(key, format_value(PARAMS[key], self.state.config[key]))
+            if outcome.verdict is Verdict.REFUSED and how == "live":
+                self._render_inputs([key])  # a slider snaps back to the last good value
+
+    def _after(self, outcome: Outcome, keys: list[str]) -> None:
+        """Show an outcome; an accepted one is solved."""
+        if outcome.verdict is Verdict.ACCEPTED:
+            self.jobs.solve(
+                SolveRequest(outcome.config, outcome.revision, time.perf_counter(), warm=self.state.solution)
+            )
+            keys = list(self.controls)
+        self._render_inputs(keys, typed=outcome.verdict is not Verdict.REFUSED)
+        self._render_status()
+
     def _apply_config(self, config: Config, what: str) -> None:
-        """Replace the whole config (load, reset) and re-solve; a config whose path file cannot
-        be used is refused and nothing changes."""
-        with self._lock:
-            try:
-                self._check_path(config)
-            except ConfigError as exc:
-                self._report_error(exc)
-                return
-            self.config = config
-            self._show_config(config, list(PARAMS))
-            self._apply_visibility()
-            self.status.content = f"**{what}**; solving…"
-            self.worker.submit(SolveRequest(config, time.perf_counter()))
+        with self.state.lock:
+            self._after(self.state.replace(config, f"**{what}**"), list(self.controls))
 
-    def _show_config(self, config: Config, keys: list[str]) -> None:
-        self._quiet.on = True
-        try:
-            for key in keys:
-                if key in self.controls:
-                    self.controls[key].show(config[key])
-        finally:
-            self._quiet.on = False
+    def _on_history(self, action: str) -> None:
+        with self.state.lock:
+            if action == "Undo":
+                outcome = self.state.undo()
+            elif action == "Redo":
+                outcome = self.state.redo()
+            elif action == "Pin baseline":
+                self.state.pin()
+                outcome = None
+            else:
+                self.state.unpin()
+                outcome = None
+            if outcome is not None:
+                self._after(outcome, list(self.controls))
+        self._render_views()
 
-    def _apply_visibility(self) -> None:
-        """Show only the current shape's parameters and the current model's weights."""
+    def _render_inputs(self, keys: list[str], typed: bool = True) -> None:
+        """Show the config in the controls, which apply, which are modified and which refused."""
         from solvers import get_model
 
-        shape, model = self.config["path.shape"], get_model(self.config["model"])
-        for key, control in self.controls.items():
-            parts = key.split(".")
-            if parts[0] == "path" and len(parts) == 3:
-                control.visible = parts[1] == shape
-            elif key == "path.file":
-                control.visible = shape == FILE_SHAPE
-            elif parts[0] == "cost":
-                names = model.control_names if parts[1] == "R" else model.state_names
-                control.visible = parts[2] in names
+        with self.state.lock:
+            config, refused = self.state.config, dict(self.state.refused)
+            shape, model = config["path.shape"], get_model(config["model"])
+            for key in keys:
+                control = self.controls.get(key)
+                if control is None:
+                    continue
+                if typed or key not in refused:
+                    control.show(config[key], DEFAULTS[key], refused.get(key))
+                else:
+                    control.show(config[key], DEFAULTS[key], refused[key])
+            for key, control in self.controls.items():
+                parts = key.split(".")
+                if parts[0] == "path" and len(parts) == 3:
+                    control.visible = parts[1] == shape
+                elif key == "path.file":
+                    control.visible = shape == FILE_SHAPE
+                elif parts[0] == "cost":
+                    names = model.control_names if parts[1] == "R" else model.state_names
+                    control.visible = parts[2] in names
+                if control.visible and key in refused:
+                    control.message.visible = True
 
-    def _report_error(self, exc: Exception) -> None:
-        if isinstance(exc, ConfigError):
-            message = "; ".join(f"`{key}`: {msg}" for key, msg in exc.errors)
-        else:
-            message = str(exc)
-        self.error, self._error_at = message, time.perf_counter()
-        kept = " Kept the last good result." if self.solution is not None else ""
-        self.status.content = f"**⚠ Not applied.** {message}.{kept}"
+    def _render_status(self) -> None:
+        text = self.state.status_markdown()
+        if self.status.content != text:
+            self.status.content = text
 
-    # ---- solving -----------------------------------------------------------------------------
+    # ---- results -----------------------------------------------------------------------------
 
-    def _solve_job(self, request: SolveRequest, generation: int) -> None:
-        stale = lambda: self.worker.is_stale(generation)  # noqa: E731
-        try:
-            scenario = build_scenario(request.config, self.base_dir)
-        except ConfigError as exc:
-            if not stale():
-                self._report_error(exc)
-            return
-        previous = self.solution
-        warm = None
-        if previous is not None and previous.scenario.problem.model is scenario.problem.model:
-            warm = previous.ilqr.plan_controls
-        iterates: list[np.ndarray] = []
-        max_iterations = request.config["ilqr.max_iterations"]
+    def _on_progress(self, revision: int, text: str, fraction: float) -> None:
+        self.state.set_progress(revision, text)
         self.progress.visible = True
-        self.progress.value = 0.0
-        last_progress = [0.0]
+        self.progress.value = min(100.0, 100.0 * fraction)
+        self._render_status()
 
-        def callback(info):
-            if stale():
-                return "stop"
-            if info.step_size > 0:
-                iterates.append(np.array(info.X[:, :3]))
-            now = time.perf_counter()
-            if now - last_progress[0] > 0.1:
-                last_progress[0] = now
-                self.progress.value = min(100.0, 100.0 * info.iteration / max_iterations)
-                self.status.content = f"Solving… iLQR iteration {info.iteration}, J = {info.cost:.6g}"
-            return None
+    def _on_failure(self, request: SolveRequest, message: str) -> None:
+        self.state.fail(request.revision, message)
+        self.progress.visible = False
+        self._render_status()
 
-        try:
-            solution = solve(scenario, warm_start=warm, callback=callback)
-        except Exception as exc:  # a solver bug must not take the dashboard down
-            log.exception("solve failed")
-            if not stale():
-                self._report_error(RuntimeError(f"solver error: {exc}"))
+    def _on_solution(self, solution: Solution, iterates: list[np.ndarray], request: SolveRequest) -> None:
+        if not self.state.accept_solution(solution, request.revision):
             return
-        finally:
-            if not stale():
-                self.progress.visible = False
-        if stale() or solution.ilqr.status == "stopped":
-            return
-        finite = all(
-            np.all(np.isfinite(r.states)) and np.all(np.isfinite(r.controls))
-            for r in (solution.lqr, solution.ilqr)
-            if r is not None
-        )
-        if solution.ilqr.status == "failed" or not finite:
-            reason = solution.ilqr.info.get("reason", "") if finite else "non-finite rollout"
-            self._report_error(RuntimeError(f"iLQR failed ({reason})"))
-            return
-        self._publish(solution, iterates, request.changed_at)
-
-    def _publish(self, solution: Solution, iterates: list[np.ndarray], changed_at: float) -> None:
-        problem = solution.scenario.problem
-        with self._lock:
-            self.solution = solution
-            controllers = {"lqr": solution.lqr, "ilqr": solution.ilqr, "mpc": solution.mpc}
-            self.scene.show(problem.r, controllers, iterates, problem.dt)
-            duration = (problem.N - 1) * problem.dt
-            with self.server.atomic():
-                self.time.max = round(duration, 6)
-                self.time.step = problem.dt
-                if self.time.value > duration:
-                    self._quiet.on = True
-                    self.time.value = 0.0
-                    self._quiet.on = False
-            k = self.scene.set_time(self.time.value)
-            self.plots.show(
-                chart_series(problem.r, problem.ur, solution.lqr, solution.ilqr, problem.dt),
-                problem.dt,
-                solution.ilqr.cost_history,
-                k,
-            )
-            self.results.content = self._results_markdown(solution)
-            self._start_monte_carlo(solution)
-            for md in self.derived:
-                md.content = f"*{solution.scenario.describe()}*"
-            self.latencies.append(time.perf_counter() - changed_at)
-            self.published += 1
-            # an input refused after this solve was requested stays visible
-            refused = f"  \n⚠ Not applied: {self.error}" if self.error and self._error_at > changed_at else ""
-            if not refused:
-                self.error = None
-            s = solution
-            self.status.content = (
-                f"**Solved** in {1e3 * s.solve_time_s:.0f} ms (LQR {1e3 * s.timings['lqr_s']:.0f} ms, "
-                f"iLQR {1e3 * s.timings['ilqr_s']:.0f} ms, {s.ilqr.iterations} iterations, "
-                f"start: {s.ilqr.info['init']})" + (f"  \n⚠ LQR: {s.lqr_error}" if s.lqr_error else "") + refused
-            )
-
-    # ---- Monte Carlo ---------------------------------------------------------------------------
-
-    def _start_monte_carlo(self, solution: Solution) -> None:
-        """Cancel a running Monte Carlo and, if enabled, start one for `solution` in the background."""
-        self._mc_stop.set()
-        if self._mc_thread is not None:
-            self._mc_thread.join()
-        if not solution.scenario.config["montecarlo.enabled"]:
-            self.scene.show_bundles(None)
-            self.mc_results.content = ""
-            return
-        self._mc_stop = threading.Event()
-        self._mc_thread = threading.Thread(
-            target=self._monte_carlo, args=(solution, self._mc_stop), daemon=True, name="tracktune-montecarlo"
-        )
-        self._mc_thread.start()
-
-    def _monte_carlo(self, solution: Solution, stop: threading.Event) -> None:
+        self._iterates = iterates
+        self._render_views()
+        self.latencies.append(time.perf_counter() - request.changed_at)
+        self.published += 1
         config = solution.scenario.config
-        controllers = {n: r for n, r in (("lqr", solution.lqr), ("ilqr", solution.ilqr)) if r is not None}
-        runs = config["montecarlo.runs"]
+        if config["montecarlo.enabled"]:
+            refusal = monte_carlo_refusal(config)
+            if refusal:
+                self.mc_results.content = refusal
+                self.scene.show_bundles(None)
+            else:
+                self.jobs.monte_carlo(solution, request.revision)
+        else:
+            self.mc_results.content = ""
+            self.scene.show_bundles(None)
 
-        def progress(done: int, total: int):
-            self.mc_progress.value = 100.0 * done / total
-            return "stop" if stop.is_set() or self._closed.is_set() else None
-
-        self.mc_progress.visible = self.mc_cancel.visible = True
-        try:
-            values = monte_carlo(
-                solution.scenario.problem,
-                controllers,
-                plant_spec(config),
-                runs,
-                jobs=1,
-                progress=progress,
-                keep_paths=MC_PATHS,
-            )
-        except Exception:  # never take the dashboard down
-            log.exception("Monte Carlo failed")
-            values = None
-        finally:
-            self.mc_progress.visible = self.mc_cancel.visible = False
-        if values is None or stop.is_set():
-            self.mc_results.content = "*Monte Carlo cancelled*" if values is not None else "⚠ Monte Carlo failed"
+    def _render_views(self) -> None:
+        """Scene, plots, results, status and time slider from the shown solution and baseline."""
+        with self.state.lock:
+            solution, baseline = self.state.solution, self.state.baseline
+        if solution is None:
             return
-        self.mc_summary = {name: summarize(v) for name, v in values.items()}
-        self.scene.show_bundles({name: v["xy"] for name, v in values.items()})
-        done = len(next(iter(values.values()))["cost"])
-        lines = [
-            f"{done} runs, seeds {config['plant.seed']}..{config['plant.seed'] + done - 1}",
-            "",
-            "| | " + " | ".join(f"{LABELS[n]} mean / p95 / worst" for n in values) + " |",
-            "|---|" + "---:|" * len(values),
-        ]
-        for key in ("cost", "rms_position_error", "final_position_error", "rms_heading_error"):
-            cells = [" / ".join(f"{self.mc_summary[n][key][s]:.4g}" for s in ("mean", "p95", "worst")) for n in values]
-            lines.append(f"| {key} | " + " | ".join(cells) + " |")
-        self.mc_results.content = "\n".join(lines)
+        problem = solution.scenario.problem
+        duration = round((problem.N - 1) * problem.dt, 6)
+        with self._view_lock, self.server.atomic():
+            self.scene.show(solution, baseline, self._iterates)
+            self.time.max, self.time.step = duration, problem.dt
+            if self.time.value > duration:
+                self.time.value = 0.0
+            k = self.scene.set_time(self.time.value)
+            self.plots.show(solution, baseline, k)
+            self.results.content = results_markdown(solution, baseline)
+            self.derived.content = f"*{solution.scenario.describe()}*"
+            self.progress.visible = False
+            self._render_status()
 
-    @staticmethod
-    def _results_markdown(solution: Solution) -> str:
-        header = header_row(solution)
-        lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * (len(header) - 2) + ":---:|"]
-        lines += ["| " + " | ".join(row) + " |" for row in comparison_rows(solution)]
-        undefined = solution.lqr.info.get("undefined_knots") if solution.lqr else None
-        if undefined:
-            lines.append(f"\nLQR undefined at knots {undefined} (held the previous gain)")
-        return "\n".join(lines)
+    def _on_mc_progress(self, fraction: float) -> None:
+        self.mc_progress.visible = self.mc_cancel.visible = fraction < 1.0
+        self.mc_progress.value = 100.0 * fraction
+
+    def _on_monte_carlo(self, result: MonteCarloResult) -> None:
+        self.mc_progress.visible = self.mc_cancel.visible = False
+        if not self.state.is_current(result.revision):
+            return
+        if result.summary is None:
+            self.mc_results.content = result.note
+            return
+        self.mc_summary = result.summary
+        with self._view_lock, self.server.atomic():
+            self.scene.show_bundles(result.paths)
+            self.mc_results.content = monte_carlo_markdown(result.summary, result.runs, result.seeds)
 
     # ---- playback ----------------------------------------------------------------------------
 
-    def _toggle_play(self) -> None:
-        self._playing = not self._playing
-        self.play.label = "Pause" if self._playing else "Play"
-        self.play.icon = viser.Icon.PLAYER_PAUSE if self._playing else viser.Icon.PLAYER_PLAY
-        if self._playing and self.time.value >= self.time.max:
-            self.time.value = 0.0
+    def set_playing(self, flag: bool | None) -> None:
+        """Play (True), pause (False) or toggle (None); the one place the play state changes."""
+        with self._play_lock:
+            playing = not self._playback.playing if flag is None else flag
+            self._playback.playing = playing
+            self.play.label = "Pause" if playing else "Play"
+            self.play.icon = viser.Icon.PLAYER_PAUSE if playing else viser.Icon.PLAYER_PLAY
+            if playing and self.time.value >= self.time.max:
+                self.time.value = 0.0
+
+    @property
+    def playing(self) -> bool:
+        return self._playback.playing
 
     def _on_time(self) -> None:
-        with self._lock:
+        with self._view_lock:
             k = self.scene.set_time(self.time.value)
             now = time.perf_counter()
-            if not self._playing or now - self._last_mark > MARK_INTERVAL_S:
+            if not self._playback.playing or now - self._last_mark > MARK_INTERVAL_S:
                 self._last_mark = now
                 self.plots.mark(k)
 
     def _playback_loop(self) -> None:
         period = 1.0 / PLAYBACK_HZ
         while not self._closed.wait(period):
-            if not self._playing:
-                continue
-            t = self.time.value + period * self.speed.value
-            if t >= self.time.max:
-                t = self.time.max
-                self._toggle_play()
-            self.time.value = t
+            with self._play_lock:
+                if not self._playback.playing:
+                    continue
+                t = self.time.value + period * self.speed.value
+                at_end = t >= self.time.max
+            self.time.value = min(t, self.time.max)
+            if at_end:
+                self.set_playing(False)
 
     # ---- files -------------------------------------------------------------------------------
 
     def export_text(self) -> str:
         """The YAML export: the current config, with results when they belong to it."""
-        with self._lock:
-            solution = self.solution
-            results = solution.results() if solution is not None and solution.scenario.config == self.config else None
-            return dump_yaml(self.config, results)
+        with self.state.lock:
+            return dump_yaml(self.state.config, self.state.shown_results())
+
+    def _send(self, event: viser.GuiEvent, name: str, payload: bytes) -> None:
+        target = event.client if event.client is not None else self.server
+        target.send_file_download(name, payload, save_immediately=True)
 
     def _on_export(self, event: viser.GuiEvent) -> None:
-        payload = self.export_text().encode()
-        target = event.client if event.client is not None else self.server
-        target.send_file_download("tracktune.yaml", payload, save_immediately=True)
+        self._send(event, "tracktune.yaml", self.export_text().encode())
+
+    def _on_csv(self, event: viser.GuiEvent) -> None:
+        with self.state.lock:
+            solution, baseline = self.state.solution, self.state.baseline
+        if solution is not None:
+            self._send(event, "tracktune-trajectories.csv", trajectories_csv(solution, baseline))
+
+    def save_target(self, name: str) -> Path:
+        """Where Save writes the typed `name` (issue 17 confines this)."""
+        path = Path(name.strip() or "tracktune.yaml")
+        return self.base_dir / path if self.base_dir is not None and not path.is_absolute() else path
 
     def _on_save(self) -> None:
-        path = Path(self.save_path.value.strip() or "tracktune.yaml")
-        if self.base_dir is not None and not path.is_absolute():
-            path = self.base_dir / path
+        path = self.save_target(self.save_path.value)
         try:
-            with self._lock:
-                solution = self.solution
-                results = solution.results() if solution and solution.scenario.config == self.config else None
-                backup = save_yaml(path, self.config, results)
+            with self.state.lock:
+                backup = save_yaml(path, self.state.config, self.state.shown_results())
         except OSError as exc:
-            self._report_error(RuntimeError(f"save to {path} failed: {exc.strerror or exc}; nothing was written"))
-            return
-        self.status.content = f"**Saved** {path}" + (f" (previous version kept as {backup.name})" if backup else "")
+            self.state.note(f"⚠ Not applied. save to {path} failed: {exc.strerror or exc}; nothing was written")
+        else:
+            self.state.note(f"**Saved** {path}" + (f" (previous version kept as {backup.name})" if backup else ""))
+        self._render_status()
 
     def _on_upload(self, event: viser.GuiEvent) -> None:
         file = self.upload.value
         try:
             config = parse_yaml(file.content, source=file.name or "upload")
         except ConfigError as exc:
-            self._report_error(exc)
+            with self.state.lock:
+                self._after(self.state._refuse(exc, {}), list(self.controls))
             return
         self._apply_config(config, f"loaded {file.name}")
 
+    def _on_upload_path(self, event: viser.GuiEvent) -> None:
+        file = self.upload_path.value
+        try:
+            config = with_uploaded_path(self.state.config, file.name or "upload.csv", file.content)
+        except ConfigError as exc:
+            with self.state.lock:
+                self._after(self.state._refuse(exc, {}), list(self.controls))
+            return
+        self._apply_config(config, f"path from {file.name}")
+        self.scene.frame_path()
+
+    def _on_reset(self, event: viser.GuiEvent) -> None:
+        """Ask first (a modal in the browser that pressed it); from Python, reset at once."""
+        if event.client is None:
+            self._apply_config(Config(), "reset to defaults")
+            return
+        with event.client.gui.add_modal("Reset every setting to its default?") as modal:
+            event.client.gui.add_markdown("Undo brings the current settings back.")
+            yes = event.client.gui.add_button("Reset", color="red")
+            no = event.client.gui.add_button("Cancel")
+        yes.on_click(lambda _: (modal.close(), self._apply_config(Config(), "reset to defaults")))
+        no.on_click(lambda _: modal.close())
+
     # ---- lifetime ----------------------------------------------------------------------------
 
-    def wait_idle(self, timeout: float = 60.0) -> bool:
-        """Block until no solve is queued or running (tests, benchmarks)."""
-        return self.worker.wait_idle(timeout)
-
     def close(self) -> None:
+        """Stop playback and both jobs (a running Monte Carlo included); returns when they ended."""
         self._closed.set()
-        self._mc_stop.set()
-        self.worker.close()
+        self.jobs.close()
         self._player.join(2.0)
 
 
@@ -539,8 +427,8 @@ def serve(config_path: str | None = None, host: str = "127.0.0.1", port: int = 8
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    if fast.AVAILABLE:  # a long-running server: compile the kernels once, then every horizon uses them
-        threading.Thread(target=fast.preload, name="tracktune-kernels", daemon=True).start()
+    if fast.AVAILABLE:  # compile the kernels before the page can send its first edit
+        fast.preload()
     server = viser.ViserServer(host=host, port=port, verbose=False)
     dashboard = Dashboard(server, config, base_dir)
     shown_host = f"[{host}]" if ":" in host else host

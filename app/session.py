@@ -6,6 +6,7 @@ This is the one place where paths and solvers meet; the CLI and the dashboard bo
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -195,9 +196,15 @@ class Solution:
         return out
 
 
-def solve(scenario: Scenario, warm_start: np.ndarray | None = None, callback: Callback | None = None) -> Solution:
+def solve(
+    scenario: Scenario,
+    warm_start: np.ndarray | None = None,
+    callback: Callback | None = None,
+    mpc_progress: Callable[[int, int], object] | None = None,
+) -> Solution:
     """Solve LQR (the config's mode) and iLQR; iLQR warm-starts from `warm_start` `(N-1, m)`
-    when it fits the problem (else from the config's `ilqr.init`)."""
+    when it fits the problem (else from the config's `ilqr.init`). `mpc_progress(k, N-1)` is
+    MPC's per-window callback (returning "stop" cancels it: its status is then "stopped")."""
     config, problem = scenario.config, scenario.problem
     start = time.perf_counter()
     lqr, lqr_error = None, None
@@ -226,7 +233,12 @@ def solve(scenario: Scenario, warm_start: np.ndarray | None = None, callback: Ca
     closed_mpc = None
     if config["mpc.enabled"]:
         closed_mpc = mpc(
-            problem, config["mpc.horizon"], ilqr_options(config), make_plant(scenario), U_init=result.plan_controls
+            problem,
+            config["mpc.horizon"],
+            ilqr_options(config),
+            make_plant(scenario),
+            U_init=result.plan_controls,
+            progress=mpc_progress,
         )
     total = time.perf_counter() - start
     timings = {"lqr_s": lqr_time, "ilqr_s": ilqr_done - start - lqr_time, "mpc_s": total - (ilqr_done - start)}

@@ -10,6 +10,7 @@ full-horizon iLQR plan (principle of optimality).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
@@ -24,12 +25,15 @@ def mpc(
     options: ILQROptions = ILQROptions(),
     plant: Plant | None = None,
     U_init: np.ndarray | None = None,
+    progress: Callable[[int, int], object] | None = None,
 ) -> ControllerResult:
     """The MPC closed loop `(N, n)` / `(N-1, m)` with windows of `horizon` steps.
 
     `U_init: (N-1, m)` seeds the first window (default: the reference controls). The result's
     plan is the closed loop itself with zero gains (MPC's law is the re-solve), `iterations`
-    the total over all windows, `info["window_iterations"]` per knot.
+    the total over all windows, `info["window_iterations"]` per knot. `progress(k, N-1)` is
+    called before each window; returning "stop" ends the loop: the result's status is then
+    "stopped" (states after knot k are NaN).
     """
     if horizon < 1:
         raise ValueError(f"mpc.horizon: {horizon} is out of range; allowed: 1 or more")
@@ -41,7 +45,11 @@ def mpc(
     X[0] = problem.x0
     per_window = []
     window_options = replace(options, init="nominal")
+    status = "converged"
     for k in range(N - 1):
+        if progress is not None and progress(k, N - 1) == "stop":
+            X[k + 1 :], U[k:], status = np.nan, np.nan, "stopped"
+            break
         end = min(k + horizon, N - 1)
         window = TrackingProblem(
             problem.model,
@@ -68,7 +76,7 @@ def mpc(
         controls=U,
         cost=float(problem.cost(X, U)),
         metrics=tracking_metrics(problem, X, U),
-        status="converged",
+        status=status,
         iterations=int(sum(per_window)),
         solve_time_s=time.perf_counter() - start,
         info={"horizon": horizon, "window_iterations": per_window},

@@ -1,0 +1,207 @@
+"""The dashboard's background jobs: the solve (LQR, iLQR, MPC) and the Monte Carlo, each on its
+own latest-wins worker. A newer request cancels the running one: iLQR through its iteration
+callback, MPC through its per-window callback, Monte Carlo through its progress callback.
+Monte Carlo starts only once the inputs have been still for `MC_QUIET_S`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from solvers.montecarlo import monte_carlo, summarize
+
+from .config import Config, ConfigError
+from .session import Solution, build_scenario, plant_spec, solve
+from .worker import LatestWinsWorker
+
+log = logging.getLogger(__name__)
+MC_PATHS = 20  # Monte Carlo paths drawn per controller
+MC_QUIET_S = 0.8  # inputs still this long before a Monte Carlo starts
+PROGRESS_S = 0.1  # at most this often a progress report
+
+
+@dataclass(frozen=True)
+class SolveRequest:
+    config: Config
+    revision: int
+    changed_at: float  # time.perf_counter() when the change arrived (for latency)
+    warm: Solution | None = None  # the solution shown when the change arrived (warm start)
+
+
+@dataclass(frozen=True)
+class MonteCarloResult:
+    revision: int
+    summary: dict | None  # per controller: `summarize` of its runs; None when cancelled or failed
+    paths: dict[str, np.ndarray] | None  # per controller (runs, N, 2)
+    runs: int
+    seeds: tuple[int, int]
+    note: str = ""  # why there is no result
+
+
+def monte_carlo_refusal(config: Config) -> str | None:
+    """Why a Monte Carlo would be meaningless for `config` (None when it is not)."""
+    if not plant_spec(config).noisy:
+        return (
+            "Monte Carlo not run: the plant is noise-free, so every run would be the same. "
+            "Set a process or actuator noise level (Plant tab)."
+        )
+    return None
+
+
+class Jobs:
+    """`solve(request)` and `monte_carlo(solution, revision)`; results go to the callbacks:
+    `on_solution(solution, iterates, request)`, `on_failure(request, message)`,
+    `on_progress(revision, text, fraction)`, `on_monte_carlo(result)`, `on_mc_progress(fraction)`.
+    `is_current(revision)` says whether a revision is still the newest input."""
+
+    def __init__(
+        self,
+        base_dir: Path | None,
+        is_current: Callable[[int], bool],
+        on_solution: Callable,
+        on_failure: Callable,
+        on_progress: Callable,
+        on_monte_carlo: Callable,
+        on_mc_progress: Callable,
+    ):
+        self.base_dir = base_dir
+        self._is_current = is_current
+        self._on_solution, self._on_failure, self._on_progress = on_solution, on_failure, on_progress
+        self._on_monte_carlo, self._on_mc_progress = on_monte_carlo, on_mc_progress
+        self.last_input = time.perf_counter()
+        self._closed = threading.Event()
+        self.solver: LatestWinsWorker[SolveRequest] = LatestWinsWorker(self._solve, name="tracktune-solver")
+        self.mc: LatestWinsWorker[tuple[Solution, int] | None] = LatestWinsWorker(
+            self._monte_carlo, name="tracktune-montecarlo"
+        )
+
+    # ---- requests ----------------------------------------------------------------------------
+
+    def solve(self, request: SolveRequest) -> None:
+        """Solve `request`, cancelling the running solve and Monte Carlo."""
+        self.last_input = time.perf_counter()
+        self.cancel_monte_carlo()
+        self.solver.submit(request)
+
+    def monte_carlo(self, solution: Solution, revision: int) -> None:
+        self.mc.submit((solution, revision))
+
+    def cancel_monte_carlo(self) -> None:
+        self.mc.submit(None)
+
+    def wait_idle(self, timeout: float) -> bool:
+        return self.solver.wait_idle(timeout)
+
+    def close(self) -> None:
+        """Stop both workers; returns when their threads have ended."""
+        self._closed.set()
+        self.mc.close()
+        self.solver.close()
+
+    # ---- the solve ---------------------------------------------------------------------------
+
+    def _solve(self, request: SolveRequest, generation: int) -> None:
+        def stale() -> bool:
+            return self.solver.is_stale(generation) or not self._is_current(request.revision)
+
+        try:
+            scenario = build_scenario(request.config, self.base_dir)
+        except ConfigError as exc:
+            if not stale():
+                self._on_failure(request, "; ".join(f"`{k}`: {m}" for k, m in exc.errors))
+            return
+        warm = None
+        previous = request.warm
+        if previous is not None and previous.scenario.problem.model is scenario.problem.model:
+            warm = previous.ilqr.plan_controls
+        iterates: list[np.ndarray] = []
+        max_iterations = request.config["ilqr.max_iterations"]
+        last = [0.0]
+
+        def report(text: str, fraction: float) -> None:
+            now = time.perf_counter()
+            if now - last[0] > PROGRESS_S:
+                last[0] = now
+                self._on_progress(request.revision, text, fraction)
+
+        def callback(info):
+            if stale():
+                return "stop"
+            if info.step_size > 0:
+                iterates.append(np.array(info.X[:, :3]))
+            report(f"iLQR iteration {info.iteration}, J = {info.cost:.6g}", info.iteration / max_iterations)
+            return None
+
+        def mpc_progress(k: int, total: int):
+            if stale():
+                return "stop"
+            report(f"MPC window {k + 1} of {total}", k / total)
+            return None
+
+        try:
+            solution = solve(scenario, warm_start=warm, callback=callback, mpc_progress=mpc_progress)
+        except Exception as exc:  # a solver bug must not take the dashboard down
+            log.exception("solve failed")
+            if not stale():
+                self._on_failure(request, f"solver error: {exc}")
+            return
+        stopped = solution.ilqr.status == "stopped" or (solution.mpc is not None and solution.mpc.status == "stopped")
+        if stale() or stopped:
+            return
+        finite = all(
+            np.all(np.isfinite(r.states)) and np.all(np.isfinite(r.controls))
+            for r in solution.controllers().values()
+            if r is not None
+        )
+        if solution.ilqr.status == "failed" or not finite:
+            reason = solution.ilqr.info.get("reason", "") if finite else "non-finite rollout"
+            self._on_failure(request, f"iLQR failed ({reason})")
+            return
+        self._on_solution(solution, iterates, request)
+
+    # ---- Monte Carlo -------------------------------------------------------------------------
+
+    def _monte_carlo(self, job: tuple[Solution, int] | None, generation: int) -> None:
+        if job is None:
+            return  # a cancel
+        solution, revision = job
+        config = solution.scenario.config
+
+        def stop() -> bool:
+            return self.mc.is_stale(generation) or self._closed.is_set() or not self._is_current(revision)
+
+        while time.perf_counter() - self.last_input < MC_QUIET_S:  # wait for the inputs to be still
+            if stop():
+                return
+            self._closed.wait(0.05)
+        runs, seed = config["montecarlo.runs"], config["plant.seed"]
+        controllers = {n: r for n, r in solution.controllers().items() if r is not None}
+
+        def progress(done: int, total: int):
+            self._on_mc_progress(done / total)
+            return "stop" if stop() else None
+
+        self._on_mc_progress(0.0)
+        try:
+            values = monte_carlo(
+                solution.scenario.problem, controllers, plant_spec(config), runs, jobs=1, progress=progress,
+                keep_paths=MC_PATHS,
+            )
+        except Exception:  # never take the dashboard down
+            log.exception("Monte Carlo failed")
+            self._on_monte_carlo(MonteCarloResult(revision, None, None, runs, (seed, seed), "⚠ Monte Carlo failed"))
+            return
+        if stop():
+            self._on_monte_carlo(MonteCarloResult(revision, None, None, runs, (seed, seed), "*Monte Carlo cancelled*"))
+            return
+        done = len(next(iter(values.values()))["cost"])
+        summary = {name: summarize(v) for name, v in values.items()}
+        paths = {name: v["xy"] for name, v in values.items()}
+        self._on_monte_carlo(MonteCarloResult(revision, summary, paths, done, (seed, seed + done - 1)))

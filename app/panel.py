@@ -1,0 +1,362 @@
+"""The settings panel, built from the parameter table: one control per setting, in tabs and
+folders ordered by what a tuner reaches for first (weights, then solver, then path and plant).
+
+Exact typed input. viser 1.1 sends every keystroke of a number or text box and has no commit
+event, so a page script (installed through an `add_html` element, `COMMIT_JS`) stops the
+keystrokes of the panel's boxes from reaching viser and instead sends the box's text once,
+on Enter or when the box loses focus, through a hidden text handle (the commit channel). The
+server parses that text exactly as typed (`1e-8`, `0.05`), validates it, and either applies it
+or shows why not under the control, leaving the typed text in the box until the user leaves
+it (then the box shows the last good value again). Sliders still send while dragged and
+re-solve live. Without the script (e.g. values assigned from Python) `Control.commit` is the
+same path. The same script keeps arrow keys on a focused slider from moving the camera.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import viser
+
+from .config import Config
+from .params import PARAMS, Param
+
+LOG_STEP = 0.01  # log10 units per log-slider step
+
+# tab -> folders in it, in order; a folder of the parameter table not listed lands in "More"
+TABS: dict[str, tuple[str, ...]] = {
+    "Tune": ("Q: state error weights (each step)", "Qf: terminal state weights", "R: control weights", "iLQR", "LQR"),
+    "Path": ("Path", "Start offset", "Timing", "Model"),
+    "Plant": ("Plant", "Process noise", "Actuator noise", "Mismatch", "Control limits", "MPC", "Monte Carlo"),
+}
+_COST_FOLDERS = {"Q": TABS["Tune"][0], "Qf": TABS["Tune"][1], "R": TABS["Tune"][2]}
+
+
+@dataclass(frozen=True)
+class Display:
+    label: str
+    folder: str
+
+
+# labels that say what a setting is (the table's own label is the key's last part with its unit)
+_LABELS = {
+    "dt": "time step dt [s]",
+    "model": "planning model",
+    "path.shape": "path shape",
+    "path.waypoints": "waypoints N",
+    "path.spacing": "waypoint spacing",
+    "path.file": "path file (server)",
+    "initial_offset.dx": "start offset x [m]",
+    "initial_offset.dy": "start offset y [m]",
+    "initial_offset.dtheta": "start heading offset [rad]",
+    "lqr.mode": "LQR gains",
+    "ilqr.tolerance": "rel. cost tolerance",
+    "ilqr.gradient_tolerance": "gradient tolerance",
+    "ilqr.max_iterations": "max iterations",
+    "ilqr.ddp": "DDP (2nd-order terms)",
+    "ilqr.init": "initial guess",
+    "plant.kind": "plant",
+    "plant.substeps": "RK4 substeps / period",
+    "plant.mismatch.v_scale": "v scale (wheel radius)",
+    "plant.mismatch.omega_scale": "omega scale (track width)",
+    "plant.limits.enabled": "saturate controls",
+    "plant.limits.v_max": "|v| limit [m/s]",
+    "plant.limits.omega_max": "|omega| limit [rad/s]",
+    "plant.seed": "noise seed",
+    "mpc.enabled": "run MPC",
+    "mpc.horizon": "MPC horizon [steps]",
+    "montecarlo.enabled": "run Monte Carlo",
+    "montecarlo.runs": "Monte Carlo runs",
+}
+
+
+def display(p: Param) -> Display:
+    """Label and folder of a setting."""
+    parts = p.key.split(".")
+    if parts[0] == "cost":
+        return Display(p.label, _COST_FOLDERS[parts[1]])
+    if parts[0] == "initial_offset":
+        return Display(_LABELS.get(p.key, p.label), "Start offset")
+    if parts[:2] == ["plant", "process_noise"]:
+        return Display(f"σ {parts[2]} [{p.unit} per step]" if p.unit else f"σ {parts[2]}", "Process noise")
+    if parts[:2] == ["plant", "actuator_noise"]:
+        return Display(f"σ {parts[2]} [{p.unit}]" if p.unit else f"σ {parts[2]}", "Actuator noise")
+    if parts[:2] == ["plant", "mismatch"]:
+        return Display(_LABELS.get(p.key, p.label), "Mismatch")
+    if parts[:2] == ["plant", "limits"]:
+        return Display(_LABELS.get(p.key, p.label), "Control limits")
+    if parts[0] == "path" and len(parts) == 3:  # a shape's parameter
+        return Display(f"{parts[1]} {p.label}", "Path")
+    return Display(_LABELS.get(p.key, p.label), p.group)
+
+
+def format_value(p: Param, value: Any) -> str:
+    """How a box shows a value: as typed would read it back (`1e-08`, `0.05`, `200`)."""
+    if value is None:
+        return ""
+    if p.kind == "int":
+        return str(int(value))
+    if p.kind == "float":
+        return f"{value:.6g}"
+    return str(value)
+
+
+def parse_text(p: Param, text: str) -> Any:
+    """The typed text as the config's raw value: numbers as float (the config checks the type
+    and range), an empty box as null."""
+    text = text.strip()
+    if p.kind in ("float", "int"):
+        if not text:
+            return None
+        try:
+            return float(text.replace("−", "-"))
+        except ValueError:
+            return text  # the config says why it is not a number
+    return text or None
+
+
+def log_bounds(p: Param) -> tuple[float, float]:
+    """Log slider range in log10 units; a zero minimum maps to 7 decades below the maximum."""
+    hi = math.log10(p.max)
+    return (math.log10(p.min) if p.min > 0 else hi - 7.0), hi
+
+
+class Control:
+    """The handles of one setting: `main` (the typed / chosen value), for a log-scale setting
+    also `log_slider` (drag, live), and `message` (why a typed value was refused)."""
+
+    def __init__(self, gui: viser.GuiApi, p: Param, value: Any, on_value: Callable[[str, Any, str], None]):
+        self.param = p
+        self.display = display(p)
+        self._on_value = on_value
+        self._quiet = threading.local()
+        hint = f"{p.help}. Allowed: {p.range_text()}" + (f". Default: {format_value(p, p.default)}")
+        label = self.display.label
+        self.log_slider = None
+        self.typed = p.kind in ("float", "int", "text")  # its box commits through the page script
+        if p.kind == "bool":
+            self.main = gui.add_checkbox(label, bool(value), hint=hint)
+        elif p.kind == "choice":
+            self.main = gui.add_dropdown(label, p.choices, initial_value=value, hint=hint)
+        elif p.kind == "text" or p.log:
+            self.main = gui.add_text(label, format_value(p, value), hint=hint)
+            if p.log:
+                lo, hi = log_bounds(p)
+                marks = tuple((float(e), f"{10.0**e:g}") for e in range(math.ceil(lo), math.floor(hi) + 1, 2))
+                self.log_slider = gui.add_slider(
+                    "", lo, hi, LOG_STEP, self._to_log(value), marks=marks, hint=f"drag: {label} on a log scale"
+                )
+                self.log_slider.on_update(lambda event: self._slid(event))
+        elif p.kind == "int":
+            shown = int(value if value is not None else p.min)
+            self.main = gui.add_slider(label, int(p.min), int(p.max), 1, shown, hint=hint)
+        else:
+            self.main = gui.add_slider(label, p.min, p.max, p.step, float(value), hint=hint)
+        self.message = gui.add_markdown("", visible=False)
+        self.main.on_update(lambda event: self._changed(event))
+        self.label = label
+
+    @property
+    def uuid(self) -> str:
+        return self.main._impl.uuid
+
+    # ---- from the browser ----------------------------------------------------------------------
+
+    def _changed(self, event) -> None:
+        if getattr(self._quiet, "on", False):
+            return
+        value = self.main.value
+        if self.param.kind in ("text", "float", "int") and isinstance(value, str):
+            value = parse_text(self.param, value)
+            self._on_value(self.param.key, value, "typed")
+        else:
+            self._on_value(self.param.key, value, "live")  # a slider dragged, a box chosen
+
+    def _slid(self, event) -> None:
+        if getattr(self._quiet, "on", False):
+            return
+        self._on_value(self.param.key, float(f"{10 ** self.log_slider.value:.4g}"), "live")
+
+    def commit(self, text: str, how: str = "enter") -> None:
+        """Apply typed `text`; `how` is "enter" or "blur" (leaving the box)."""
+        self._on_value(self.param.key, parse_text(self.param, text), how)
+
+    # ---- to the browser ------------------------------------------------------------------------
+
+    def _to_log(self, value: float) -> float:
+        lo, hi = log_bounds(self.param)
+        return float(min(max(math.log10(value) if value > 0 else lo, lo), hi))
+
+    def show(self, value: Any, default: Any, refused: str | None) -> None:
+        """Display `value`, the modified marker (vs `default`) and a refusal message."""
+        self._quiet.on = True
+        try:
+            p = self.param
+            if p.kind in ("text",) or p.log:
+                shown: Any = format_value(p, value)
+            elif p.kind == "int":
+                shown = int(value if value is not None else p.min)
+            elif p.kind == "float":
+                shown = float(value)
+            else:
+                shown = value
+            if self.main.value != shown:
+                self.main.value = shown
+            if self.log_slider is not None:
+                log_value = self._to_log(value)
+                if abs(self.log_slider.value - log_value) > 0.5 * LOG_STEP:  # leave a dragged slider be
+                    self.log_slider.value = log_value
+            label = self.label + (" ●" if value != default else "")
+            if self.main.label != label:
+                self.main.label = label
+            text = f"<span style='color:#c92a2a'>⚠ not applied: {refused}</span>" if refused else ""
+            if self.message.content != text:
+                self.message.content = text
+            self.message.visible = bool(refused)
+        finally:
+            self._quiet.on = False
+
+    @property
+    def visible(self) -> bool:
+        return self.main.visible
+
+    @visible.setter
+    def visible(self, flag: bool) -> None:
+        for handle in (self.main, self.log_slider):
+            if handle is not None and handle.visible != flag:
+                handle.visible = flag
+        if not flag:
+            self.message.visible = False
+
+
+COMMIT_JS = r"""
+(function () {
+  var IDS = %(ids)s, CHANNEL = %(channel)s, SLIDERS = %(sliders)s;
+  var css = SLIDERS.map(function (id) { return '[id="' + id + '"] ~ div { display: none !important; }'; }).join('\n');
+  var style = document.getElementById('tt-style') || document.head.appendChild(document.createElement('style'));
+  style.id = 'tt-style'; style.textContent = css;
+  if (window.__ttCommit) { window.__ttCommit.ids = new Set(IDS); window.__ttCommit.channel = CHANNEL; return; }
+  var st = window.__ttCommit = { ids: new Set(IDS), channel: CHANNEL, n: 0, orig: new WeakMap() };
+  function uuidOf(el) {
+    for (var e = el, i = 0; e && i < 12; e = e.parentElement, i++) {
+      var l = e.querySelector && e.querySelector('label[for]');
+      if (l) return l.htmlFor;
+    }
+    return null;
+  }
+  function box(ev) {
+    var t = ev.target;
+    if (!t || t.tagName !== 'INPUT' || t.type === 'checkbox' || t.readOnly) return null;
+    var id = uuidOf(t);
+    return id && st.ids.has(id) ? { input: t, id: id } : null;
+  }
+  function send(b, how) {
+    var m = window.__viserMutable;
+    if (!m || !m.sendMessage) return;
+    st.n += 1;
+    m.sendMessage({ type: 'GuiUpdateMessage', uuid: st.channel,
+      updates: { value: JSON.stringify({ id: b.id, text: b.input.value, how: how, n: st.n, at: Date.now() }) } });
+  }
+  st.revert = function (id, text) {
+    var l = document.querySelector('label[for="' + id + '"]');
+    for (var e = l; e; e = e.parentElement) {
+      var input = e.querySelector('input:not([type=checkbox])');
+      if (input) {
+        if (document.activeElement !== input) {
+          Object.getOwnPropertyDescriptor(HTMLInputElement.prototype, 'value').set.call(input, text);
+        }
+        return;
+      }
+    }
+  };
+  ['input', 'change'].forEach(function (type) {
+    window.addEventListener(type, function (ev) { if (box(ev)) ev.stopImmediatePropagation(); }, true);
+  });
+  window.addEventListener('focusin', function (ev) { var b = box(ev); if (b) st.orig.set(b.input, b.input.value); }, true);
+  window.addEventListener('keydown', function (ev) {
+    var b = box(ev);
+    if (!b) return;
+    if (ev.key === 'Enter') { send(b, 'enter'); st.orig.set(b.input, b.input.value); }
+    else if (ev.key === 'Escape' && st.orig.has(b.input)) { st.revert(b.id, st.orig.get(b.input)); }
+    else if (ev.key === 'ArrowUp' || ev.key === 'ArrowDown') { ev.stopImmediatePropagation(); }
+  }, true);
+  window.addEventListener('focusout', function (ev) {
+    var b = box(ev);
+    if (b && b.input.value !== st.orig.get(b.input)) send(b, 'blur');
+  }, true);
+  var root = document.getElementById('root');
+  ['keydown', 'keyup'].forEach(function (type) {
+    root.addEventListener(type, function (ev) {
+      if (ev.target && ev.target.closest && ev.target.closest('[role=slider]')) ev.stopPropagation();
+    });
+  });
+})();
+"""
+
+
+def script_html(js: str) -> str:
+    """An element that runs `js` when rendered (viser's `add_html` sets innerHTML, which runs an
+    image's onerror handler but not a <script>)."""
+    return f'<img src="data:," alt="" style="display:none" onerror="{_attr(js)}">'
+
+
+def _attr(js: str) -> str:
+    return js.replace("&", "&amp;").replace('"', "&quot;").replace("<", "&lt;").replace(">", "&gt;")
+
+
+class Panel:
+    """All controls, in tabs and folders, plus the commit channel."""
+
+    def __init__(self, gui: viser.GuiApi, config: Config, on_value: Callable[[str, Any, str], None]):
+        self.gui = gui
+        self.controls: dict[str, Control] = {}
+        self.folders: dict[str, Any] = {}
+        by_folder: dict[str, list[Param]] = {}
+        for p in PARAMS.values():
+            if p.kind != "points":  # inline points come from an upload
+                by_folder.setdefault(display(p).folder, []).append(p)
+        listed = {f for folders in TABS.values() for f in folders}
+        extra = tuple(f for f in by_folder if f not in listed)
+        self.tabs = gui.add_tab_group()
+        self.extra_controls: dict[str, Any] = {}  # tab -> the tab handle, to add buttons (upload path)
+        for tab_name, folders in {**TABS, **({"More": extra} if extra else {})}.items():
+            tab = self.tabs.add_tab(tab_name)
+            self.extra_controls[tab_name] = tab
+            with tab:
+                for folder in folders:
+                    if folder not in by_folder:
+                        continue
+                    with gui.add_folder(folder) as handle:
+                        self.folders[folder] = handle
+                        for p in by_folder[folder]:
+                            self.controls[p.key] = Control(gui, p, config[p.key], on_value)
+        self.channel = gui.add_text("commit channel", "", visible=False)
+        self.channel.on_update(lambda _: self._on_commit(self.channel.value))
+        self._by_uuid = {c.uuid: c for c in self.controls.values() if c.typed}
+        ids = json.dumps(sorted(self._by_uuid))
+        sliders = json.dumps(sorted(c.log_slider._impl.uuid for c in self.controls.values() if c.log_slider))
+        js = COMMIT_JS % {"ids": ids, "channel": json.dumps(self.channel._impl.uuid), "sliders": sliders}
+        self.script = gui.add_html(script_html(js))
+        self.reverts = gui.add_html("")  # server -> page: show the last good value in a left box
+        self._revert_n = 0
+
+    def _on_commit(self, payload: str) -> None:
+        try:
+            message = json.loads(payload)
+            control = self._by_uuid[message["id"]]
+            text = str(message["text"])
+        except (ValueError, KeyError, TypeError):
+            return
+        control.commit(text, "blur" if message.get("how") == "blur" else "enter")
+
+    def revert(self, key: str, text: str) -> None:
+        """Show `text` in the box of `key` in every page where it does not have the focus."""
+        self._revert_n += 1
+        uuid = json.dumps(self.controls[key].uuid)
+        call = f"window.__ttCommit && window.__ttCommit.revert({uuid}, {json.dumps(text)})"
+        self.reverts.content = script_html(call).replace("<img ", f'<img data-n="{self._revert_n}" ', 1)

@@ -1,0 +1,242 @@
+"""The dashboard's state, without a GUI: the config, the shown solution, the pinned baseline,
+undo/redo and the status line. One lock guards it all; every method takes it.
+
+Inputs are *proposed* (`propose`, `replace`); a proposal is accepted (a new revision, to be
+solved) or refused (the errors name the keys; nothing changes). The solver publishes a
+solution with `accept_solution`, which keeps it only while it belongs to the newest revision.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any
+
+from .config import Config, ConfigError
+from .session import Solution
+
+MAX_HISTORY = 100  # undo steps kept
+
+
+class Verdict(Enum):
+    ACCEPTED = "accepted"
+    UNCHANGED = "unchanged"
+    REFUSED = "refused"
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What became of a proposal: `errors` maps keys to messages when refused."""
+
+    verdict: Verdict
+    config: Config
+    revision: int
+    errors: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def message(self) -> str:
+        return "; ".join(f"`{key}`: {msg}" for key, msg in self.errors.items())
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """One undo step: the config and the baseline as they were."""
+
+    config: Config
+    baseline: Solution | None
+
+
+def error_map(exc: Exception) -> dict[str, str]:
+    """`{key: message}` of a `ConfigError` (other errors under the key "")."""
+    if isinstance(exc, ConfigError):
+        return {key: msg for key, msg in exc.errors}
+    return {"": str(exc)}
+
+
+class DashboardState:
+    """Config, solution, baseline, history and status of one dashboard.
+
+    `check(config)` raises `ConfigError` for a config that validates but cannot be used (e.g. an
+    unreadable path file); it runs on every proposal before acceptance.
+    """
+
+    def __init__(self, config: Config, check: Callable[[Config], None] | None = None):
+        self.lock = threading.RLock()
+        self._check = check or (lambda config: None)
+        self.config = config
+        self.revision = 0
+        self.solution: Solution | None = None
+        self.solution_revision = -1
+        self.baseline: Solution | None = None
+        self.undo_stack: list[Snapshot] = []
+        self.redo_stack: list[Snapshot] = []
+        self.refused: dict[str, str] = {}  # key -> why its last typed value was refused
+        self.notice = ""  # the last user-facing event (saved, loaded, refused, undone), kept until the next one
+        self.progress = ""  # what the solver is doing now ("" when idle)
+
+    # ---- inputs ------------------------------------------------------------------------------
+
+    def propose(self, changes: dict[str, Any], what: str = "") -> Outcome:
+        """Apply `changes` ({key: value}) if valid; otherwise refuse them and change nothing."""
+        with self.lock:
+            try:
+                candidate = self.config.replace(changes)
+                if candidate != self.config:
+                    self._check(candidate)
+            except ConfigError as exc:
+                return self._refuse(exc, changes)
+            for key in changes:
+                self.refused.pop(key, None)
+            if candidate == self.config:
+                return Outcome(Verdict.UNCHANGED, self.config, self.revision)
+            return self._accept(candidate, what)
+
+    def replace(self, config: Config, what: str) -> Outcome:
+        """Replace the whole config (load, reset, undo target), if usable."""
+        with self.lock:
+            try:
+                self._check(config)
+            except ConfigError as exc:
+                return self._refuse(exc, {})
+            self.refused.clear()
+            if config == self.config:
+                self.notice = f"{what} (no change)"
+                return Outcome(Verdict.UNCHANGED, config, self.revision)
+            return self._accept(config, what)
+
+    def refuse(self, key: str, message: str) -> Outcome:
+        """Refuse a value that could not even be read (e.g. typed text that is not a number)."""
+        with self.lock:
+            return self._refuse(ConfigError([(key, message)]), {key: None})
+
+    def _refuse(self, exc: Exception, changes: dict[str, Any]) -> Outcome:
+        errors = error_map(exc)
+        for key in changes:
+            if key in errors:
+                self.refused[key] = errors[key]
+        for key, msg in errors.items():
+            if key in changes or not changes:
+                self.refused[key] = msg
+        kept = " Kept the last good result." if self.solution is not None else ""
+        message = "; ".join(f"`{k}`: {m}" for k, m in errors.items())
+        self.notice = f"⚠ Not applied. {message}.{kept}"
+        return Outcome(Verdict.REFUSED, self.config, self.revision, errors)
+
+    def _accept(self, config: Config, what: str, record: bool = True) -> Outcome:
+        if record:
+            self.undo_stack.append(Snapshot(self.config, self.baseline))
+            del self.undo_stack[:-MAX_HISTORY]
+            self.redo_stack.clear()
+        self.config = config
+        self.revision += 1
+        self.notice = what
+        return Outcome(Verdict.ACCEPTED, config, self.revision)
+
+    # ---- history -----------------------------------------------------------------------------
+
+    def undo(self) -> Outcome | None:
+        """Go back one change (config or pin); None when there is nothing to undo."""
+        return self._travel(self.undo_stack, self.redo_stack, "undone")
+
+    def redo(self) -> Outcome | None:
+        return self._travel(self.redo_stack, self.undo_stack, "redone")
+
+    def _travel(self, source: list[Snapshot], target: list[Snapshot], what: str) -> Outcome | None:
+        with self.lock:
+            if not source:
+                return None
+            snapshot = source.pop()
+            target.append(Snapshot(self.config, self.baseline))
+            self.baseline = snapshot.baseline
+            self.refused.clear()
+            if snapshot.config == self.config:
+                self.notice = what
+                return Outcome(Verdict.UNCHANGED, self.config, self.revision)
+            return self._accept(snapshot.config, what, record=False)
+
+    # ---- baseline ----------------------------------------------------------------------------
+
+    def pin(self) -> bool:
+        """Pin the shown solution as the baseline (an undo step); False when there is none."""
+        with self.lock:
+            if self.solution is None:
+                return False
+            self.undo_stack.append(Snapshot(self.config, self.baseline))
+            self.redo_stack.clear()
+            self.baseline = self.solution
+            self.notice = "pinned this result as the baseline"
+            return True
+
+    def unpin(self) -> None:
+        with self.lock:
+            if self.baseline is not None:
+                self.undo_stack.append(Snapshot(self.config, self.baseline))
+                self.redo_stack.clear()
+                self.baseline = None
+                self.notice = "baseline removed"
+
+    # ---- solutions ---------------------------------------------------------------------------
+
+    def is_current(self, revision: int) -> bool:
+        with self.lock:
+            return revision == self.revision
+
+    def accept_solution(self, solution: Solution, revision: int) -> bool:
+        """Show `solution` if it is of the newest revision (a stale one is dropped)."""
+        with self.lock:
+            if revision != self.revision:
+                return False
+            self.solution, self.solution_revision = solution, revision
+            self.progress = ""
+            return True
+
+    def fail(self, revision: int, message: str) -> None:
+        """The solve of `revision` failed: say so, keep the last good solution."""
+        with self.lock:
+            if revision != self.revision:
+                return
+            kept = " Kept the last good result." if self.solution is not None else ""
+            self.notice = f"⚠ {message}.{kept}"
+            self.progress = ""
+
+    def set_progress(self, revision: int, text: str) -> None:
+        with self.lock:
+            if revision == self.revision:
+                self.progress = text
+
+    def note(self, text: str) -> None:
+        with self.lock:
+            self.notice = text
+
+    def shown_results(self) -> dict | None:
+        """The shown solution's results when they belong to the current config (for exports)."""
+        with self.lock:
+            s = self.solution
+            return s.results() if s is not None and s.scenario.config == self.config else None
+
+    def status_markdown(self) -> str:
+        """The status line: solving / solved (with times as in the results table) and the last notice."""
+        with self.lock:
+            s, lines = self.solution, []
+            if self.progress:
+                lines.append(f"**Solving…** {self.progress}")
+            elif s is not None and self.solution_revision == self.revision:
+                lines.append(solved_line(s))
+            elif s is None:
+                lines.append("Starting…")
+            if self.notice:
+                lines.append(self.notice)
+            return "  \n".join(lines)
+
+
+def solved_line(s: Solution) -> str:
+    """"Solved in … ms (per controller …)": the same solve times as the results table."""
+    parts = [
+        f"{name.upper() if name != 'ilqr' else 'iLQR'} {1e3 * r.solve_time_s:.1f} ms"
+        for name, r in s.controllers().items()
+        if r is not None
+    ]
+    lqr = f"  \n⚠ LQR: {s.lqr_error}" if s.lqr_error else ""
+    return f"**Solved** in {1e3 * s.solve_time_s:.1f} ms ({', '.join(parts)}, {s.ilqr.iterations} iLQR iterations){lqr}"
