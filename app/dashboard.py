@@ -99,7 +99,9 @@ class Dashboard:
         self.panel = Panel(gui, self.state.config, self._on_value)
         self.controls = self.panel.controls
         with self.panel.extra_controls["Path"]:
-            self.upload_path = gui.add_upload_button("Upload path (CSV x,y / YAML)", icon=viser.Icon.ROUTE, mime_type="*/*")
+            self.upload_path = gui.add_upload_button(
+                "Upload path (CSV x,y / YAML)", icon=viser.Icon.ROUTE, mime_type="*/*"
+            )
         with self.panel.tabs.add_tab("File"):
             self.export = gui.add_button("Export YAML", icon=viser.Icon.DOWNLOAD)
             self.upload = gui.add_upload_button("Load YAML", icon=viser.Icon.UPLOAD, mime_type="*/*")
@@ -165,14 +167,20 @@ class Dashboard:
             config_waypoints(config, self.base_dir)
 
     def _on_value(self, key: str, value: Any, how: str) -> None:
-        """A control's value arrived: "live" (slider, checkbox, dropdown), "enter" or "blur" (typed)."""
+        """A control's value arrived: "live" (slider, checkbox, dropdown), "enter" or "blur" (typed).
+
+        A refused typed value stays in its box with the reason under it until the user leaves
+        the box (then the box shows the last good value again, the reason stays); a refused
+        slider or choice goes back to the last good value at once.
+        """
         with self.state.lock:
             outcome = self.state.propose({key: value}, "")
-            self._after(outcome, [key])
             if outcome.verdict is Verdict.REFUSED and how == "blur":
                 self.panel.revert(key, format_value(PARAMS[key], self.state.config[key]))
+            self._after(outcome, [key])
             if outcome.verdict is Verdict.REFUSED and how == "live":
-                self._render_inputs([key])  # a slider snaps back to the last good value
+                self.controls[key].show(self.state.config[key], DEFAULTS[key], None)
+                self.controls[key].show(self.state.config[key], DEFAULTS[key], self.state.refused.get(key))
 
     def _after(self, outcome: Outcome, keys: list[str]) -> None:
         """Show an outcome; an accepted one is solved."""
@@ -181,7 +189,7 @@ class Dashboard:
                 SolveRequest(outcome.config, outcome.revision, time.perf_counter(), warm=self.state.solution)
             )
             keys = list(self.controls)
-        self._render_inputs(keys, typed=outcome.verdict is not Verdict.REFUSED)
+        self._render_inputs(keys)
         self._render_status()
 
     def _apply_config(self, config: Config, what: str) -> None:
@@ -204,7 +212,7 @@ class Dashboard:
                 self._after(outcome, list(self.controls))
         self._render_views()
 
-    def _render_inputs(self, keys: list[str], typed: bool = True) -> None:
+    def _render_inputs(self, keys: list[str]) -> None:
         """Show the config in the controls, which apply, which are modified and which refused."""
         from solvers import get_model
 
@@ -215,10 +223,7 @@ class Dashboard:
                 control = self.controls.get(key)
                 if control is None:
                     continue
-                if typed or key not in refused:
-                    control.show(config[key], DEFAULTS[key], refused.get(key))
-                else:
-                    control.show(config[key], DEFAULTS[key], refused[key])
+                control.show(config[key], DEFAULTS[key], refused.get(key))
             for key, control in self.controls.items():
                 parts = key.split(".")
                 if parts[0] == "path" and len(parts) == 3:

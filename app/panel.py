@@ -205,7 +205,7 @@ class Control:
                 shown = float(value)
             else:
                 shown = value
-            if self.main.value != shown:
+            if self.main.value != shown and not (refused and self.typed):  # a refused box keeps its text
                 self.main.value = shown
             if self.log_slider is not None:
                 log_value = self._to_log(value)
@@ -277,7 +277,10 @@ COMMIT_JS = r"""
   ['input', 'change'].forEach(function (type) {
     window.addEventListener(type, function (ev) { if (box(ev)) ev.stopImmediatePropagation(); }, true);
   });
-  window.addEventListener('focusin', function (ev) { var b = box(ev); if (b) st.orig.set(b.input, b.input.value); }, true);
+  window.addEventListener('focusin', function (ev) {
+    var b = box(ev);
+    if (b) st.orig.set(b.input, b.input.value);
+  }, true);
   window.addEventListener('keydown', function (ev) {
     var b = box(ev);
     if (!b) return;
