@@ -96,7 +96,7 @@ def test_hostile_upload_changes_nothing_in_the_dashboard(dashboard, name):
     assert d.wait_idle(30)
     assert d.config == config and d.solution is solution
     assert "Not applied" in d.status.content and EXPECTED[name] in d.status.content
-    assert d.controls["cost.Q.x"].main.value == config["cost.Q.x"]
+    assert float(d.controls["cost.Q.x"].main.value) == config["cost.Q.x"]
     assert d.controls["path.shape"].main.value == config["path.shape"]
 
 
@@ -198,7 +198,7 @@ def test_random_gui_values_never_raise_into_viser_threads(dashboard, caplog, val
     caplog.set_level(logging.WARNING)
     for key, value in values:
         before = d.config
-        d._on_change(key, lambda v=value: v)  # exactly what a control's callback does
+        d._on_value(key, value, "enter")  # exactly what a control's callback does
         try:
             expected = before.replace({key: value})
         except ConfigError:
