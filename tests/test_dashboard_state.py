@@ -1,0 +1,180 @@
+"""The dashboard's state and jobs without a browser: proposals, history, baseline, and one test
+per threading hazard of issue 11 (each failed against the old app/dashboard.py)."""
+
+import threading
+
+import numpy as np
+import pytest
+
+import app.jobs
+import app.session
+from app.config import Config
+from app.state import DashboardState, Verdict
+
+from conftest import wait_until
+
+
+def test_propose_accepts_refuses_and_undoes():
+    state = DashboardState(Config())
+    assert state.propose({"cost.R.v": 0.05}).verdict is Verdict.ACCEPTED and state.config["cost.R.v"] == 0.05
+    refused = state.propose({"cost.R.v": 0.0})
+    assert refused.verdict is Verdict.REFUSED and "[0.0001, 1000]" in refused.errors["cost.R.v"]
+    assert state.config["cost.R.v"] == 0.05 and "cost.R.v" in state.refused
+    assert state.propose({"cost.R.v": 0.05}).verdict is Verdict.UNCHANGED and "cost.R.v" not in state.refused
+    state.propose({"cost.Q.x": 20.0})
+    state.undo()
+    assert state.config["cost.Q.x"] == 10.0 and state.config["cost.R.v"] == 0.05
+    state.undo()
+    assert state.config == Config()
+    assert state.undo() is None
+    state.redo()
+    assert state.config["cost.R.v"] == 0.05
+
+
+def test_pin_is_an_undo_step(dashboard):
+    d = dashboard
+    first = d.solution
+    d._on_history("Pin baseline")
+    assert d.state.baseline is first
+    d.controls["cost.Q.x"].commit("50")
+    assert d.wait_idle(60) and d.solution is not first
+    assert "Δ iLQR vs pinned" in d.results.content
+    d._on_history("Undo")  # the Q.x change
+    assert d.config["cost.Q.x"] == 10.0 and d.state.baseline is first
+    d._on_history("Undo")  # the pin
+    assert d.state.baseline is None
+
+
+def blocking_monte_carlo(entered: threading.Event, release: threading.Event):
+    real = app.jobs.monte_carlo
+
+    def run(*args, progress=None, **kwargs):
+        entered.set()
+        release.wait(60)
+        return real(*args, progress=progress, **kwargs)
+
+    return run
+
+
+def enable_noisy_monte_carlo(d, runs="20"):
+    d.controls["plant.process_noise.x"].main.value = 0.02
+    d.controls["montecarlo.runs"].commit(runs)
+    d.controls["montecarlo.enabled"].main.value = True
+
+
+def test_a_new_solve_is_published_while_a_monte_carlo_runs(dashboard, monkeypatch):
+    """Hazard: `_publish` joined the Monte Carlo thread while holding the dashboard lock."""
+    d = dashboard
+    entered, release = threading.Event(), threading.Event()
+    monkeypatch.setattr(app.jobs, "monte_carlo", blocking_monte_carlo(entered, release))
+    enable_noisy_monte_carlo(d)
+    wait_until(entered.is_set, timeout=60, message="the Monte Carlo to start")
+    published = d.published
+    d.controls["cost.Q.x"].commit("30")
+    try:
+        wait_until(lambda: d.published > published, timeout=60, message="the new solve, Monte Carlo still running")
+        assert d.solution.scenario.config["cost.Q.x"] == 30.0
+        assert d.state.lock.acquire(timeout=5)
+        d.state.lock.release()
+    finally:
+        release.set()
+
+
+def test_a_notice_survives_the_solve_that_finishes_after_it(dashboard, tmp_path):
+    """Hazard: the worker wrote the status without the lock, so "Saved" was overwritten."""
+    d = dashboard
+    d.controls["cost.Q.theta"].commit("3")
+    d.save_path.value = str(tmp_path / "saved.yaml")
+    d.save.value = True
+    assert d.wait_idle(60)
+    assert "Saved" in d.status.content and "Solved" in d.status.content
+    d.controls["cost.R.v"].commit("0")
+    assert "Not applied" in d.status.content
+    d.controls["cost.Q.theta"].main.value = 4.0
+    d.controls["cost.Q.theta"].commit("4")
+    assert d.wait_idle(60)
+
+
+def test_play_toggles_from_many_threads_stay_consistent(dashboard):
+    """Hazard: the play flag was toggled from the button and the playback thread unlocked."""
+    d = dashboard
+    d.time.value = d.time.max - 0.05
+    threads = [threading.Thread(target=lambda: [d.set_playing(None) for _ in range(51)]) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert d.playing == (d.play.label == "Pause")
+    d.set_playing(True)
+    wait_until(lambda: not d.playing, timeout=20, message="playback to stop at the end")
+    assert d.play.label == "Play" and d.time.value == pytest.approx(d.time.max)
+
+
+def test_close_stops_a_running_monte_carlo():
+    """Hazard: `close()` left the Monte Carlo thread running."""
+    import viser
+
+    from app.dashboard import Dashboard
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    d = Dashboard(server)
+    try:
+        assert d.wait_idle(60)
+        enable_noisy_monte_carlo(d, "1000")
+        wait_until(lambda: d.mc_cancel.visible, timeout=60, message="the Monte Carlo to run")
+    finally:
+        d.close()
+        server.stop()
+    assert not d.jobs.mc._thread.is_alive() and not d.jobs.solver._thread.is_alive()
+
+
+def test_cancel_stops_the_running_monte_carlo(dashboard):
+    """Hazard: the cancel button was wired to an event that a new run replaced."""
+    d = dashboard
+    d.mc_cancel.value = True  # before any Monte Carlo: nothing happens
+    enable_noisy_monte_carlo(d, "1000")
+    wait_until(lambda: d.mc_cancel.visible, timeout=60, message="the Monte Carlo to run")
+    d.mc_cancel.value = True
+    wait_until(lambda: "cancelled" in d.mc_results.content, timeout=30, message="the cancel")
+
+
+def test_monte_carlo_refuses_a_noise_free_plant(dashboard):
+    d = dashboard
+    d.controls["montecarlo.enabled"].main.value = True
+    assert d.wait_idle(60)
+    assert "noise-free" in d.mc_results.content and d.mc_summary is None
+
+
+def test_a_newer_change_stops_a_running_mpc(dashboard, monkeypatch):
+    d = dashboard
+    statuses = []
+    real = app.session.mpc
+
+    def recording_mpc(*args, **kwargs):
+        result = real(*args, **kwargs)
+        statuses.append(result.status)
+        return result
+
+    monkeypatch.setattr(app.session, "mpc", recording_mpc)
+    d.controls["path.waypoints"].commit("400")
+    d.controls["mpc.horizon"].commit("60")
+    d.controls["mpc.enabled"].main.value = True
+    wait_until(lambda: "MPC window" in d.state.progress, timeout=60, message="MPC to run")
+    d.controls["cost.Q.x"].commit("25")
+    assert d.wait_idle(300)
+    assert "stopped" in statuses
+    assert d.solution.scenario.config["cost.Q.x"] == 25.0 and d.solution.mpc.status == "converged"
+    assert np.all(np.isfinite(d.solution.mpc.states))
+
+
+def test_concurrent_commits_leave_the_last_one(dashboard):
+    """viser runs callbacks on a pool: proposals from many threads end consistent."""
+    d = dashboard
+    values = [str(v) for v in range(11, 41)]
+    threads = [threading.Thread(target=d.controls["cost.Q.y"].commit, args=(v,)) for v in values]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert d.wait_idle(60)
+    assert d.solution.scenario.config == d.config and str(int(d.config["cost.Q.y"])) in values
