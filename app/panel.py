@@ -284,7 +284,7 @@ COMMIT_JS = r"""
   window.addEventListener('keydown', function (ev) {
     var b = box(ev);
     if (!b) return;
-    if (ev.key === 'Enter') { send(b, 'enter'); st.orig.set(b.input, b.input.value); }
+    if (ev.key === 'Enter') send(b, 'enter');
     else if (ev.key === 'Escape' && st.orig.has(b.input)) { st.revert(b.id, st.orig.get(b.input)); }
     else if (ev.key === 'ArrowUp' || ev.key === 'ArrowDown') { ev.stopImmediatePropagation(); }
   }, true);

@@ -4,6 +4,7 @@ In CI (CI=true) a missing chromium fails these tests instead of skipping them.
 """
 
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -49,7 +50,7 @@ def browser_page():
             executable_path=CHROMIUM,
             headless=True,
             args=CHROMIUM_ARGS,
-            viewport={"width": 1100, "height": 800},
+            viewport={"width": 1440, "height": 900},
             accept_downloads=True,
         )
         page = context.new_page()
@@ -63,7 +64,39 @@ def browser_page():
 
 
 def number_box(page, control):
-    return page.locator(f'[id="{control.main._impl.uuid}"]')
+    """The box a setting is typed into (a text box, or the number box beside a slider)."""
+    row = page.locator(f'label[for="{control.uuid}"]').locator("xpath=ancestor::div[.//input[not(@type='hidden')]][1]")
+    return row.locator("input:not([type=hidden])").first
+
+
+def open_tab(page, control):
+    from app.panel import TABS
+
+    tab = next((name for name, folders in TABS.items() if control.display.folder in folders), "More")
+    page.get_by_role("tab", name=tab, exact=True).click()
+
+
+def type_into(page, control, text, how="type"):
+    open_tab(page, control)
+    box = number_box(page, control)
+    box.click()
+    if how == "fill":
+        box.fill(text)
+    else:
+        page.keyboard.press("Control+A")
+        page.keyboard.type(text, delay=90)
+    page.keyboard.press("Enter")
+    return box
+
+
+def close_toasts(page):
+    script = "() => document.querySelectorAll('.mantine-Notification-closeButton').forEach(b => b.click())"
+    page.evaluate(script)
+    wait_until(
+        lambda: page.evaluate(script) is None and page.locator(".mantine-Notification-root").count() == 0,
+        timeout=15,
+        message="the notifications to close",
+    )
 
 
 def test_moving_a_q_slider_in_the_browser_resolves_and_redraws(browser_page):
@@ -85,12 +118,13 @@ def test_moving_a_q_slider_in_the_browser_resolves_and_redraws(browser_page):
     assert not np.allclose(before, dash.scene.rollouts["lqr"].points), "the LQR line moved"
     wait_until(
         lambda: float(number_box(page, control).input_value()) == pytest.approx(q_y),
-        message="the number box to follow in the browser",
+        message="the weight's box (the weight itself, not its exponent) to follow in the browser",
     )
 
 
 def test_export_yaml_downloads_the_config(browser_page):
     dash, page = browser_page
+    page.get_by_role("tab", name="File", exact=True).click()
     with page.expect_download() as download_info:
         page.get_by_role("button", name="Export YAML").click()
     download = download_info.value
@@ -105,6 +139,7 @@ def test_uploading_a_tuned_yaml_moves_the_sliders(browser_page, tmp_path):
     tuned = tmp_path / "tuned.yaml"
     tuned.write_text("cost:\n  Q: {x: 42}\n  R: {omega: 0.5}\nilqr: {ddp: true}\n")
     published = dash.published
+    page.get_by_role("tab", name="File", exact=True).click()
     with page.expect_file_chooser() as chooser:
         page.get_by_role("button", name="Load YAML").click()
     chooser.value.set_files(str(tuned))
@@ -112,6 +147,7 @@ def test_uploading_a_tuned_yaml_moves_the_sliders(browser_page, tmp_path):
     wait_until(lambda: dash.published > published and dash.worker.idle(), message="the re-solve")
     assert dash.solution.scenario.config["cost.R.omega"] == 0.5 and dash.solution.ilqr.info["ddp"]
     assert dash.config["cost.Q.y"] == 10.0, "a loaded file replaces the whole config"
+    page.get_by_role("tab", name="Tune", exact=True).click()
     wait_until(
         lambda: number_box(page, dash.controls["cost.Q.x"]).input_value() == "42", message="the Q.x box to show 42"
     )
@@ -126,10 +162,11 @@ def test_uploading_a_broken_yaml_shows_the_error_and_changes_nothing(browser_pag
     config, solution = dash.config, dash.solution
     broken = tmp_path / "broken.yaml"
     broken.write_text("cost:\n  R: {v: -3}\n  Q: {xx: 1}\n")
+    page.get_by_role("tab", name="File", exact=True).click()
     with page.expect_file_chooser() as chooser:
         page.get_by_role("button", name="Load YAML").click()
     chooser.value.set_files(str(broken))
-    page.get_by_text("Not applied").wait_for(timeout=30_000)
+    page.get_by_text(re.compile(r"Not applied\.")).first.wait_for(timeout=30_000)
     text = page.inner_text("body")
     assert "cost.R.v" in text and "[0.0001, 1000]" in text and "did you mean 'cost.Q.x'" in text
     assert dash.config == config and dash.solution is solution
@@ -137,16 +174,157 @@ def test_uploading_a_broken_yaml_shows_the_error_and_changes_nothing(browser_pag
 
 def test_screenshot_of_the_dashboard(browser_page):
     dash, page = browser_page
-    close_toasts = "() => document.querySelectorAll('.mantine-Notification-closeButton').forEach(b => b.click())"
-    page.evaluate(close_toasts)  # e.g. viser's software-WebGL notice; they animate, so click from JS
-    wait_until(
-        lambda: page.evaluate(close_toasts) is None and page.locator(".mantine-Notification-root").count() == 0,
-        timeout=15,
-        message="the notifications to close",
-    )
+    close_toasts(page)  # e.g. viser's software-WebGL notice; they animate, so click from JS
+    page.get_by_role("tab", name="Tune", exact=True).click()
     page.evaluate("() => document.querySelectorAll('*').forEach(e => { if (e.scrollTop > 0) e.scrollTop = 0; })")
     page.get_by_text("RMS position error").first.wait_for()
     ARTIFACTS.mkdir(exist_ok=True)
-    path = ARTIFACTS / "dashboard.png"
-    page.screenshot(path=str(path))
-    assert path.stat().st_size > 20_000
+    for width, height in ((1440, 900), (1920, 1080)):
+        page.set_viewport_size({"width": width, "height": height})
+        page.wait_for_timeout(1500)  # a redraw at the new size (software WebGL)
+        path = ARTIFACTS / f"dashboard-{width}x{height}.png"
+        page.screenshot(path=str(path))
+        assert path.stat().st_size > 20_000
+    page.set_viewport_size({"width": 1440, "height": 900})
+
+
+TYPED = [  # key, text, how it is entered
+    ("cost.Q.x", "200", "type"),
+    ("cost.Qf.theta", "33.5", "fill"),
+    ("cost.R.v", "0.05", "type"),  # minimum 1e-4: its prefix 0 is out of range
+    ("cost.R.omega", "0.25", "fill"),
+    ("ilqr.tolerance", "1e-8", "type"),
+    ("ilqr.gradient_tolerance", "2.5e-7", "fill"),
+    ("dt", "0.05", "type"),
+    ("ilqr.max_iterations", "150", "type"),
+    ("plant.seed", "7", "fill"),
+]
+
+
+def export(page) -> str:
+    page.get_by_role("tab", name="File", exact=True).click()
+    with page.expect_download() as download_info:
+        page.get_by_role("button", name="Export YAML").click()
+    return Path(download_info.value.path()).read_text()
+
+
+def test_typed_values_are_applied_exactly_as_typed(browser_page):
+    dash, page = browser_page
+    for key, text, how in TYPED:
+        type_into(page, dash.controls[key], text, how)
+        wait_until(lambda: dash.config[key] == float(text), message=f"{key} = {text} on the server")
+    assert dash.wait_idle(60)
+    config = parse_yaml(export(page))
+    for key, text, _ in TYPED:
+        assert config[key] == float(text), key
+    assert dash.solution.scenario.config == dash.config
+    dash._apply_config(parse_yaml("{}"), "reset")
+    assert dash.wait_idle(60)
+
+
+def test_no_two_visible_controls_in_a_folder_share_a_label(browser_page):
+    dash, page = browser_page
+    for tab in ("Tune", "Path", "Plant", "File"):
+        page.get_by_role("tab", name=tab, exact=True).click()
+        page.wait_for_timeout(300)
+        duplicates = page.evaluate(
+            """() => {
+              const seen = new Map(), dup = [];
+              for (const l of document.querySelectorAll('label[for]')) {
+                if (!l.offsetParent || !l.innerText.trim()) continue;
+                const folder = l.closest('.mantine-Paper-root') || document.body;
+                const labels = seen.get(folder) || new Set();
+                if (labels.has(l.innerText.trim())) dup.push(l.innerText.trim());
+                labels.add(l.innerText.trim());
+                seen.set(folder, labels);
+              }
+              return dup;
+            }"""
+        )
+        assert duplicates == [], (tab, duplicates)
+
+
+def test_an_invalid_value_deep_in_the_panel_is_explained_in_view(browser_page):
+    dash, page = browser_page
+    control = dash.controls["cost.R.omega"]  # the last row of the Tune tab
+    before = dash.config
+    box = type_into(page, control, "0.00001")
+    wait_until(lambda: control.message.visible, message="the refusal at the control")
+    message = page.get_by_text("not applied:").first
+    message.wait_for()
+    box_bounds, bounds = box.bounding_box(), message.bounding_box()
+    status = page.get_by_text(re.compile(r"Not applied\.")).first.bounding_box()
+    for b in (box_bounds, status):  # the status sits in the results panel, always in view
+        assert 0 <= b["y"] and b["y"] + b["height"] <= 900 and 0 <= b["x"] and b["x"] + b["width"] <= 1440, b
+    assert 0 < bounds["y"] - box_bounds["y"] < 80, "the reason sits right under the box"
+    message.scroll_into_view_if_needed()
+    assert box.input_value() == "0.00001", "the box keeps what was typed"
+    assert dash.config == before
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / "refused-value.png"))
+    page.keyboard.press("Tab")  # leave the box: the last good value comes back
+    wait_until(lambda: box.input_value() == "0.1", message="the box to show the last good value")
+
+
+def test_uploading_a_path_csv_moves_the_reference_and_exports_self_contained(browser_page, tmp_path):
+    import viser
+
+    from app.dashboard import Dashboard
+
+    dash, page = browser_page
+    csv = tmp_path / "my-track.csv"
+    csv.write_text("x,y\n0,0\n1,0.5\n2,1.5\n3,1.5\n4,0.5\n5,0\n")
+    page.get_by_role("tab", name="Path", exact=True).click()
+    with page.expect_file_chooser() as chooser:
+        page.get_by_role("button", name="Upload path").click()
+    chooser.value.set_files(str(csv))
+    wait_until(lambda: dash.config["path.shape"] == "file", message="the uploaded path")
+    assert dash.wait_idle(60)
+    waypoints = dash.solution.scenario.waypoints
+    np.testing.assert_allclose(waypoints[[0, -1]], [[0, 0], [5, 0]], atol=1e-9)
+    np.testing.assert_allclose(dash.scene.waypoints.points[:, :2], waypoints, atol=1e-5)
+    text = export(page)
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    fresh = Dashboard(server, parse_yaml(text), base_dir=tmp_path / "elsewhere")
+    try:
+        assert fresh.wait_idle(60)
+        np.testing.assert_array_equal(fresh.solution.scenario.waypoints, waypoints)
+    finally:
+        fresh.close()
+        server.stop()
+    dash._apply_config(parse_yaml("{}"), "reset")
+    assert dash.wait_idle(60)
+
+
+def test_pin_change_shows_the_delta_and_undo_restores(browser_page):
+    dash, page = browser_page
+    page.get_by_role("button", name="Pin baseline").click()
+    wait_until(lambda: dash.state.baseline is not None, message="the pin")
+    type_into(page, dash.controls["cost.Q.x"], "80")
+    wait_until(lambda: dash.solution.scenario.config["cost.Q.x"] == 80.0 and dash.worker.idle(), message="re-solve")
+    page.get_by_text("Δ iLQR vs pinned").first.wait_for()
+    assert dash.solution.ilqr.cost != dash.state.baseline.ilqr.cost
+    delta = f"{dash.solution.ilqr.cost - dash.state.baseline.ilqr.cost:+.4g}"
+    page.get_by_text(delta).first.wait_for()
+    page.get_by_role("button", name="Undo").click()
+    wait_until(lambda: dash.config["cost.Q.x"] == 10.0, message="undo")
+    wait_until(lambda: number_box(page, dash.controls["cost.Q.x"]).input_value() == "10", message="the box to follow")
+
+
+def test_arrow_keys_on_a_slider_do_not_move_the_camera(browser_page):
+    dash, page = browser_page
+    client = next(iter(dash.server.get_clients().values()))
+    page.get_by_role("tab", name="Tune", exact=True).click()
+    control = dash.controls["cost.Q.theta"]
+    position = np.array(client.camera.position)
+    thumb = page.locator(f'[id="{control.log_slider._impl.uuid}"] [role="slider"]')
+    thumb.focus()
+    for _ in range(5):
+        page.keyboard.down("ArrowLeft")
+        page.wait_for_timeout(150)
+        page.keyboard.up("ArrowLeft")
+    wait_until(lambda: dash.config["cost.Q.theta"] < 1.0, message="the slider to move")
+    page.wait_for_timeout(500)
+    np.testing.assert_allclose(client.camera.position, position, atol=1e-9)
+    dash._apply_config(parse_yaml("{}"), "reset")
+    assert dash.wait_idle(60)
