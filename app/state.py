@@ -15,6 +15,7 @@ from enum import Enum
 from typing import Any
 
 from .config import Config, ConfigError
+from .controllers import BY_KEY
 from .session import Solution
 
 MAX_HISTORY = 100  # undo steps kept
@@ -113,12 +114,9 @@ class DashboardState:
 
     def _refuse(self, exc: Exception, changes: dict[str, Any]) -> Outcome:
         errors = error_map(exc)
-        for key in changes:
+        for key in changes:  # a refused input is marked at its control (a refused file: in the status only)
             if key in errors:
                 self.refused[key] = errors[key]
-        for key, msg in errors.items():
-            if key in changes or not changes:
-                self.refused[key] = msg
         kept = " Kept the last good result." if self.solution is not None else ""
         message = "; ".join(f"`{k}`: {m}" for k, m in errors.items())
         self.notice = f"⚠ Not applied. {message}.{kept}"
@@ -224,8 +222,8 @@ class DashboardState:
                 lines.append(f"**Solving…** {self.progress}")
             elif s is not None and self.solution_revision == self.revision:
                 lines.append(solved_line(s))
-            elif s is None:
-                lines.append("Starting…")
+            else:
+                lines.append("**Solving…**" + (" (the last result stays until the new one is ready)" if s else ""))
             if self.notice:
                 lines.append(self.notice)
             return "  \n".join(lines)
@@ -233,10 +231,6 @@ class DashboardState:
 
 def solved_line(s: Solution) -> str:
     """"Solved in … ms (per controller …)": the same solve times as the results table."""
-    parts = [
-        f"{name.upper() if name != 'ilqr' else 'iLQR'} {1e3 * r.solve_time_s:.1f} ms"
-        for name, r in s.controllers().items()
-        if r is not None
-    ]
+    parts = [f"{BY_KEY[name].label} {1e3 * r.solve_time_s:.1f} ms" for name, r in s.controllers().items() if r]
     lqr = f"  \n⚠ LQR: {s.lqr_error}" if s.lqr_error else ""
     return f"**Solved** in {1e3 * s.solve_time_s:.1f} ms ({', '.join(parts)}, {s.ilqr.iterations} iLQR iterations){lqr}"

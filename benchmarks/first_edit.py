@@ -6,7 +6,8 @@ the slider labelled `--label` and times until the page shows a new "Solved" resu
 second press on the same slider (a later edit) for comparison. Prints one row per run and the
 medians. Needs Debian's chromium and playwright (the `test` extra).
 
-    python benchmarks/first_edit.py --runs 5 --label "dx [m]"
+    python benchmarks/first_edit.py --runs 5 --label "start offset x [m]" --tab Path
+    (main before issue 11: --label "dx [m]")
 """
 
 from __future__ import annotations
@@ -22,14 +23,17 @@ import time
 
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
-STATUS = "() => (document.body.innerText.match(/Solved[^\\n]*/) || [''])[0] + '|' + document.body.innerText.length"
+
+
+COST_ROW = "() => (document.body.innerText.match(/cost J[^\\n]*/) || [''])[0]"
 
 
 def results_text(page) -> str:
-    return page.evaluate("() => document.body.innerText")
+    """The results table's cost row: it changes when the new result is on the page."""
+    return page.evaluate(COST_ROW)
 
 
-def one_run(label: str, width: int, height: int) -> tuple[float, float]:
+def one_run(label: str, width: int, height: int, tab: str | None) -> tuple[float, float]:
     from playwright.sync_api import sync_playwright
 
     server = subprocess.Popen(
@@ -51,6 +55,8 @@ def one_run(label: str, width: int, height: int) -> tuple[float, float]:
             page = context.new_page()
             page.goto(url)
             page.wait_for_function("() => document.body.innerText.includes('Solved')", timeout=120_000)
+            if tab:
+                page.get_by_role("tab", name=tab, exact=True).click()
             target = page.locator("label", has_text=label).first.get_attribute("for")
             thumb = page.locator(f'[id="{target}"] [role="slider"]')
             times = []
@@ -60,8 +66,7 @@ def one_run(label: str, width: int, height: int) -> tuple[float, float]:
                 start = time.perf_counter()
                 page.keyboard.press("ArrowRight")
                 page.wait_for_function(
-                    "b => { const t = document.body.innerText; return t !== b && /Solved/.test(t) "
-                    "&& t.replace(/Solved[^\\n]*/, '') !== b.replace(/Solved[^\\n]*/, ''); }",
+                    "b => ((document.body.innerText.match(/cost J[^\\n]*/) || [''])[0]) !== b",
                     arg=before, timeout=120_000, polling=10,
                 )
                 times.append(time.perf_counter() - start)
@@ -78,12 +83,13 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--label", default="dx [m]", help="label of a linear slider to press ArrowRight on")
     parser.add_argument("--size", default="1440x900")
+    parser.add_argument("--tab", default=None, help="panel tab to open first (this branch: Path)")
     args = parser.parse_args()
     width, height = map(int, args.size.split("x"))
     os.environ.setdefault("PYTHONUNBUFFERED", "1")
     firsts, seconds = [], []
     for i in range(args.runs):
-        first, second = one_run(args.label, width, height)
+        first, second = one_run(args.label, width, height, args.tab)
         firsts.append(first)
         seconds.append(second)
         print(f"run {i + 1}: first edit {1e3 * first:.0f} ms, second edit {1e3 * second:.0f} ms", flush=True)

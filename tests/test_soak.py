@@ -1,7 +1,8 @@
 """Soak: two real browser clients move sliders at random for 60 s while a third keeps reloading.
 
-Afterwards the server is alive, every client shows the server's values, nothing was logged as
-an error and the server's memory grew by less than 50 MB. Runs in CI; locally opt in with
+Afterwards the server is alive, the shown solution belongs to the server's config, every client
+shows the server's values, nothing was logged as an error and the server's memory grew by less
+than 50 MB. It checks consistency and errors, never a rate (the machine may be busy). Runs in CI; locally opt in with
 TRACKTUNE_SOAK=1 (TRACKTUNE_SOAK_SECONDS shortens it).
 """
 
@@ -15,7 +16,7 @@ import time
 import pytest
 
 from conftest import wait_until
-from test_browser import CHROMIUM, CHROMIUM_ARGS
+from test_browser import CHROMIUM, CHROMIUM_ARGS, number_box
 
 SECONDS = float(os.environ.get("TRACKTUNE_SOAK_SECONDS", "60"))
 KEYS = ["cost.Q.x", "cost.Q.y", "cost.Q.theta", "cost.R.v", "cost.R.omega", "cost.Qf.x", "cost.Qf.theta"]
@@ -88,8 +89,9 @@ def test_two_clients_move_sliders_while_a_third_reloads(caplog, capfd):
         def clients_agree() -> bool:
             for page in pages:
                 for key in KEYS:
-                    box = page.locator(f'[id="{dash.controls[key].main._impl.uuid}"]')
-                    if float(box.input_value()) != pytest.approx(dash.config[key], rel=1e-3):
+                    if float(number_box(page, dash.controls[key]).input_value()) != pytest.approx(
+                        dash.config[key], rel=1e-3
+                    ):
                         return False
             return True
 
@@ -100,7 +102,8 @@ def test_two_clients_move_sliders_while_a_third_reloads(caplog, capfd):
     dash.close()
     server.stop()
     print(f"soak: {moves} slider moves, {reloads} reloads, {dash.worker.started} solves, RSS growth {growth:.1f} MB")
-    assert moves > SECONDS and reloads >= int(SECONDS // 4) - 1
+    assert moves > 0 and reloads > 0
+    assert dash.solution.scenario.config == dash.config
     assert growth < 50.0, f"server memory grew by {growth:.1f} MB"
     assert not [r for r in caplog.records if r.levelno >= logging.ERROR], [r.getMessage() for r in caplog.records]
     assert "Traceback" not in capfd.readouterr().err
