@@ -65,6 +65,7 @@ class Dashboard:
         self._playback = Playback()
         self._last_mark = 0.0
         self._iterates: list[np.ndarray] = []
+        self._framed: np.ndarray | None = None  # the reference path the cameras were last framed on
         self._closed = threading.Event()
         gui = server.gui
         gui.configure_theme(show_share_button=False, control_width="large")
@@ -134,6 +135,7 @@ class Dashboard:
         self.upload.on_upload(self._on_upload)
         self.upload_path.on_upload(self._on_upload_path)
         self.reset.on_click(self._on_reset)
+        self.panel.modified_reset.on_click(lambda _: self._reset_one(self.panel.modified_pick.value))
         server.on_client_connect(self.scene.frame_path)
 
         self._render_inputs(list(self.controls))
@@ -192,6 +194,12 @@ class Dashboard:
         self._render_inputs(keys)
         self._render_status()
 
+    def _reset_one(self, key: str) -> None:
+        """Reset one setting to its default (the "Modified settings" list)."""
+        if key in PARAMS:
+            with self.state.lock:
+                self._after(self.state.propose({key: DEFAULTS[key]}, f"reset `{key}` to its default"), [key])
+
     def _apply_config(self, config: Config, what: str) -> None:
         with self.state.lock:
             self._after(self.state.replace(config, f"**{what}**"), list(self.controls))
@@ -219,6 +227,7 @@ class Dashboard:
         with self.state.lock:
             config, refused = self.state.config, dict(self.state.refused)
             shape, model = config["path.shape"], get_model(config["model"])
+            self.panel.show_modified(config)
             for key in keys:
                 control = self.controls.get(key)
                 if control is None:
@@ -281,6 +290,8 @@ class Dashboard:
             return
         problem = solution.scenario.problem
         duration = round((problem.N - 1) * problem.dt, 6)
+        moved = self._framed is None or not np.array_equal(self._framed, problem.r[:, :2])
+        self._framed = problem.r[:, :2]
         with self._view_lock, self.server.atomic():
             self.scene.show(solution, baseline, self._iterates)
             self.time.max, self.time.step = duration, problem.dt
@@ -292,6 +303,8 @@ class Dashboard:
             self.derived.content = f"*{solution.scenario.describe()}*"
             self.progress.visible = False
             self._render_status()
+        if moved:  # a new path: frame it in every browser
+            self.scene.frame_path()
 
     def _on_mc_progress(self, fraction: float) -> None:
         self.mc_progress.visible = self.mc_cancel.visible = fraction < 1.0
@@ -400,7 +413,6 @@ class Dashboard:
                 self._after(self.state._refuse(exc, {}), list(self.controls))
             return
         self._apply_config(config, f"path from {file.name}")
-        self.scene.frame_path()
 
     def _on_reset(self, event: viser.GuiEvent) -> None:
         """Ask first (a modal in the browser that pressed it); from Python, reset at once."""

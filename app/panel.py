@@ -323,6 +323,10 @@ class Panel:
         for p in PARAMS.values():
             if p.kind != "points":  # inline points come from an upload
                 by_folder.setdefault(display(p).folder, []).append(p)
+        with gui.add_folder("Modified settings", expand_by_default=False, visible=False) as self.modified:
+            self.modified_list = gui.add_markdown("")
+            self.modified_pick = gui.add_dropdown("setting", ("-",), initial_value="-")
+            self.modified_reset = gui.add_button("Reset it to its default", icon=viser.Icon.ARROW_BACK_UP)
         listed = {f for folders in TABS.values() for f in folders}
         extra = tuple(f for f in by_folder if f not in listed)
         self.tabs = gui.add_tab_group()
@@ -347,6 +351,22 @@ class Panel:
         self.script = gui.add_html(script_html(js))
         self.reverts = gui.add_html("")  # server -> page: show the last good value in a left box
         self._revert_n = 0
+
+    def show_modified(self, config: Config) -> None:
+        """List the settings that differ from their defaults (each can be reset from here)."""
+        keys = [key for key in self.controls if config[key] != PARAMS[key].default]
+        self.modified.visible = bool(keys)
+        lines = [
+            f"- {self.controls[k].display.folder} › {self.controls[k].label}: {format_value(PARAMS[k], config[k])} "
+            f"(default {format_value(PARAMS[k], PARAMS[k].default)})"
+            for k in keys
+        ]
+        self.modified_list.content = "\n".join(lines)
+        options = tuple(keys) or ("-",)
+        if tuple(self.modified_pick.options) != options:
+            self.modified_pick.options = options
+            if self.modified_pick.value not in options:
+                self.modified_pick.value = options[0]
 
     def _on_commit(self, payload: str) -> None:
         try:

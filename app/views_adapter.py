@@ -66,7 +66,7 @@ def results_markdown(solution: Solution, baseline: Solution | None) -> str:
     header = list(header_row(solution))
     rows = [list(r) for r in comparison_rows(solution)]
     if baseline is not None:
-        header.insert(-1, "Δ iLQR vs pinned")
+        header.insert(-1, "iLQR vs pin")
         now, pinned = solution.results()["ilqr"], baseline.results()["ilqr"]
         from .report import TABLE_ROWS
 
@@ -74,7 +74,7 @@ def results_markdown(solution: Solution, baseline: Solution | None) -> str:
             a, b = now.get(key), pinned.get(key)
             cell = "-"
             if isinstance(a, float) and isinstance(b, float) and key != "solve_time_s":
-                pct = f" ({100 * (a - b) / abs(b):+.1f}%)" if b else ""
+                pct = f" {100 * (a - b) / abs(b):+.1f}%" if b else ""
                 cell = f"{a - b:+.4g}{pct}"
             row.insert(-1, cell)
     lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * (len(header) - 2) + ":---:|"]

@@ -302,10 +302,10 @@ def test_pin_change_shows_the_delta_and_undo_restores(browser_page):
     wait_until(lambda: dash.state.baseline is not None, message="the pin")
     type_into(page, dash.controls["cost.Q.x"], "80")
     wait_until(lambda: dash.solution.scenario.config["cost.Q.x"] == 80.0 and dash.worker.idle(), message="re-solve")
-    page.get_by_text("Δ iLQR vs pinned").first.wait_for()
-    assert dash.solution.ilqr.cost != dash.state.baseline.ilqr.cost
-    delta = f"{dash.solution.ilqr.cost - dash.state.baseline.ilqr.cost:+.4g}"
-    page.get_by_text(delta).first.wait_for()
+    page.get_by_text("iLQR vs pin").first.wait_for()
+    now, pinned = dash.solution.ilqr.cost, dash.state.baseline.ilqr.cost
+    assert now != pinned
+    page.get_by_text(f"{100 * (now - pinned) / pinned:+.1f}%").first.wait_for()  # the cost's relative change
     page.get_by_role("button", name="Undo").click()
     wait_until(lambda: dash.config["cost.Q.x"] == 10.0, message="undo")
     wait_until(lambda: number_box(page, dash.controls["cost.Q.x"]).input_value() == "10", message="the box to follow")
@@ -327,4 +327,20 @@ def test_arrow_keys_on_a_slider_do_not_move_the_camera(browser_page):
     page.wait_for_timeout(500)
     np.testing.assert_allclose(client.camera.position, position, atol=1e-9)
     dash._apply_config(parse_yaml("{}"), "reset")
+    assert dash.wait_idle(60)
+
+
+def test_reset_asks_first(browser_page):
+    dash, page = browser_page
+    type_into(page, dash.controls["cost.Q.y"], "12")
+    wait_until(lambda: dash.config["cost.Q.y"] == 12.0, message="the change")
+    page.get_by_role("tab", name="File", exact=True).click()
+    page.get_by_role("button", name="Reset to defaults…").click()
+    page.get_by_text("Reset every setting to its default?").wait_for()
+    page.get_by_role("button", name="Cancel", exact=True).click()
+    page.get_by_text("Reset every setting to its default?").wait_for(state="detached")
+    assert dash.config["cost.Q.y"] == 12.0
+    page.get_by_role("button", name="Reset to defaults…").click()
+    page.get_by_role("button", name="Reset", exact=True).click()
+    wait_until(lambda: dash.config == parse_yaml("{}"), message="the reset")
     assert dash.wait_idle(60)

@@ -38,7 +38,7 @@ def test_pin_is_an_undo_step(dashboard):
     assert d.state.baseline is first
     d.controls["cost.Q.x"].commit("50")
     assert d.wait_idle(60) and d.solution is not first
-    assert "Δ iLQR vs pinned" in d.results.content
+    assert "iLQR vs pin" in d.results.content
     d._on_history("Undo")  # the Q.x change
     assert d.config["cost.Q.x"] == 10.0 and d.state.baseline is first
     d._on_history("Undo")  # the pin
@@ -178,3 +178,20 @@ def test_concurrent_commits_leave_the_last_one(dashboard):
         t.join()
     assert d.wait_idle(60)
     assert d.solution.scenario.config == d.config and str(int(d.config["cost.Q.y"])) in values
+
+
+def test_modified_settings_are_marked_and_reset_one_by_one(dashboard):
+    d = dashboard
+    assert not d.panel.modified.visible and "●" not in d.controls["cost.Q.x"].main.label
+    d.controls["cost.Q.x"].commit("70")
+    d.controls["dt"].commit("0.2")
+    assert d.wait_idle(60)
+    assert d.panel.modified.visible and set(d.panel.modified_pick.options) == {"cost.Q.x", "dt"}
+    assert d.controls["cost.Q.x"].main.label.endswith("●") and "(default 10)" in d.panel.modified_list.content
+    d.panel.modified_pick.value = "cost.Q.x"
+    d.panel.modified_reset.value = True
+    assert d.wait_idle(60)
+    assert d.config["cost.Q.x"] == 10.0 and d.config["dt"] == 0.2
+    assert not d.controls["cost.Q.x"].main.label.endswith("●") and d.controls["dt"].main.label.endswith("●")
+    d._on_history("Undo")
+    assert d.config["cost.Q.x"] == 70.0
