@@ -19,6 +19,7 @@ import logging
 import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -246,9 +247,12 @@ class Dashboard:
                     control.message.visible = True
 
     def _render_status(self) -> None:
-        text = self.state.status_markdown()
-        if self.status.content != text:
-            self.status.content = text
+        """Write the status line; computed and written under the state lock, so a slow writer
+        can never put back an older text over a newer one."""
+        with self.state.lock:
+            text = self.state.status_markdown()
+            if self.status.content != text:
+                self.status.content = text
 
     # ---- results -----------------------------------------------------------------------------
 
@@ -394,25 +398,24 @@ class Dashboard:
             self.state.note(f"**Saved** {path}" + (f" (previous version kept as {backup.name})" if backup else ""))
         self._render_status()
 
-    def _on_upload(self, event: viser.GuiEvent) -> None:
-        file = self.upload.value
+    def _load(self, read: Callable[[], Config], what: str) -> None:
+        """Apply the config `read()` returns (an upload); a bad file is refused, nothing changes."""
         try:
-            config = parse_yaml(file.content, source=file.name or "upload")
+            config = read()
         except ConfigError as exc:
             with self.state.lock:
-                self._after(self.state._refuse(exc, {}), list(self.controls))
+                self._after(self.state.refuse_config(exc), list(self.controls))
             return
-        self._apply_config(config, f"loaded {file.name}")
+        self._apply_config(config, what)
+
+    def _on_upload(self, event: viser.GuiEvent) -> None:
+        file = self.upload.value
+        self._load(lambda: parse_yaml(file.content, source=file.name or "upload"), f"loaded {file.name}")
 
     def _on_upload_path(self, event: viser.GuiEvent) -> None:
         file = self.upload_path.value
-        try:
-            config = with_uploaded_path(self.state.config, file.name or "upload.csv", file.content)
-        except ConfigError as exc:
-            with self.state.lock:
-                self._after(self.state._refuse(exc, {}), list(self.controls))
-            return
-        self._apply_config(config, f"path from {file.name}")
+        name = file.name or "upload.csv"
+        self._load(lambda: with_uploaded_path(self.state.config, name, file.content), f"path from {name}")
 
     def _on_reset(self, event: viser.GuiEvent) -> None:
         """Ask first (a modal in the browser that pressed it); from Python, reset at once."""

@@ -107,10 +107,10 @@ class DashboardState:
                 return Outcome(Verdict.UNCHANGED, config, self.revision)
             return self._accept(config, what)
 
-    def refuse(self, key: str, message: str) -> Outcome:
-        """Refuse a value that could not even be read (e.g. typed text that is not a number)."""
+    def refuse_config(self, exc: ConfigError) -> Outcome:
+        """Refuse a whole config that could not be read (a broken upload): say why, change nothing."""
         with self.lock:
-            return self._refuse(ConfigError([(key, message)]), {key: None})
+            return self._refuse(exc, {})
 
     def _refuse(self, exc: Exception, changes: dict[str, Any]) -> Outcome:
         errors = error_map(exc)

@@ -139,10 +139,7 @@ def test_uploading_a_tuned_yaml_moves_the_sliders(browser_page, tmp_path):
     tuned = tmp_path / "tuned.yaml"
     tuned.write_text("cost:\n  Q: {x: 42}\n  R: {omega: 0.5}\nilqr: {ddp: true}\n")
     published = dash.published
-    page.get_by_role("tab", name="File", exact=True).click()
-    with page.expect_file_chooser() as chooser:
-        page.get_by_role("button", name="Load YAML").click()
-    chooser.value.set_files(str(tuned))
+    upload(page, "File", "Load YAML", tuned)
     wait_until(lambda: dash.config["cost.Q.x"] == 42.0, message="the upload to apply")
     wait_until(lambda: dash.published > published and dash.worker.idle(), message="the re-solve")
     assert dash.solution.scenario.config["cost.R.omega"] == 0.5 and dash.solution.ilqr.info["ddp"]
@@ -162,10 +159,7 @@ def test_uploading_a_broken_yaml_shows_the_error_and_changes_nothing(browser_pag
     config, solution = dash.config, dash.solution
     broken = tmp_path / "broken.yaml"
     broken.write_text("cost:\n  R: {v: -3}\n  Q: {xx: 1}\n")
-    page.get_by_role("tab", name="File", exact=True).click()
-    with page.expect_file_chooser() as chooser:
-        page.get_by_role("button", name="Load YAML").click()
-    chooser.value.set_files(str(broken))
+    upload(page, "File", "Load YAML", broken)
     page.get_by_text(re.compile(r"Not applied\.")).first.wait_for(timeout=30_000)
     text = page.inner_text("body")
     assert "cost.R.v" in text and "[0.0001, 1000]" in text and "did you mean 'cost.Q.x'" in text
@@ -199,6 +193,13 @@ TYPED = [  # key, text, how it is entered
     ("ilqr.max_iterations", "150", "type"),
     ("plant.seed", "7", "fill"),
 ]
+
+
+def upload(page, tab: str, button: str, file) -> None:
+    page.get_by_role("tab", name=tab, exact=True).click()
+    with page.expect_file_chooser() as chooser:
+        page.get_by_role("button", name=button).click()
+    chooser.value.set_files(str(file))
 
 
 def export(page) -> str:
@@ -274,10 +275,7 @@ def test_uploading_a_path_csv_moves_the_reference_and_exports_self_contained(bro
     dash, page = browser_page
     csv = tmp_path / "my-track.csv"
     csv.write_text("x,y\n0,0\n1,0.5\n2,1.5\n3,1.5\n4,0.5\n5,0\n")
-    page.get_by_role("tab", name="Path", exact=True).click()
-    with page.expect_file_chooser() as chooser:
-        page.get_by_role("button", name="Upload path").click()
-    chooser.value.set_files(str(csv))
+    upload(page, "Path", "Upload path", csv)
     wait_until(lambda: dash.config["path.shape"] == "file", message="the uploaded path")
     assert dash.wait_idle(60)
     waypoints = dash.solution.scenario.waypoints

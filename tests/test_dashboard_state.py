@@ -195,3 +195,19 @@ def test_modified_settings_are_marked_and_reset_one_by_one(dashboard):
     assert not d.controls["cost.Q.x"].main.label.endswith("●") and d.controls["dt"].main.label.endswith("●")
     d._on_history("Undo")
     assert d.config["cost.Q.x"] == 70.0
+
+
+def test_an_unusable_path_upload_changes_nothing(dashboard):
+    from viser import UploadedFile  # what viser stores for an upload (a real one: test_browser.py)
+
+    d = dashboard
+    config, solution = d.config, d.solution
+    d.upload_path._impl.value = UploadedFile("bad.csv", b"x,y\n0,0\n1,nope\n")
+    d._on_upload_path(None)
+    assert d.wait_idle(30)
+    assert d.config == config and d.solution is solution
+    assert "Not applied" in d.status.content and "path.points" in d.status.content
+    d.upload_path._impl.value = UploadedFile("ok.csv", b"0,0\n1,1\n2,1\n3,0\n")
+    d._on_upload_path(None)
+    assert d.wait_idle(60)
+    assert d.solution.scenario.config["path.points"] == ((0.0, 0.0), (1.0, 1.0), (2.0, 1.0), (3.0, 0.0))
