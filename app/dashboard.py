@@ -54,7 +54,14 @@ class Playback:
 class Dashboard:
     """Build the GUI and scene on `server` and keep them in step with the state."""
 
-    def __init__(self, server: viser.ViserServer, config: Config | None = None, base_dir: Path | None = None):
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        config: Config | None = None,
+        base_dir: Path | None = None,
+        warmup: Callable[[], None] | None = None,
+    ):
+        """`warmup()` runs on the solver thread before the first solve (see `serve`)."""
         self.server = server
         self.base_dir = base_dir
         self.state = DashboardState(config or Config(), self._check_path)
@@ -123,6 +130,7 @@ class Dashboard:
             self._on_progress,
             self._on_monte_carlo,
             self._on_mc_progress,
+            warmup,
         )
         self.mc_cancel.on_click(lambda _: self.jobs.cancel_monte_carlo())
         self.history.on_click(lambda event: self._on_history(event.target.value))
@@ -447,10 +455,13 @@ def serve(config_path: str | None = None, host: str = "127.0.0.1", port: int = 8
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    if fast.AVAILABLE:  # compile the kernels before the page can send its first edit
-        fast.preload()
+    # The first edit after a load took 1.6-2.9 s: the kernels were compiled on a thread of their
+    # own while the first solves ran (on the parallel backend) and the browser's first edit
+    # landed in the middle of the compilation, competing with it for the GIL. Now the solver
+    # thread loads them before its first solve; the page opens at once and says so.
+    warmup = fast.preload if fast.AVAILABLE else None
     server = viser.ViserServer(host=host, port=port, verbose=False)
-    dashboard = Dashboard(server, config, base_dir)
+    dashboard = Dashboard(server, config, base_dir, warmup)
     shown_host = f"[{host}]" if ":" in host else host
     print(f"tracktune dashboard: http://{shown_host}:{server.get_port()}  (Ctrl-C to stop)", flush=True)
     if host not in LOCAL_HOSTS:

@@ -59,7 +59,10 @@ class Jobs:
     """`solve(request)` and `monte_carlo(solution, revision)`; results go to the callbacks:
     `on_solution(solution, iterates, request)`, `on_failure(request, message)`,
     `on_progress(revision, text, fraction)`, `on_monte_carlo(result)`, `on_mc_progress(fraction)`.
-    `is_current(revision)` says whether a revision is still the newest input."""
+    `is_current(revision)` says whether a revision is still the newest input. `warmup()` runs
+    once on the solver thread before the first solve (the server's kernel preload: every solve,
+    the first edit's included, then runs on the compiled kernels instead of competing with
+    their compilation for the GIL)."""
 
     def __init__(
         self,
@@ -70,8 +73,10 @@ class Jobs:
         on_progress: Callable,
         on_monte_carlo: Callable,
         on_mc_progress: Callable,
+        warmup: Callable[[], None] | None = None,
     ):
         self.base_dir = base_dir
+        self._warmup = warmup
         self._is_current = is_current
         self._on_solution, self._on_failure, self._on_progress = on_solution, on_failure, on_progress
         self._on_monte_carlo, self._on_mc_progress = on_monte_carlo, on_mc_progress
@@ -110,6 +115,11 @@ class Jobs:
     def _solve(self, request: SolveRequest, generation: int) -> None:
         def stale() -> bool:
             return self.solver.is_stale(generation) or not self._is_current(request.revision)
+
+        if self._warmup is not None:
+            self._on_progress(request.revision, "loading the compiled solver kernels (once per start)…", 0.0)
+            self._warmup()
+            self._warmup = None
 
         try:
             scenario = build_scenario(request.config, self.base_dir)
