@@ -41,7 +41,7 @@ log = logging.getLogger(__name__)
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 PLAYBACK_HZ = 15.0
 MARK_INTERVAL_S = 0.25  # how often playback re-sends the plots' "now" marker
-RESULTS_WIDTH = 520  # px, the right panel
+RESULTS_WIDTH = 460  # px, the right panel
 
 
 @dataclass
@@ -107,7 +107,7 @@ class Dashboard:
         # the settings
         self.panel = Panel(gui, self.state.config, self._on_value)
         self.controls = self.panel.controls
-        with self.panel.extra_controls["Path"]:
+        with self.panel.tab_handles["Path"]:
             self.upload_path = gui.add_upload_button(
                 "Upload path (CSV x,y / YAML)", icon=viser.Icon.ROUTE, mime_type="*/*"
             )

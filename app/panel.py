@@ -330,10 +330,10 @@ class Panel:
         listed = {f for folders in TABS.values() for f in folders}
         extra = tuple(f for f in by_folder if f not in listed)
         self.tabs = gui.add_tab_group()
-        self.extra_controls: dict[str, Any] = {}  # tab -> the tab handle, to add buttons (upload path)
+        self.tab_handles: dict[str, Any] = {}  # tab -> the tab handle, to add buttons (upload path)
         for tab_name, folders in {**TABS, **({"More": extra} if extra else {})}.items():
             tab = self.tabs.add_tab(tab_name)
-            self.extra_controls[tab_name] = tab
+            self.tab_handles[tab_name] = tab
             with tab:
                 for folder in folders:
                     if folder not in by_folder:

@@ -212,8 +212,11 @@ def export(page) -> str:
 def test_typed_values_are_applied_exactly_as_typed(browser_page):
     dash, page = browser_page
     for key, text, how in TYPED:
+        revision = dash.state.revision
         type_into(page, dash.controls[key], text, how)
         wait_until(lambda: dash.config[key] == float(text), message=f"{key} = {text} on the server")
+        page.wait_for_timeout(300)
+        assert dash.state.revision == revision + 1, f"{key}: applied once, not once per keystroke"
     assert dash.wait_idle(60)
     config = parse_yaml(export(page))
     for key, text, _ in TYPED:
