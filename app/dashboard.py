@@ -186,6 +186,8 @@ class Dashboard:
         """
         with self.state.lock:
             outcome = self.state.propose({key: value}, "")
+            if outcome.verdict is Verdict.REFUSED and key == "path.shape" and value == FILE_SHAPE:
+                self.state.note(f"{self.state.notice} Use **Upload path** (Path tab) to bring one from your machine.")
             if outcome.verdict is Verdict.REFUSED and how == "blur":
                 self.panel.revert(key, format_value(PARAMS[key], self.state.config[key]))
             self._after(outcome, [key])

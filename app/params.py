@@ -78,6 +78,7 @@ _Q = {"x": 10.0, "y": 10.0, "theta": 1.0, "v": 0.5, "omega": 0.5, "dv": 0.1, "do
 _QF = {"x": 100.0, "y": 100.0, "theta": 10.0, "v": 0.5, "omega": 0.5, "dv": 0.1, "domega": 0.1}
 _R = {"v": 0.1, "omega": 0.1}
 _WEIGHT_UNIT = {"x": "1/m²", "y": "1/m²", "theta": "1/rad²", "v": "s²/m²", "omega": "s²/rad²"}
+_WEIGHT_UNIT.update(dv="s²/m²", domega="s²/rad²")  # dv, domega: the change of v, omega per step
 
 
 def _build_table() -> list[Param]:

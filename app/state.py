@@ -115,8 +115,8 @@ class DashboardState:
     def _refuse(self, exc: Exception, changes: dict[str, Any]) -> Outcome:
         errors = error_map(exc)
         for key in changes:  # a refused input is marked at its control (a refused file: in the status only)
-            if key in errors:
-                self.refused[key] = errors[key]
+            # its own error, or what it clashes with (path.shape 'file' without a path names path.file)
+            self.refused[key] = errors.get(key) or "; ".join(f"`{k}`: {m}" for k, m in errors.items())
         kept = " Kept the last good result." if self.solution is not None else ""
         message = "; ".join(f"`{k}`: {m}" for k, m in errors.items())
         self.notice = f"⚠ Not applied. {message}.{kept}"

@@ -39,8 +39,16 @@ class TrackScene(_TrackScene):
             self.baseline.points = polyline_segments(baseline.ilqr.states[:, :2], 0.001)
 
     def frame_path(self, client: viser.ClientHandle | None = None) -> None:
+        """Point the cameras at the middle of the path (the panels now sit on both sides)."""
+        if self._reference is None:
+            return
+        xy = self._reference[:, :2]
+        center = (xy.min(axis=0) + xy.max(axis=0)) / 2
+        extent = float(max(xy.max(axis=0) - xy.min(axis=0)) + 1.0)
         for c in [client] if client is not None else list(self.server.get_clients().values()):
-            self.frame_camera(c)
+            c.camera.position = (float(center[0]), float(center[1] - 1.1 * extent), 1.1 * extent)
+            c.camera.look_at = (float(center[0]), float(center[1]), 0.0)
+            c.camera.up_direction = (0.0, 0.0, 1.0)
 
     def set_iterates_visible(self, flag: bool) -> None:
         self.iterates.visible = flag

@@ -211,3 +211,11 @@ def test_an_unusable_path_upload_changes_nothing(dashboard):
     d._on_upload_path(None)
     assert d.wait_idle(60)
     assert d.solution.scenario.config["path.points"] == ((0.0, 0.0), (1.0, 1.0), (2.0, 1.0), (3.0, 0.0))
+
+
+def test_choosing_the_file_shape_without_a_path_says_how_to_get_one(dashboard):
+    d = dashboard
+    d.controls["path.shape"].main.value = "file"
+    assert d.config["path.shape"] == "bell" and d.controls["path.shape"].main.value == "bell"
+    assert "Upload path" in d.status.content and d.controls["path.shape"].message.visible
+    assert "path.file" in d.controls["path.shape"].message.content
