@@ -190,19 +190,16 @@ class Dashboard:
                 self.state.note(f"{self.state.notice} Use **Upload path** (Path tab) to bring one from your machine.")
             if outcome.verdict is Verdict.REFUSED and how == "blur":
                 self.panel.revert(key, format_value(PARAMS[key], self.state.config[key]))
-            self._after(outcome, [key])
-            if outcome.verdict is Verdict.REFUSED and how == "live":
-                self.controls[key].show(self.state.config[key], DEFAULTS[key], None)
-                self.controls[key].show(self.state.config[key], DEFAULTS[key], self.state.refused.get(key))
+            self._after(outcome, [key], keep_text={key} if how in ("enter", "typed") else set())
 
-    def _after(self, outcome: Outcome, keys: list[str]) -> None:
-        """Show an outcome; an accepted one is solved."""
+    def _after(self, outcome: Outcome, keys: list[str], keep_text: set[str] = frozenset()) -> None:
+        """Show an outcome; an accepted one is solved. The boxes of `keep_text` keep what was typed."""
         if outcome.verdict is Verdict.ACCEPTED:
             self.jobs.solve(
                 SolveRequest(outcome.config, outcome.revision, time.perf_counter(), warm=self.state.solution)
             )
             keys = list(self.controls)
-        self._render_inputs(keys)
+        self._render_inputs(keys, keep_text)
         self._render_status()
 
     def _reset_one(self, key: str) -> None:
@@ -231,8 +228,9 @@ class Dashboard:
                 self._after(outcome, list(self.controls))
         self._render_views()
 
-    def _render_inputs(self, keys: list[str]) -> None:
-        """Show the config in the controls, which apply, which are modified and which refused."""
+    def _render_inputs(self, keys: list[str], keep_text: set[str] = frozenset()) -> None:
+        """Show the config in the controls, which apply, which are modified and which refused
+        (a refused box in `keep_text` keeps the typed text)."""
         from solvers import get_model
 
         with self.state.lock:
@@ -243,7 +241,7 @@ class Dashboard:
                 control = self.controls.get(key)
                 if control is None:
                     continue
-                control.show(config[key], DEFAULTS[key], refused.get(key))
+                control.show(config[key], DEFAULTS[key], refused.get(key), keep_text=key in keep_text)
             for key, control in self.controls.items():
                 parts = key.split(".")
                 if parts[0] == "path" and len(parts) == 3:

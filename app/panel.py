@@ -192,8 +192,9 @@ class Control:
         lo, hi = log_bounds(self.param)
         return float(min(max(math.log10(value) if value > 0 else lo, lo), hi))
 
-    def show(self, value: Any, default: Any, refused: str | None) -> None:
-        """Display `value`, the modified marker (vs `default`) and a refusal message."""
+    def show(self, value: Any, default: Any, refused: str | None, keep_text: bool = False) -> None:
+        """Display `value` (unless `keep_text`: the box keeps what was typed), the modified marker
+        (vs `default`) and a refusal message."""
         self._quiet.on = True
         try:
             p = self.param
@@ -205,7 +206,7 @@ class Control:
                 shown = float(value)
             else:
                 shown = value
-            if self.main.value != shown and not (refused and self.typed):  # a refused box keeps its text
+            if self.main.value != shown and not keep_text:
                 self.main.value = shown
             if self.log_slider is not None:
                 log_value = self._to_log(value)
@@ -265,7 +266,7 @@ COMMIT_JS = r"""
   st.revert = function (id, text) {
     var l = document.querySelector('label[for="' + id + '"]');
     for (var e = l; e; e = e.parentElement) {
-      var input = e.querySelector('input:not([type=checkbox])');
+      var input = e.querySelector('input:not([type=checkbox]):not([type=hidden])');
       if (input) {
         if (document.activeElement !== input) {
           Object.getOwnPropertyDescriptor(HTMLInputElement.prototype, 'value').set.call(input, text);

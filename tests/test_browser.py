@@ -345,3 +345,14 @@ def test_reset_asks_first(browser_page):
     page.get_by_role("button", name="Reset", exact=True).click()
     wait_until(lambda: dash.config == parse_yaml("{}"), message="the reset")
     assert dash.wait_idle(60)
+
+
+def test_a_refused_slider_box_keeps_the_text_then_shows_the_last_good_value(browser_page):
+    dash, page = browser_page
+    control = dash.controls["montecarlo.runs"]  # a slider with its number box, at the bottom of the Plant tab
+    box = type_into(page, control, "5000")
+    wait_until(lambda: control.message.visible, message="the refusal at the control")
+    assert "[2, 1000]" in control.message.content and dash.config["montecarlo.runs"] == 50
+    assert box.input_value() == "5000"
+    page.keyboard.press("Tab")
+    wait_until(lambda: box.input_value() == "50", message="the box to show the last good value")
