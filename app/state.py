@@ -36,10 +36,6 @@ class Outcome:
     revision: int
     errors: dict[str, str] = field(default_factory=dict)
 
-    @property
-    def message(self) -> str:
-        return "; ".join(f"`{key}`: {msg}" for key, msg in self.errors.items())
-
 
 @dataclass(frozen=True)
 class Snapshot:

@@ -219,3 +219,19 @@ def test_choosing_the_file_shape_without_a_path_says_how_to_get_one(dashboard):
     assert d.config["path.shape"] == "bell" and d.controls["path.shape"].main.value == "bell"
     assert "Upload path" in d.status.content and d.controls["path.shape"].message.visible
     assert "path.file" in d.controls["path.shape"].message.content
+
+
+def test_monte_carlo_waits_until_the_inputs_are_still(dashboard, monkeypatch):
+    d = dashboard
+    entered, release = threading.Event(), threading.Event()
+    release.set()
+    monkeypatch.setattr(app.jobs, "monte_carlo", blocking_monte_carlo(entered, release))
+    monkeypatch.setattr(app.jobs, "MC_QUIET_S", 3.0)
+    enable_noisy_monte_carlo(d)
+    for i in range(15):  # a tuner dragging a slider: changes 0.1 s apart
+        d.controls["cost.Q.x"].main.value = 11.0 + i
+        assert not entered.is_set(), f"a Monte Carlo started during the changes (change {i})"
+        threading.Event().wait(0.1)
+    wait_until(entered.is_set, timeout=60, message="the Monte Carlo once the inputs are still")
+    wait_until(lambda: d.mc_summary is not None, timeout=60, message="the Monte Carlo result")
+    assert d.solution.scenario.config["cost.Q.x"] == 25.0
