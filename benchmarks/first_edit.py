@@ -93,8 +93,9 @@ def main() -> None:
         firsts.append(first)
         seconds.append(second)
         print(f"run {i + 1}: first edit {1e3 * first:.0f} ms, second edit {1e3 * second:.0f} ms", flush=True)
-    print(f"median of {args.runs}: first edit {1e3 * statistics.median(firsts):.0f} ms, "
-          f"second edit {1e3 * statistics.median(seconds):.0f} ms")
+    first, second = statistics.median(firsts), statistics.median(seconds)
+    print(f"median of {args.runs}: first edit {1e3 * first:.0f} ms, second edit {1e3 * second:.0f} ms "
+          f"(first / second: {first / second:.2f})")
 
 
 if __name__ == "__main__":
