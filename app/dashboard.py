@@ -190,7 +190,8 @@ class Dashboard:
                 self.state.note(f"{self.state.notice} Use **Upload path** (Path tab) to bring one from your machine.")
             if outcome.verdict is Verdict.REFUSED and how == "blur":
                 self.panel.revert(key, format_value(PARAMS[key], self.state.config[key]))
-            self._after(outcome, [key], keep_text={key} if how in ("enter", "typed") else set())
+            refused_typing = outcome.verdict is Verdict.REFUSED and how in ("enter", "typed")
+            self._after(outcome, [key], keep_text={key} if refused_typing else set())
 
     def _after(self, outcome: Outcome, keys: list[str], keep_text: set[str] = frozenset()) -> None:
         """Show an outcome; an accepted one is solved. The boxes of `keep_text` keep what was typed."""
@@ -442,6 +443,7 @@ class Dashboard:
     def close(self) -> None:
         """Stop playback and both jobs (a running Monte Carlo included); returns when they ended."""
         self._closed.set()
+        self.panel.close()
         self.jobs.close()
         self._player.join(2.0)
 

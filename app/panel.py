@@ -18,6 +18,7 @@ import json
 import math
 import threading
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -344,7 +345,15 @@ class Panel:
                         for p in by_folder[folder]:
                             self.controls[p.key] = Control(gui, p, config[p.key], on_value)
         self.channel = gui.add_text("commit channel", "", visible=False)
-        self.channel.on_update(lambda _: self._on_commit(self.channel.value))
+        # viser's pool runs callbacks concurrently and reads `.value` late, so two quick commits
+        # could be read as one: each commit is read on viser's event loop, in arrival order, and
+        # applied in that order on one thread of ours.
+        self._commits = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tracktune-commits")
+
+        async def read_commit(event) -> None:
+            self._commits.submit(self._on_commit, event.target.value)
+
+        self.channel.on_update(read_commit)
         self._by_uuid = {c.uuid: c for c in self.controls.values() if c.typed}
         ids = json.dumps(sorted(self._by_uuid))
         sliders = json.dumps(sorted(c.log_slider._impl.uuid for c in self.controls.values() if c.log_slider))
@@ -377,6 +386,9 @@ class Panel:
         except (ValueError, KeyError, TypeError):
             return
         control.commit(text, "blur" if message.get("how") == "blur" else "enter")
+
+    def close(self) -> None:
+        self._commits.shutdown(wait=True)
 
     def revert(self, key: str, text: str) -> None:
         """Show `text` in the box of `key` in every page where it does not have the focus."""

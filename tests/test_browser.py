@@ -217,6 +217,7 @@ def test_typed_values_are_applied_exactly_as_typed(browser_page):
         wait_until(lambda: dash.config[key] == float(text), message=f"{key} = {text} on the server")
         page.wait_for_timeout(300)
         assert dash.state.revision == revision + 1, f"{key}: applied once, not once per keystroke"
+        assert float(dash.controls[key].main.value) == float(text), "the server's control (other browsers) shows it"
     assert dash.wait_idle(60)
     config = parse_yaml(export(page))
     for key, text, _ in TYPED:
@@ -356,3 +357,41 @@ def test_a_refused_slider_box_keeps_the_text_then_shows_the_last_good_value(brow
     assert box.input_value() == "5000"
     page.keyboard.press("Tab")
     wait_until(lambda: box.input_value() == "50", message="the box to show the last good value")
+
+
+def test_two_commits_back_to_back_are_both_applied(browser_page):
+    """Two boxes committed within a millisecond (e.g. Enter, then a click into the next box)."""
+    dash, page = browser_page
+    q_y, q_theta = dash.controls["cost.Q.y"], dash.controls["cost.Q.theta"]
+    page.evaluate(
+        """([channel, a, b]) => {
+          const send = (id, text) => window.__viserMutable.sendMessage({type: 'GuiUpdateMessage', uuid: channel,
+            updates: {value: JSON.stringify({id, text, how: 'enter', n: Math.random()})}});
+          send(a, '13'); send(b, '2.5');
+        }""",
+        [dash.panel.channel._impl.uuid, q_y.uuid, q_theta.uuid],
+    )
+    wait_until(lambda: dash.config["cost.Q.y"] == 13.0 and dash.config["cost.Q.theta"] == 2.5, message="both commits")
+    dash._apply_config(parse_yaml("{}"), "reset")
+    assert dash.wait_idle(60)
+
+
+def test_typing_survives_updates_from_elsewhere(browser_page):
+    """While a box is being typed into, another client's change re-renders the panel: the box
+    keeps the partial text and the final commit is what was typed."""
+    dash, page = browser_page
+    q_x = dash.controls["cost.Q.x"]
+    page.get_by_role("tab", name="Tune", exact=True).click()
+    box = number_box(page, q_x)
+    box.click()
+    page.keyboard.press("Control+A")
+    page.keyboard.type("12", delay=90)
+    dash.controls["cost.Q.y"].commit("15")  # e.g. another browser
+    assert dash.wait_idle(60)
+    wait_until(lambda: number_box(page, dash.controls["cost.Q.y"]).input_value() == "15", message="the other change")
+    assert box.input_value() == "12"
+    page.keyboard.type("3", delay=90)
+    page.keyboard.press("Enter")
+    wait_until(lambda: dash.config["cost.Q.x"] == 123.0, message="the typed value")
+    dash._apply_config(parse_yaml("{}"), "reset")
+    assert dash.wait_idle(60)

@@ -31,6 +31,16 @@ def test_propose_accepts_refuses_and_undoes():
     assert state.config["cost.R.v"] == 0.05
 
 
+def test_a_commit_shows_the_value_in_its_control(dashboard):
+    d = dashboard
+    d.controls["cost.Q.y"].commit("15")
+    d.controls["ilqr.tolerance"].commit("1e-8")
+    assert d.controls["cost.Q.y"].main.value == "15" and d.controls["ilqr.tolerance"].main.value == "1e-08"
+    d.controls["cost.R.v"].commit("0")
+    assert d.controls["cost.R.v"].main.value == "0.1" and d.controls["cost.R.v"].message.visible
+    assert d.wait_idle(60)
+
+
 def test_pin_is_an_undo_step(dashboard):
     d = dashboard
     first = d.solution
