@@ -136,7 +136,7 @@ class Control:
         self.display = display(p)
         self._on_value = on_value
         self._quiet = threading.local()
-        hint = f"{p.help}. Allowed: {p.range_text()}" + (f". Default: {format_value(p, p.default)}")
+        hint = f"{p.help}. Allowed: {p.range_text()}. Default: {format_value(p, p.default) or 'null'}"
         label = self.display.label
         self.log_slider = None
         self.typed = p.kind in ("float", "int", "text")  # its box commits through the page script
