@@ -85,7 +85,7 @@ def test_dashboard_save_writes_only_inside_the_save_folder_keeping_a_backup(serv
     for name in (str(outside / "x.yaml"), "../x.yaml", "a/b.yaml"):
         dash.save_path.value = name
         dash._on_save()
-        assert "not saved" in dash.status.content and str(save) in dash.status.content, dash.status.content
+        assert "Not saved" in dash.status.content and str(save) in dash.status.content, dash.status.content
     assert list(outside.iterdir()) == []
     (save / "link.yaml").symlink_to(outside / "victim.yaml")
     dash.save_path.value = "link.yaml"

@@ -99,7 +99,7 @@ def test_hostile_upload_changes_nothing_in_the_dashboard(dashboard, name):
     # a server path in an uploaded config is refused before it is read (app/access.py)
     expected = "only files inside" if "path file" in name else EXPECTED[name]
     assert "Not applied" in d.status.content and expected in d.status.content
-    assert d.controls["cost.Q.x"].main.value == config["cost.Q.x"]
+    assert float(d.controls["cost.Q.x"].main.value) == config["cost.Q.x"]
     assert d.controls["path.shape"].main.value == config["path.shape"]
 
 
@@ -208,7 +208,7 @@ def test_random_gui_values_never_raise_into_viser_threads(dashboard, caplog, val
     caplog.set_level(logging.WARNING)
     for key, value in values:
         before = d.config
-        d._on_change(key, lambda v=value: v)  # exactly what a control's callback does
+        d._on_value(key, value, "enter")  # exactly what a control's callback does
         try:
             expected = before.replace({key: value})
         except ConfigError:

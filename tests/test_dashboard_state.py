@@ -1,0 +1,250 @@
+"""The dashboard's state and jobs without a browser: proposals, history, baseline, and one test
+per threading hazard of issue 11 (each failed against the old app/dashboard.py)."""
+
+import threading
+
+import numpy as np
+import pytest
+
+import app.jobs
+import app.session
+from app.config import Config
+from app.state import DashboardState, Verdict
+
+from conftest import wait_until
+
+
+def test_propose_accepts_refuses_and_undoes():
+    state = DashboardState(Config())
+    assert state.propose({"cost.R.v": 0.05}).verdict is Verdict.ACCEPTED and state.config["cost.R.v"] == 0.05
+    refused = state.propose({"cost.R.v": 0.0})
+    assert refused.verdict is Verdict.REFUSED and "[0.0001, 1000]" in refused.errors["cost.R.v"]
+    assert state.config["cost.R.v"] == 0.05 and "cost.R.v" in state.refused
+    assert state.propose({"cost.R.v": 0.05}).verdict is Verdict.UNCHANGED and "cost.R.v" not in state.refused
+    state.propose({"cost.Q.x": 20.0})
+    state.undo()
+    assert state.config["cost.Q.x"] == 10.0 and state.config["cost.R.v"] == 0.05
+    state.undo()
+    assert state.config == Config()
+    assert state.undo() is None
+    state.redo()
+    assert state.config["cost.R.v"] == 0.05
+
+
+def test_a_commit_shows_the_value_in_its_control(dashboard):
+    d = dashboard
+    d.controls["cost.Q.y"].commit("15")
+    d.controls["ilqr.tolerance"].commit("1e-8")
+    assert d.controls["cost.Q.y"].main.value == "15" and d.controls["ilqr.tolerance"].main.value == "1e-08"
+    d.controls["cost.R.v"].commit("0")
+    assert d.controls["cost.R.v"].main.value == "0.1" and d.controls["cost.R.v"].message.visible
+    assert d.wait_idle(60)
+
+
+def test_pin_is_an_undo_step(dashboard):
+    d = dashboard
+    first = d.solution
+    d._on_history("Pin baseline")
+    assert d.state.baseline is first
+    d.controls["cost.Q.x"].commit("50")
+    assert d.wait_idle(60) and d.solution is not first
+    assert "iLQR vs pin" in d.results.content
+    d._on_history("Undo")  # the Q.x change
+    assert d.config["cost.Q.x"] == 10.0 and d.state.baseline is first
+    d._on_history("Undo")  # the pin
+    assert d.state.baseline is None
+
+
+def blocking_monte_carlo(entered: threading.Event, release: threading.Event):
+    real = app.jobs.monte_carlo
+
+    def run(*args, progress=None, **kwargs):
+        entered.set()
+        release.wait(60)
+        return real(*args, progress=progress, **kwargs)
+
+    return run
+
+
+def enable_noisy_monte_carlo(d, runs="20"):
+    d.controls["plant.process_noise.x"].main.value = 0.02
+    d.controls["montecarlo.runs"].commit(runs)
+    d.controls["montecarlo.enabled"].main.value = True
+
+
+def test_a_new_solve_is_published_while_a_monte_carlo_runs(dashboard, monkeypatch):
+    """Hazard: `_publish` joined the Monte Carlo thread while holding the dashboard lock."""
+    d = dashboard
+    entered, release = threading.Event(), threading.Event()
+    monkeypatch.setattr(app.jobs, "monte_carlo", blocking_monte_carlo(entered, release))
+    enable_noisy_monte_carlo(d)
+    wait_until(entered.is_set, timeout=60, message="the Monte Carlo to start")
+    published = d.published
+    d.controls["cost.Q.x"].commit("30")
+    try:
+        wait_until(lambda: d.published > published, timeout=60, message="the new solve, Monte Carlo still running")
+        assert d.solution.scenario.config["cost.Q.x"] == 30.0
+        assert d.state.lock.acquire(timeout=5)
+        d.state.lock.release()
+    finally:
+        release.set()
+
+
+def test_a_notice_survives_the_solve_that_finishes_after_it(dashboard, tmp_path):
+    """Hazard: the worker wrote the status without the lock, so "Saved" was overwritten."""
+    from app.access import FileAccess
+
+    d = dashboard
+    d.access = FileAccess.local(tmp_path)  # the save folder
+    d.controls["cost.Q.theta"].commit("3")
+    d.save_path.value = "saved.yaml"
+    d.save.value = True
+    assert d.wait_idle(60)
+    assert "Saved" in d.status.content and "Solved" in d.status.content
+    d.controls["cost.R.v"].commit("0")
+    assert "Not applied" in d.status.content
+    d.controls["cost.Q.theta"].main.value = 4.0
+    d.controls["cost.Q.theta"].commit("4")
+    assert d.wait_idle(60)
+
+
+def test_play_toggles_from_many_threads_stay_consistent(dashboard):
+    """Hazard: the play flag was toggled from the button and the playback thread unlocked."""
+    d = dashboard
+    d.time.value = d.time.max - 0.05
+    threads = [threading.Thread(target=lambda: [d.set_playing(None) for _ in range(51)]) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert d.playing == (d.play.label == "Pause")
+    d.set_playing(True)
+    wait_until(lambda: not d.playing, timeout=20, message="playback to stop at the end")
+    assert d.play.label == "Play" and d.time.value == pytest.approx(d.time.max)
+
+
+def test_close_stops_a_running_monte_carlo():
+    """Hazard: `close()` left the Monte Carlo thread running."""
+    import viser
+
+    from app.dashboard import Dashboard
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    d = Dashboard(server)
+    try:
+        assert d.wait_idle(60)
+        enable_noisy_monte_carlo(d, "1000")
+        wait_until(lambda: d.mc_cancel.visible, timeout=60, message="the Monte Carlo to run")
+    finally:
+        d.close()
+        server.stop()
+    assert not d.jobs.mc._thread.is_alive() and not d.jobs.solver._thread.is_alive()
+
+
+def test_cancel_stops_the_running_monte_carlo(dashboard):
+    """Hazard: the cancel button was wired to an event that a new run replaced."""
+    d = dashboard
+    d.mc_cancel.value = True  # before any Monte Carlo: nothing happens
+    enable_noisy_monte_carlo(d, "1000")
+    wait_until(lambda: d.mc_cancel.visible, timeout=60, message="the Monte Carlo to run")
+    d.mc_cancel.value = True
+    wait_until(lambda: "cancelled" in d.mc_results.content, timeout=30, message="the cancel")
+
+
+def test_monte_carlo_refuses_a_noise_free_plant(dashboard):
+    d = dashboard
+    d.controls["montecarlo.enabled"].main.value = True
+    assert d.wait_idle(60)
+    assert "noise-free" in d.mc_results.content and d.mc_summary is None
+
+
+def test_a_newer_change_stops_a_running_mpc(dashboard, monkeypatch):
+    d = dashboard
+    statuses = []
+    real = app.session.mpc
+
+    def recording_mpc(*args, **kwargs):
+        result = real(*args, **kwargs)
+        statuses.append(result.status)
+        return result
+
+    monkeypatch.setattr(app.session, "mpc", recording_mpc)
+    d.controls["path.waypoints"].commit("400")
+    d.controls["mpc.horizon"].commit("60")
+    d.controls["mpc.enabled"].main.value = True
+    wait_until(lambda: "MPC window" in d.state.progress, timeout=60, message="MPC to run")
+    d.controls["cost.Q.x"].commit("25")
+    assert d.wait_idle(300)
+    assert "stopped" in statuses
+    assert d.solution.scenario.config["cost.Q.x"] == 25.0 and d.solution.mpc.status == "converged"
+    assert np.all(np.isfinite(d.solution.mpc.states))
+
+
+def test_concurrent_commits_leave_the_last_one(dashboard):
+    """viser runs callbacks on a pool: proposals from many threads end consistent."""
+    d = dashboard
+    values = [str(v) for v in range(11, 41)]
+    threads = [threading.Thread(target=d.controls["cost.Q.y"].commit, args=(v,)) for v in values]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert d.wait_idle(60)
+    assert d.solution.scenario.config == d.config and str(int(d.config["cost.Q.y"])) in values
+
+
+def test_modified_settings_are_marked_and_reset_one_by_one(dashboard):
+    d = dashboard
+    assert not d.panel.modified.visible and "●" not in d.controls["cost.Q.x"].main.label
+    d.controls["cost.Q.x"].commit("70")
+    d.controls["dt"].commit("0.2")
+    assert d.wait_idle(60)
+    assert d.panel.modified.visible and set(d.panel.modified_pick.options) == {"cost.Q.x", "dt"}
+    assert d.controls["cost.Q.x"].main.label.endswith("●") and "(default 10)" in d.panel.modified_list.content
+    d.panel.modified_pick.value = "cost.Q.x"
+    d.panel.modified_reset.value = True
+    assert d.wait_idle(60)
+    assert d.config["cost.Q.x"] == 10.0 and d.config["dt"] == 0.2
+    assert not d.controls["cost.Q.x"].main.label.endswith("●") and d.controls["dt"].main.label.endswith("●")
+    d._on_history("Undo")
+    assert d.config["cost.Q.x"] == 70.0
+
+
+def test_an_unusable_path_upload_changes_nothing(dashboard):
+    from viser import UploadedFile  # what viser stores for an upload (a real one: test_browser.py)
+
+    d = dashboard
+    config, solution = d.config, d.solution
+    d.upload_path._impl.value = UploadedFile("bad.csv", b"x,y\n0,0\n1,nope\n")
+    d._on_upload_path(None)
+    assert d.wait_idle(30)
+    assert d.config == config and d.solution is solution
+    assert "Not applied" in d.status.content and "path.points" in d.status.content
+    d.upload_path._impl.value = UploadedFile("ok.csv", b"0,0\n1,1\n2,1\n3,0\n")
+    d._on_upload_path(None)
+    assert d.wait_idle(60)
+    assert d.solution.scenario.config["path.points"] == ((0.0, 0.0), (1.0, 1.0), (2.0, 1.0), (3.0, 0.0))
+
+
+def test_choosing_the_file_shape_without_a_path_says_how_to_get_one(dashboard):
+    d = dashboard
+    d.controls["path.shape"].main.value = "file"
+    assert d.config["path.shape"] == "bell" and d.controls["path.shape"].main.value == "bell"
+    assert "Upload path" in d.status.content and d.controls["path.shape"].message.visible
+    assert "path.file" in d.controls["path.shape"].message.content
+
+
+def test_monte_carlo_waits_until_the_inputs_are_still(dashboard, monkeypatch):
+    d = dashboard
+    entered, release = threading.Event(), threading.Event()
+    release.set()
+    monkeypatch.setattr(app.jobs, "monte_carlo", blocking_monte_carlo(entered, release))
+    monkeypatch.setattr(app.jobs, "MC_QUIET_S", 3.0)
+    enable_noisy_monte_carlo(d)
+    for i in range(15):  # a tuner dragging a slider: changes 0.1 s apart
+        d.controls["cost.Q.x"].main.value = 11.0 + i
+        assert not entered.is_set(), f"a Monte Carlo started during the changes (change {i})"
+        threading.Event().wait(0.1)
+    wait_until(entered.is_set, timeout=60, message="the Monte Carlo once the inputs are still")
+    wait_until(lambda: d.mc_summary is not None, timeout=60, message="the Monte Carlo result")
+    assert d.solution.scenario.config["cost.Q.x"] == 25.0
