@@ -31,6 +31,8 @@ from solvers import fast
 
 from .access import AccessError, FileAccess, read_path_file
 from .config import Config, ConfigError, dump_yaml, load_yaml, parse_yaml, save_yaml
+from .controllers import BY_KEY, CONTROLLERS
+from .export import FORMATS, render_policy
 from .jobs import Jobs, MonteCarloResult, SolveRequest, monte_carlo_refusal
 from .panel import Panel, format_value
 from .params import DEFAULTS, FILE_SHAPE, PARAMS
@@ -121,6 +123,14 @@ class Dashboard:
             self.export = gui.add_button("Export YAML", icon=viser.Icon.DOWNLOAD)
             self.upload = gui.add_upload_button("Load YAML", icon=viser.Icon.UPLOAD, mime_type="*/*")
             self.csv = gui.add_button("Download trajectories CSV", icon=viser.Icon.FILE_SPREADSHEET)
+            with gui.add_folder("Export controller (gain schedule)"):
+                self.policy_controller = gui.add_dropdown(
+                    "controller", tuple(c.label for c in CONTROLLERS), initial_value=BY_KEY["ilqr"].label
+                )
+                self.policy_format = gui.add_dropdown(
+                    "format", tuple(FORMATS), initial_value="json", hint="json, csv, npz or a C99 header (c)"
+                )
+                self.export_policy = gui.add_button("Export controller", icon=viser.Icon.DOWNLOAD)
             where = self.access.save_dir
             self.save_path = gui.add_text(
                 "save as (file name)",
@@ -152,6 +162,7 @@ class Dashboard:
         self.frame.on_click(lambda _: self.scene.frame_path())
         self.export.on_click(self._on_export)
         self.csv.on_click(self._on_csv)
+        self.export_policy.on_click(self._on_export_policy)
         self.save.on_click(lambda _: self._on_save())
         self.upload.on_upload(self._on_upload)
         self.upload_path.on_upload(self._on_upload_path)
@@ -399,6 +410,22 @@ class Dashboard:
 
     def _on_export(self, event: viser.GuiEvent) -> None:
         self._send(event, "tracktune.yaml", self.export_text().encode())
+
+    def _on_export_policy(self, event: viser.GuiEvent) -> None:
+        """Download the shown solution's controller (plan, gains, limits) as `tracktune export` writes it."""
+        key = next(c.key for c in CONTROLLERS if c.label == self.policy_controller.value)
+        with self.state.lock:
+            solution = self.state.solution
+        if solution is None:
+            return
+        try:
+            name, payload = render_policy(solution, key, self.policy_format.value)
+        except ConfigError as exc:
+            self.state.note("⚠ Not exported: " + "; ".join(message for _, message in exc.errors))
+        else:
+            self._send(event, name, payload)
+            self.state.note(f"**Exported** the {BY_KEY[key].label} controller as {name}")
+        self._render_status()
 
     def _on_csv(self, event: viser.GuiEvent) -> None:
         with self.state.lock:

@@ -395,3 +395,47 @@ def test_typing_survives_updates_from_elsewhere(browser_page):
     wait_until(lambda: dash.config["cost.Q.x"] == 123.0, message="the typed value")
     dash._apply_config(parse_yaml("{}"), "reset")
     assert dash.wait_idle(60)
+
+
+def test_export_controller_downloads_the_gain_schedule_that_runs(browser_page, tmp_path):
+    """The File tab's "Export controller": a JSON schedule that replays the shown closed loop's first
+    control, and a C header that gcc compiles and that computes the same control."""
+    from solvers.policy import load_policy
+
+    dash, page = browser_page
+    page.get_by_role("tab", name="File", exact=True).click()
+    solution = dash.solution
+    x0 = solution.ilqr.states[0]
+    for fmt in ("json", "c"):
+        dash.policy_format.value = fmt  # what choosing it in the dropdown sets
+        with page.expect_download() as download_info:
+            page.get_by_role("button", name="Export controller").click()
+        download = download_info.value
+        target = tmp_path / download.suggested_filename
+        download.save_as(target)
+        if fmt == "json":
+            policy = load_policy(target)
+            np.testing.assert_allclose(policy.gains, solution.ilqr.gains, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(policy.control(0, x0), solution.ilqr.controls[0], atol=1e-9)
+            continue
+        if shutil.which("gcc") is None:
+            pytest.skip("no C compiler")
+        assert target.suffix == ".h"
+        driver = tmp_path / "main.c"
+        values = ", ".join(repr(float(v)) for v in x0)
+        driver.write_text(
+            f'#include <stdio.h>\n#include "{target.name}"\n'
+            f"int main(void) {{ const double x[] = {{{values}}}; double u[TRACKTUNE_NU];\n"
+            '  tracktune_control(0, x, u); for (int i = 0; i < TRACKTUNE_NU; i++) printf("%.17g\\n", u[i]);\n'
+            "  return 0; }\n"
+        )
+        import subprocess
+
+        subprocess.run(
+            ["gcc", "-std=c99", "-Wall", "-Wextra", "-Werror", "-o", str(tmp_path / "run"), str(driver)],
+            check=True,
+            cwd=tmp_path,
+        )
+        out = subprocess.run([str(tmp_path / "run")], capture_output=True, text=True, check=True).stdout
+        np.testing.assert_allclose([float(v) for v in out.split()], solution.ilqr.controls[0], atol=1e-9)
+    wait_until(lambda: "Exported" in dash.status.content, message="the status to say what was exported")

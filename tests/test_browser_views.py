@@ -197,6 +197,7 @@ def test_pinned_baseline_is_a_dashed_band_under_the_rollouts(views_page):
 
 def test_charts_stay_finite_through_playback_resolve_and_a_late_tab(views_page):
     dash, page, context = views_page
+    page.get_by_role("tab", name="Plots", exact=True).click()  # the charts' tab beside Results
     k = dash.scene.set_time(dash.time.max / 2)
     dash.time.value = k * dash.solution.scenario.problem.dt
     charts = wait_until(lambda: charts_ok(page, k + 1), timeout=30, message="finite charts at mid playback")
@@ -217,6 +218,7 @@ def test_charts_stay_finite_through_playback_resolve_and_a_late_tab(views_page):
     assert all(n >= 1000 for n in counts.values()), counts
     late = _open(context, dash.server)  # a tab opened after the re-solve
     try:
+        late.get_by_role("tab", name="Plots", exact=True).click()
         wait_until(lambda: with_mpc(late), timeout=60, message="finite charts in a late tab")
     finally:
         late.close()

@@ -399,13 +399,13 @@ def test_a_bad_track_file_is_exit_2_naming_the_line(tmp_path, capsys):
 def test_dashboard_refuses_an_undrivable_speed_and_shows_the_path_info(dashboard):
     d = dashboard
     before = d.solution
-    d._on_change("path.speed", lambda: 0.001)  # the bell at 1 mm/s: 122,000 waypoints
+    d.controls["path.speed"].commit("0.001")  # the bell at 1 mm/s: 122,000 waypoints
     assert "path.speed" in d.status.content and "at most 20000" in d.status.content
     assert d.config["path.speed"] == 0.0 and d.solution is before
-    d._on_change("path.shape", lambda: "circle")
-    d._on_change("path.speed", lambda: 0.5)
+    d.controls["path.shape"].main.value = "circle"
+    d.controls["path.speed"].commit("0.5")
     assert d.wait_idle(60)
-    info = d.derived[0].content
+    info = d.derived.content
     assert d.solution.scenario.config["path.speed"] == 0.5
     assert (
         "nominal speed 0.50" in info and "closed" in info and f"{len(d.solution.scenario.waypoints)} waypoints" in info
