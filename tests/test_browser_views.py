@@ -13,13 +13,16 @@ import numpy as np
 import pytest
 
 from app.controllers import CONTROLLERS
-from app.scene import BASELINE_COLOR, BUNDLE_LIGHTEN, PANEL_FRACTION, lighten
+from app.scene import BASELINE_COLOR, BUNDLE_LIGHTEN, PANELS_PX, lighten
 
 from conftest import wait_until
 from test_browser import ARTIFACTS, CHROMIUM, CHROMIUM_ARGS
 
 WIDTH, HEIGHT = 1440, 900
-FREE = int(WIDTH * (1 - PANEL_FRACTION))  # the 3D view left of the control panel, px
+LEFT, RIGHT = PANELS_PX  # px of the window under the docked panels
+FREE = WIDTH - LEFT - RIGHT  # the 3D view between the docked panels, px
+VIEW = slice(LEFT, WIDTH - RIGHT)
+# pixel floors below: a line of ~500 px drawn in the 580 px free view between the two docked panels
 
 # every uPlot chart in the page: its scales' bounds and data finite; the elapsed series' count of 1s
 CHARTS_JS = """() => {
@@ -110,7 +113,7 @@ def hue(rgb) -> float:
 def color_pixels(image: np.ndarray, rgb, min_saturation: float = 0.5, tolerance: float = 12.0) -> np.ndarray:
     """Mask of the 3D view's pixels (left of the panel) of `rgb`'s hue (within `tolerance` deg;
     the renderer's colour conversion shifts RGB values, not hues) and at least `min_saturation`."""
-    view = image[:, :FREE].astype(float) / 255
+    view = image[:, VIEW].astype(float) / 255
     top, bottom = view.max(axis=-1), view.min(axis=-1)
     saturation = np.where(top > 0, (top - bottom) / np.maximum(top, 1e-9), 0)
     r, g, b = view[..., 0], view[..., 1], view[..., 2]
@@ -149,13 +152,14 @@ def test_default_view_shows_every_controller_and_frames_the_path(views_page):
     assert np.median(gap) < 0.02  # LQR and iLQR coincide on the default exact plant
     counts = {c.key: int(color_pixels(image, c.color).sum()) for c in CONTROLLERS if c.key in solution.controllers()}
     print("pixels per controller colour (default):", counts)
-    assert all(n >= 1500 for n in counts.values()), counts
-    path = np.zeros(image.shape[:2], bool)[:, :FREE]
+    assert all(n >= 800 for n in counts.values()), counts
+    path = np.zeros(image.shape[:2], bool)[:, VIEW]
     for c in CONTROLLERS:
         path |= color_pixels(image, c.color)
     w, h = bbox(path)
     print(f"path bounding box {w} x {h} px of the free view {FREE} x {HEIGHT}")
     assert w > 0.6 * FREE and (w * h) / (FREE * HEIGHT) > 0.3
+    assert not path[80:, :3].any() and not path[80:, -3:].any(), "the path runs under a panel"  # below the tabs
 
 
 def test_robots_are_large_at_the_default_zoom(views_page):
@@ -169,7 +173,7 @@ def test_robots_are_large_at_the_default_zoom(views_page):
     finally:
         for key in dash.solution.controllers():
             dash.scene.robots[key].visible = True
-    changed = np.any(np.abs(with_robots.astype(int) - without.astype(int)) > 30, axis=-1)[:, :FREE]
+    changed = np.any(np.abs(with_robots.astype(int) - without.astype(int)) > 30, axis=-1)[:, VIEW]
     w, h = bbox(changed)
     print(f"robots at mid time: {w} x {h} px")
     assert max(w, h) >= 45
@@ -187,10 +191,10 @@ def test_pinned_baseline_is_a_dashed_band_under_the_rollouts(views_page):
     image = screenshot(page, "views_pinned")
     counts = {name: int(color_pixels(im, BASELINE_COLOR).sum()) for name, im in (("same", same), ("changed", image))}
     print("pinned band pixels:", counts)
-    assert min(counts.values()) >= 1500
+    assert min(counts.values()) >= 800
     for c in CONTROLLERS:
         if c.key in dash.solution.controllers():
-            assert color_pixels(image, c.color).sum() >= 1500, c.key
+            assert color_pixels(image, c.color).sum() >= 800, c.key
     dash.controls["cost.Q.y"].main.value = 10.0
     assert dash.wait_idle(60)
 
@@ -215,7 +219,7 @@ def test_charts_stay_finite_through_playback_resolve_and_a_late_tab(views_page):
     image = screenshot(page, "views_mpc")  # three coinciding closed loops: each colour still shows
     counts = {c.key: int(color_pixels(image, c.color).sum()) for c in CONTROLLERS}
     print("pixels per controller colour (MPC on):", counts)
-    assert all(n >= 1000 for n in counts.values()), counts
+    assert all(n >= 500 for n in counts.values()), counts
     late = _open(context, dash.server)  # a tab opened after the re-solve
     try:
         late.get_by_role("tab", name="Plots", exact=True).click()
@@ -244,6 +248,6 @@ def test_monte_carlo_bundles_are_visible(views_page):
         if (key := c.key) in dash.mc_summary
     }
     print("Monte Carlo bundle pixels:", counts)
-    assert all(n >= 1500 for n in counts.values()), counts
+    assert all(n >= 800 for n in counts.values()), counts
     dash.controls["montecarlo.enabled"].main.value = False
     assert dash.wait_idle(60)
