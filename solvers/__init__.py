@@ -1,13 +1,14 @@
 """Trajectory-tracking solvers for differential-drive robots: models, the tracking problem,
 per-waypoint LQR, TVLQR and iLQR/DDP. Knows nothing of the GUI or of config files."""
 
-from .ilqr import ILQROptions, IterationInfo, forward_pass, ilqr, initial_controls
+from .ilqr import ILQROptions, IterationInfo, forward_pass, ilqr, initial_guesses
 from .lqr import LQRUndefinedError, dare_gain, linearize, per_waypoint_gains, per_waypoint_lqr, tvlqr
 from .models import MODELS, POSE, DiffDrive7, Model, Unicycle3, get_model
 from .problem import (
     ControllerResult,
     Plant,
     ProblemError,
+    Status,
     TrackingProblem,
     closed_loop,
     cost_gradient,
@@ -29,6 +30,7 @@ __all__ = [
     "Model",
     "Plant",
     "ProblemError",
+    "Status",
     "TrackingProblem",
     "Unicycle3",
     "backward_pass",
@@ -38,7 +40,7 @@ __all__ = [
     "forward_pass",
     "get_model",
     "ilqr",
-    "initial_controls",
+    "initial_guesses",
     "linearize",
     "per_waypoint_gains",
     "per_waypoint_lqr",

@@ -139,7 +139,7 @@ def _backward(A, B, dX, dU, Q, R, Qf, mu, fxx, fxu, fuu, ddp, U, limits, k_ff, K
                 for l in range(n):
                     s += Vxx[i, l] * Z[l, j]
                 VxxAB[i, j] = s
-        # H = blockdiag(Q, R) + Z' Vxx Z (+ Vx . f_zz);  g = lz + Z' Vx;  gradient = lu + B' lam
+        # H = blockdiag(Q, R) + Z' Vxx Z (+ lam . f_zz);  g = lz + Z' Vx;  gradient = lu + B' lam
         for i in range(nz):
             s_g = 0.0
             s_l = 0.0
@@ -158,16 +158,16 @@ def _backward(A, B, dX, dU, Q, R, Qf, mu, fxx, fxu, fuu, ddp, U, limits, k_ff, K
                 elif i >= n and j >= n:
                     s += R[i - n, j - n]
                 H[i, j] = s
-        if ddp:
+        if ddp:  # weighted by the costate lam_{t+1} (Pantoja's Newton step, as riccati.backward_pass)
             for l in range(n):
                 for i in range(nz):
                     for j in range(i, nz):
                         if j < n:
-                            H[i, j] += Vx[l] * fxx[t, l, i, j]
+                            H[i, j] += lam[l] * fxx[t, l, i, j]
                         elif i < n:
-                            H[i, j] += Vx[l] * fxu[t, l, i, j - n]
+                            H[i, j] += lam[l] * fxu[t, l, i, j - n]
                         else:
-                            H[i, j] += Vx[l] * fuu[t, l, i - n, j - n]
+                            H[i, j] += lam[l] * fuu[t, l, i - n, j - n]
         for i in range(nz):
             for j in range(i + 1, nz):
                 H[j, i] = H[i, j]

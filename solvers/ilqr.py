@@ -24,9 +24,11 @@ import numpy as np
 from . import fast, scan
 from .lqr import LQRUndefinedError, linearize, per_waypoint_lqr, tvlqr
 from .problem import (
+    GRADIENT_SLACK,
     PARALLEL_MIN_KNOTS,
     ControllerResult,
     Plant,
+    Status,
     TrackingProblem,
     adjoint_gradient,
     evaluate_controller,
@@ -96,30 +98,31 @@ INITS = ("best", "nominal", "lqr")
 ROUNDOFF = 10 * np.finfo(float).eps  # relative cost changes below this cannot be measured
 
 
-def initial_controls(
+def initial_guesses(
     problem: TrackingProblem, init: str, lqr: ControllerResult | None = None
-) -> tuple[np.ndarray, str]:
-    """The initial controls `(N-1, m)` for `init` and the name of the start used.
-
-    `"lqr"` uses the closed-loop controls of `lqr` (computed with the per-waypoint LQR, or
-    TVLQR where that is undefined, when not given); `"best"` the lower-cost of both.
+) -> list[tuple[str, np.ndarray]]:
+    """The starts `(name, controls (N-1, m))` for `init`: `"nominal"` (`U = ur`), `"lqr"` (the
+    closed-loop controls of `lqr`, computed with the per-waypoint LQR, or TVLQR where that is
+    undefined, when not given) or `"best"`: both (one where they coincide), lower cost first.
     """
     if init not in INITS:
         raise ValueError(f"ilqr.init: unknown initial guess {init!r}; allowed: {', '.join(INITS)}")
     nominal = np.array(problem.ur)
     if init == "nominal":
-        return nominal, "nominal"
+        return [("nominal", nominal)]
     if lqr is None:
         try:
             lqr = per_waypoint_lqr(problem)
         except LQRUndefinedError:
             lqr = tvlqr(problem)
+    from_lqr = ("lqr", np.array(lqr.controls))
     if init == "lqr":
-        return np.array(lqr.controls), "lqr"
-    nominal_cost = problem.cost(rollout(problem, nominal), nominal)
-    if lqr.cost <= nominal_cost:
-        return np.array(lqr.controls), "lqr"
-    return nominal, "nominal"
+        return [from_lqr]
+    if np.array_equal(from_lqr[1], nominal) or not np.all(np.isfinite(from_lqr[1])):
+        return [("nominal", nominal)]
+    if lqr.cost <= problem.cost(rollout(problem, nominal), nominal):
+        return [from_lqr, ("nominal", nominal)]
+    return [("nominal", nominal), from_lqr]
 
 
 def forward_pass(
@@ -174,6 +177,7 @@ class NumpyBackend:
         Xs, Us, costs = forward_pass(problem, X, U, bp.k, bp.K, alphas, self.limits)
         with np.errstate(all="ignore"):
             reduction = np.where(np.isfinite(costs), -problem.cost_change(X, U, Xs, Us), -np.inf)
+        reduction = np.where(_faithful(Xs, X, alphas, bp.step[0]), reduction, -np.inf)
         return _choose(reduction, alphas, bp.dV, armijo, best, Xs, Us, X, U)
 
 
@@ -221,7 +225,8 @@ class NumbaBackend:
         Xs, Us = np.empty((len(alphas), *X.shape)), np.empty((len(alphas), *U.shape))
         reduction = np.full(len(alphas), -np.inf)
         for i, alpha in enumerate(alphas):
-            if rollout_kernel(problem.x0, X, U, bp.k, bp.K, float(alpha), problem.dt, box, Xs[i], Us[i]):
+            rolled = rollout_kernel(problem.x0, X, U, bp.k, bp.K, float(alpha), problem.dt, box, Xs[i], Us[i])
+            if rolled and _faithful(Xs[i : i + 1], X, alphas[i : i + 1], bp.step[0])[0]:
                 reduction[i] = -kernels.cost_change(
                     X, U, Xs[i], Us[i], problem.r, problem.ur, problem.Q, problem.R, problem.Qf
                 )
@@ -237,20 +242,18 @@ class ParallelBackend:
     The backward pass is the same Riccati recursion, by blocks (`scan.riccati_scan`), with the
     adjoint gradient from `scan.costates`. The forward pass is iLQR's closed loop
     `u = U + alpha k + K (x - X)`, rolled out by Newton's method on the whole trajectory
-    (`scan.closed_loop_scan`, started from the linearized prediction). Where that does not
-    converge (large steps, far from the optimum) the step is taken open loop instead:
-    `U + alpha dU`, with `dU = k + K dX` the LQ subproblem's optimal change of the controls
-    (counted in `open_loop_steps`). Both have the same expected change, the quadratic model of
-    J along the step. Differences from the sequential backends: with `ddp` the second-order
-    dynamics terms are weighted by the costates, not by DDP's value gradients, which makes
-    the step the exact Newton step of `J(U)` (Pantoja 1988); `mu` adds `mu |du|^2 / 2` to the
-    subproblem (the same as theirs while `mu = 0`).
+    (`scan.closed_loop_scan`, started from the linearized prediction); where that does not
+    converge (large steps, far from the optimum) by the plain loop (counted in
+    `sequential_rollouts`): the same rollout either way. With `ddp` the second-order dynamics
+    terms are weighted by the costates, as in the sequential passes (Pantoja's exact Newton
+    step of `J(U)`). `mu` adds `mu |du|^2 / 2` to the subproblem (the same as theirs while
+    `mu = 0`, which it is unless no step size was accepted).
     """
 
     name = "parallel"
 
     def __init__(self):
-        self.open_loop_steps = 0
+        self.sequential_rollouts = 0
         self._expansion: tuple = (None, None)  # ((X, U, A, ddp), LQ data): reused while mu is raised
 
     def _lq_data(self, problem, X, U, A, B, ddp):
@@ -281,8 +284,7 @@ class ParallelBackend:
         lq = scan.riccati_scan(A, B, lxx, lux, luu + mu * np.eye(m), lx, lu, problem.Qf, pf)
         if lq is None:
             return None
-        step_X = scan.affine_scan(A + B @ lq.K, np.einsum("kij,kj->ki", B, lq.k), np.zeros(n))
-        step_U = lq.k + np.einsum("kij,kj->ki", lq.K, step_X[:-1])
+        step_X, step_U = linear_step(A, B, lq.k, lq.K)
         curvature = (
             np.einsum("ki,kij,kj->", step_X[:-1], lxx, step_X[:-1])
             + 2.0 * np.einsum("ki,kij,kj->", step_U, lux, step_X[:-1])
@@ -293,11 +295,9 @@ class ParallelBackend:
         return BackwardPass(lq.k, lq.K, dV, gradient, step=(step_X, step_U))
 
     def line_search(self, problem, X, U, bp, alphas, armijo, best):
-        """Closed-loop rollouts by Newton (open loop where that diverges), largest step size first
-        (all of them with `best`)."""
-        step_X, step_U = bp.step
-        T, n, m = step_U.shape[0], X.shape[1], U.shape[1]
-        zero_gains = np.zeros((T, m, n))
+        """Closed-loop rollouts by Newton (the plain loop where that diverges), largest step size
+        first (all of them with `best`)."""
+        step_X = bp.step[0]
         Xs, Us = np.empty((len(alphas), *X.shape)), np.empty((len(alphas), *U.shape))
         reduction = np.full(len(alphas), -np.inf)
         for i, alpha in enumerate(alphas):
@@ -307,18 +307,39 @@ class ParallelBackend:
             )
             if rolled is not None:
                 Xs[i], Us[i] = rolled
-            else:
-                self.open_loop_steps += 1
-                Us[i] = U + alpha * step_U
-                rolled = scan.closed_loop_scan(problem.model, problem.dt, problem.x0, guess, Us[i], zero_gains)
-                Xs[i] = rolled[0] if rolled is not None else rollout(problem, Us[i])
+            else:  # Newton did not converge (a large step far from the optimum): the plain loop, same rollout
+                self.sequential_rollouts += 1
+                Xs[i : i + 1], Us[i : i + 1], _ = forward_pass(problem, X, U, bp.k, bp.K, alphas[i : i + 1])
             with np.errstate(all="ignore"):
                 change = problem.cost_change(X, U, Xs[i], Us[i])
-            if np.isfinite(change):
+            if np.isfinite(change) and _faithful(Xs[i : i + 1], X, alphas[i : i + 1], step_X)[0]:
                 reduction[i] = -change
             if not best and _acceptable(reduction[i : i + 1], alphas[i : i + 1], bp.dV, armijo)[0]:
                 break
         return _choose(reduction, alphas, bp.dV, armijo, best, Xs, Us, X, U)
+
+
+FIDELITY = 1.0  # a rollout may leave its linear prediction by at most this fraction of the predicted step
+
+
+def linear_step(A: np.ndarray, B: np.ndarray, k: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The full step `(dX: (N, n), dU: (N-1, m))` of the linearized closed loop
+    `dx_{j+1} = A_j dx_j + B_j du_j`, `du_j = k_j + K_j dx_j`, `dx_0 = 0` (a blocked scan)."""
+    step_X = scan.affine_scan(A + B @ K, np.einsum("kij,kj->ki", B, k), np.zeros(A.shape[1]))
+    return step_X, k + np.einsum("kij,kj->ki", K, step_X[:-1])
+
+
+def _faithful(Xs: np.ndarray, X: np.ndarray, alphas: np.ndarray, step_X: np.ndarray) -> np.ndarray:
+    """`(L,)`: whether each rollout `Xs: (L, N, n)` of step size `alphas: (L,)` stays within
+    `FIDELITY` times its predicted step of the linear prediction `X + alpha dX`.
+
+    A trust region on the step: far from the optimum the closed loop of a large step can be
+    chaotic (its states then depend on the round-off of the machine that rolled it out, and so
+    would the iterate); such steps are rejected, whatever their cost, so that every backend
+    takes the same steps."""
+    with np.errstate(all="ignore"):
+        deviation = np.abs(Xs - X - alphas[:, None, None] * step_X).max(axis=(1, 2))
+        return deviation <= FIDELITY * alphas * np.abs(step_X).max()
 
 
 def _gradient_norm(gradient: np.ndarray, U: np.ndarray, limits: np.ndarray | None) -> float:
@@ -365,70 +386,83 @@ def get_backend(
     return NumpyBackend()
 
 
-def ilqr(
-    problem: TrackingProblem,
-    U_init: np.ndarray | None = None,
-    options: ILQROptions = ILQROptions(),
-    callback: Callback | None = None,
-    lqr: ControllerResult | None = None,
-    plant: Plant | None = None,
-) -> ControllerResult:
-    """Optimize the controls from `U_init: (N-1, m)` (or `options.init`), then close the loop
-    of the optimal plan with its final TVLQR gains on the plant.
+def _predict(bp: BackwardPass, A: np.ndarray, B: np.ndarray) -> None:
+    """Add the linear prediction of the full step to a backward pass that has none."""
+    if bp.step is None:
+        bp.step = linear_step(A, B, bp.k, bp.K)
 
-    `info` holds `init` (the start used), `gradient_norm` (`max |dJ/dU|` at the plan), `mu`
-    and `reason` (why it stopped).
+
+@dataclass
+class _Run:
+    """One optimization from one start."""
+
+    start: str
+    X: np.ndarray
+    U: np.ndarray
+    cost: float
+    status: Status
+    reason: str
+    iterations: int
+    history: list[float]
+    mu: float
+    retries: int
+
+
+def _optimize(
+    problem: TrackingProblem,
+    start: str,
+    U: np.ndarray,
+    options: ILQROptions,
+    backend,
+    limits: np.ndarray | None,
+    callback: Callback | None,
+) -> _Run:
+    """The iLQR/DDP iterations from `U: (N-1, m)` until a stopping test fires.
+
+    Where DDP's Hessian is not positive definite at the current `mu`, the iteration takes the
+    Gauss-Newton step (always defined) instead of raising `mu`: raising it only shortens DDP's
+    steps there, and a `mu` that bounces up and down while every tiny step is accepted stalls
+    the solve. `mu` rises only when no step size is accepted for either step.
     """
-    start = time.perf_counter()
-    if U_init is None:
-        U, init_name = initial_controls(problem, options.init, lqr)
-    else:
-        U, init_name = np.array(U_init, dtype=float), "given"
-        if U.shape != problem.ur.shape or not np.all(np.isfinite(U)):
-            raise ValueError(f"U_init: expected finite values of shape {problem.ur.shape}, got {U.shape}")
-    limits = None if options.control_limits is None else np.asarray(options.control_limits, dtype=float)
-    if limits is not None:
-        U = np.clip(U, -limits, limits)  # start feasible
     X = rollout(problem, U)
     J = float(problem.cost(X, U))
     if not np.isfinite(J):
         raise ValueError("U_init: the initial rollout is not finite")
     alphas = np.array(options.step_sizes)
-    backend = get_backend(options.backend, problem.N, limits)
     mu, delta = options.mu_init, 1.0
     history = [J]
-    status, reason, gradient_norm = "max_iterations", "reached max_iterations", np.inf
+    status, reason = Status.MAX_ITERATIONS, f"reached max_iterations={options.max_iterations}"
     iterations = retries = 0
+    best = options.line_search == "best"
+    settled = None  # why the cost test last fired, while the gradient was still above GRADIENT_SLACK tolerances
     while True:
         A, B = linearize(problem, X, U)
-        bp = backend.backward(problem, X, U, A, B, mu, options.ddp)
-        while bp is None:  # Quu not positive definite: more careful
-            delta = max(options.mu_factor, delta * options.mu_factor)
-            mu = max(options.mu_min, mu * delta)
-            if mu > options.mu_max:
-                break
-            bp = backend.backward(problem, X, U, A, B, mu, options.ddp)
         ddp_step = options.ddp
-        if bp is None and options.ddp:  # DDP's Hessian stayed indefinite: a Gauss-Newton step is always defined
-            mu, delta, ddp_step = options.mu_min, 1.0, False
+        bp = backend.backward(problem, X, U, A, B, mu, ddp_step)
+        if bp is None and ddp_step:  # DDP's Hessian is indefinite here: a Gauss-Newton step is always defined
+            ddp_step = False
             bp = backend.backward(problem, X, U, A, B, mu, False)
         if bp is None:
-            status, reason = "failed", f"regularization exceeded mu_max={options.mu_max:g} (Quu not positive definite)"
+            status, reason = Status.FAILED, "the Gauss-Newton Quu is not positive definite (Q or R not definite)"
             break
+        _predict(bp, A, B)
         gradient_norm = _gradient_norm(bp.gradient, U, limits)
         if gradient_norm < options.gradient_tolerance:
-            status, reason = "converged", f"gradient {gradient_norm:.2e} < {options.gradient_tolerance:g}"
+            status, reason = Status.CONVERGED_GRADIENT, f"gradient {gradient_norm:.2e} < {options.gradient_tolerance:g}"
+            break
+        if settled is not None and gradient_norm <= GRADIENT_SLACK * options.gradient_tolerance:
+            status, reason = Status.CONVERGED_COST_CHANGE, f"{settled}, gradient {gradient_norm:.2e}"
             break
         if iterations >= options.max_iterations:
             break
         iterations += 1
-        best = options.line_search == "best"
         index, X_new, U_new, reduction = backend.line_search(problem, X, U, bp, alphas, options.armijo, best)
         if index is None and ddp_step and options.gauss_newton_retry:
             # no step size works for DDP's step (its model is off here): try Gauss-Newton's before raising mu
             bp_gn = backend.backward(problem, X, U, A, B, mu, False)
             retries += 1
             if bp_gn is not None:
+                _predict(bp_gn, A, B)
                 index, X_new, U_new, reduction = backend.line_search(problem, X, U, bp_gn, alphas, options.armijo, best)
                 bp = bp_gn if index is not None else bp
         step_size = 0.0
@@ -441,8 +475,10 @@ def ilqr(
             delta = min(1.0 / options.mu_factor, delta / options.mu_factor)
             mu = mu * delta if mu * delta >= options.mu_min else 0.0
             relative_change = (J_old - J) / max(abs(J_old), 1e-300)
-        elif expected_full <= ROUNDOFF * abs(J):
-            status, reason = "converged", f"expected cost change {expected_full:.1e} below round-off"
+        elif expected_full <= ROUNDOFF * abs(J):  # no step can measure a change: done, to the precision of J
+            close = gradient_norm <= GRADIENT_SLACK * options.gradient_tolerance
+            status = Status.CONVERGED_COST_CHANGE if close else Status.STALLED
+            reason = f"expected cost change {expected_full:.1e} below round-off, gradient {gradient_norm:.2e}"
             break
         else:
             delta = max(options.mu_factor, delta * options.mu_factor)
@@ -451,21 +487,72 @@ def ilqr(
         if callback is not None:
             info = IterationInfo(iterations, J, gradient_norm, step_size, mu, X, U)
             if callback(info) == "stop":
-                status, reason = "stopped", "stopped by callback"
+                status, reason = Status.STOPPED, "stopped by callback"
                 break
+        # the cost test stops the solve only once the gradient is within GRADIENT_SLACK tolerances (checked above)
         if relative_change < options.tolerance:
-            status, reason = "converged", f"relative cost change {relative_change:.2e} < {options.tolerance:g}"
-            break
+            settled = f"relative cost change {relative_change:.2e} < {options.tolerance:g}"
         if mu > options.mu_max:
-            status, reason = "failed", f"no descent step found up to mu_max={options.mu_max:g}"
+            status, reason = Status.FAILED, f"no descent step found up to mu_max={options.mu_max:g}"
             break
-    # Feedback for the final plan: the Gauss-Newton (TVLQR) gains along it.
+    return _Run(start, X, U, J, status, reason, iterations, history, mu, retries)
+
+
+def ilqr(
+    problem: TrackingProblem,
+    U_init: np.ndarray | None = None,
+    options: ILQROptions = ILQROptions(),
+    callback: Callback | None = None,
+    lqr: ControllerResult | None = None,
+    plant: Plant | None = None,
+) -> ControllerResult:
+    """Optimize the controls from `U_init: (N-1, m)` (or `options.init`; `"best"` runs from both
+    starts and keeps the lower final cost), then close the loop of the optimal plan with the
+    TVLQR gains along it on the plant.
+
+    The gains are those of the Gauss-Newton (TVLQR) recursion without the control limits,
+    also on controls the plan holds at a bound: the plant saturates what is applied, and a
+    perturbation that asks for less than the bound gets the feedback it needs (the box-QP
+    pass would give such rows no feedback at all).
+
+    `status` says which test stopped it (`Status`): the relative cost change below `tolerance`
+    ends the solve only once the gradient is within `GRADIENT_SLACK` times `gradient_tolerance`
+    (else the iterations go on); a solve that cannot decrease J any more with a larger gradient
+    is `stalled`.
+    `info` holds `init` (the start kept), `starts` (each start's final cost, status and
+    iterations), `gradient_norm` (`max |dJ/dU|` at the plan), `mu` and `reason` (why it stopped).
+    """
+    begin = time.perf_counter()
+    if U_init is None:
+        starts = initial_guesses(problem, options.init, lqr)
+    else:
+        U = np.array(U_init, dtype=float)
+        if U.shape != problem.ur.shape or not np.all(np.isfinite(U)):
+            raise ValueError(f"U_init: expected finite values of shape {problem.ur.shape}, got {U.shape}")
+        starts = [("given", U)]
+    limits = None if options.control_limits is None else np.asarray(options.control_limits, dtype=float)
+    backend = get_backend(options.backend, problem.N, limits)
+    runs: list[_Run] = []
+    for name, U in starts:
+        if limits is not None:
+            U = np.clip(U, -limits, limits)  # start feasible
+        runs.append(_optimize(problem, name, U, options, backend, limits, callback))
+        if runs[-1].status == Status.STOPPED:
+            break
+    run = min(runs, key=lambda r: r.cost)
+    status, reason = run.status, run.reason
+    if runs[-1].status == Status.STOPPED:
+        status, reason = Status.STOPPED, runs[-1].reason
+    X, U = run.X, run.U
+    # Feedback for the final plan: the Gauss-Newton (TVLQR) gains along it, unclamped (see above).
+    feedback = backend if limits is None else get_backend(options.backend, problem.N)
     A, B = linearize(problem, X, U)
-    final = backend.backward(problem, X, U, A, B, 0.0, False)
+    final = feedback.backward(problem, X, U, A, B, 0.0, False)
+    gradient_norm = np.inf
     if final is not None:
         gradient_norm = _gradient_norm(final.gradient, U, limits)
     gains = final.K if final is not None else np.zeros((U.shape[0], U.shape[1], X.shape[1]))
-    elapsed = time.perf_counter() - start
+    elapsed = time.perf_counter() - begin
     return evaluate_controller(
         problem,
         "ilqr",
@@ -474,17 +561,18 @@ def ilqr(
         gains,
         plant,
         status=status,
-        iterations=iterations,
-        cost_history=history,
+        iterations=run.iterations,
+        cost_history=run.history,
         solve_time_s=elapsed,
         info={
-            "init": init_name,
+            "init": run.start,
+            "starts": {r.start: {"cost": r.cost, "status": r.status, "iterations": r.iterations} for r in runs},
             "gradient_norm": gradient_norm,
-            "mu": mu,
+            "mu": run.mu,
             "reason": reason,
             "ddp": options.ddp,
             "backend": backend.name,
-            "gauss_newton_retries": retries,
-            **({"open_loop_steps": backend.open_loop_steps} if isinstance(backend, ParallelBackend) else {}),
+            "gauss_newton_retries": run.retries,
+            **({"sequential_rollouts": backend.sequential_rollouts} if isinstance(backend, ParallelBackend) else {}),
         },
     )

@@ -32,6 +32,20 @@ class Model(ABC):
     def m(self) -> int:
         return len(self.control_names)
 
+    def pose_delay(self) -> int:
+        """Steps before a control first moves the pose: the least `j` with
+        `d pose_{k+j} / d u_k != 0` at a generic state (1 for `unicycle3`, whose controls are the
+        speeds; 2 for `diffdrive7`, whose controls reach the pose through its speed states).
+        A receding horizon shorter than this cannot see what its first control does."""
+        x, u, dt = np.linspace(0.3, 0.9, self.n), np.linspace(0.2, 0.4, self.m), 0.1
+        A, B = self.jacobians(x[None], u[None], dt)
+        reach = B[0]
+        for j in range(1, self.n + 1):
+            if np.abs(reach[POSE]).max() > 0.0:
+                return j
+            reach = A[0] @ reach
+        raise ValueError(f"model {self.name}: the controls never reach the pose")
+
     @abstractmethod
     def step(self, X: np.ndarray, U: np.ndarray, dt: float) -> np.ndarray:
         """Next states. `X: (..., n)`, `U: (..., m)` -> `(..., n)`."""

@@ -15,7 +15,7 @@ from dataclasses import replace
 import numpy as np
 
 from .ilqr import ILQROptions, ilqr
-from .problem import ControllerResult, Plant, TrackingProblem, tracking_metrics
+from .problem import ControllerResult, Plant, ProblemError, Status, TrackingProblem, tracking_metrics, worst_status
 
 
 def mpc(
@@ -29,17 +29,25 @@ def mpc(
 
     `U_init: (N-1, m)` seeds the first window (default: the reference controls). The result's
     plan is the closed loop itself with zero gains (MPC's law is the re-solve), `iterations`
-    the total over all windows, `info["window_iterations"]` per knot.
+    the total over all windows, `info["window_iterations"]` and `info["window_statuses"]` per
+    knot, `info["windows_at_max_iterations"]` how many windows the iteration limit cut.
+    `status` is the worst window's (`worst_status`): `max_iterations` when any window was cut.
+    A horizon shorter than the model's `pose_delay` cannot see the pose: `ProblemError`.
     """
-    if horizon < 1:
-        raise ValueError(f"mpc.horizon: {horizon} is out of range; allowed: 1 or more")
+    delay = problem.model.pose_delay()
+    if horizon < delay:
+        raise ProblemError(
+            "mpc.horizon",
+            f"{horizon} cannot see the pose: {problem.model.name}'s controls reach it after {delay} steps; "
+            f"allowed: {delay} or more",
+        )
     start = time.perf_counter()
     N, n, m = problem.N, problem.model.n, problem.model.m
     step = plant if plant is not None else problem.step
     guess = np.array(problem.ur if U_init is None else U_init, dtype=float)
     X, U = np.empty((N, n)), np.empty((N - 1, m))
     X[0] = problem.x0
-    per_window = []
+    per_window, statuses = [], []
     window_options = replace(options, init="nominal")
     for k in range(N - 1):
         end = min(k + horizon, N - 1)
@@ -55,6 +63,7 @@ def mpc(
         )
         result = ilqr(window, U_init=guess[: end - k], options=window_options)
         per_window.append(result.iterations)
+        statuses.append(result.status)
         U[k] = result.plan_controls[0]
         X[k + 1] = step(X[k], U[k])
         shifted = result.plan_controls[1:]
@@ -68,8 +77,13 @@ def mpc(
         controls=U,
         cost=float(problem.cost(X, U)),
         metrics=tracking_metrics(problem, X, U),
-        status="converged",
+        status=worst_status(statuses),
         iterations=int(sum(per_window)),
         solve_time_s=time.perf_counter() - start,
-        info={"horizon": horizon, "window_iterations": per_window},
+        info={
+            "horizon": horizon,
+            "window_iterations": per_window,
+            "window_statuses": statuses,
+            "windows_at_max_iterations": sum(s == Status.MAX_ITERATIONS for s in statuses),
+        },
     )

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from enum import Enum
 
 import numpy as np
 
@@ -233,6 +234,57 @@ def tracking_metrics(problem: TrackingProblem, X: np.ndarray, U: np.ndarray) -> 
     }
 
 
+class Status(str, Enum):
+    """How a controller's solve ended; a `str`, so JSON and YAML hold the plain value.
+
+    iLQR (which test stopped it): `converged_gradient` (`max |dJ/dU|`, projected on the box with
+    limits, below `gradient_tolerance`), `converged_cost_change` (the relative cost change of
+    a step below `tolerance`, or no step could measure a change above round-off, with the
+    gradient within `GRADIENT_SLACK` times `gradient_tolerance`), `stalled` (that cost test
+    fired but the gradient is still far above: not an optimum), `max_iterations`, `stopped`
+    (by the caller), `failed` (no descent direction up to `mu_max`).
+    LQR: `ok`, or `diverged` (the closed loop ran away: `closed_loop_diverged`).
+    MPC: the worst of its windows' statuses (`worst_status`).
+    """
+
+    CONVERGED_GRADIENT = "converged_gradient"
+    CONVERGED_COST_CHANGE = "converged_cost_change"
+    STALLED = "stalled"
+    MAX_ITERATIONS = "max_iterations"
+    STOPPED = "stopped"
+    FAILED = "failed"
+    DIVERGED = "diverged"
+    OK = "ok"
+
+    def __str__(self) -> str:
+        return self.value
+
+    @property
+    def converged(self) -> bool:
+        """Whether the plan is an optimum to the configured tolerances."""
+        return self in (Status.CONVERGED_GRADIENT, Status.CONVERGED_COST_CHANGE)
+
+
+GRADIENT_SLACK = 100.0  # a cost-change stop counts as converged up to this many gradient tolerances
+
+# best first: MPC reports its worst window by this order
+STATUS_ORDER = (
+    Status.OK,
+    Status.CONVERGED_GRADIENT,
+    Status.CONVERGED_COST_CHANGE,
+    Status.STALLED,
+    Status.MAX_ITERATIONS,
+    Status.STOPPED,
+    Status.DIVERGED,
+    Status.FAILED,
+)
+
+
+def worst_status(statuses: list[Status]) -> Status:
+    """The worst of `statuses` in `STATUS_ORDER`."""
+    return max(statuses, key=STATUS_ORDER.index)
+
+
 @dataclass
 class ControllerResult:
     """What every controller returns.
@@ -240,8 +292,8 @@ class ControllerResult:
     The plan (`plan_states: (N, n)`, `plan_controls: (N-1, m)`) and gains `(N-1, m, n)` define
     the law `u_k = plan_controls[k] + gains[k] @ (x_k - plan_states[k])`; `states: (N, n)` and
     `controls: (N-1, m)` are its closed-loop rollout on the plant, `cost` its J.
-    `status` is `"ok"` for the LQR controllers and `converged | max_iterations | failed |
-    stopped` for iLQR; `info` holds solver-specific facts (e.g. LQR fallback knots).
+    `status` is a `Status` (`ok` or `diverged` for the LQR controllers, which test stopped
+    iLQR, MPC's worst window); `info` holds solver-specific facts (e.g. LQR fallback knots).
     """
 
     name: str
@@ -252,7 +304,7 @@ class ControllerResult:
     controls: np.ndarray
     cost: float
     metrics: dict[str, float]
-    status: str = "ok"
+    status: Status = Status.OK
     iterations: int = 0
     cost_history: list[float] = field(default_factory=list)
     solve_time_s: float = 0.0

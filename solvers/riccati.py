@@ -127,7 +127,8 @@ def backward_pass(
     positive definite.
 
     `mu` regularizes the control Hessian (Levenberg-Marquardt). `hessians = (fxx, fxu, fuu)`
-    from `model.hessians` adds the second-order dynamics terms of DDP (`V_x . f_xx` etc.);
+    from `model.hessians` adds the second-order dynamics terms of DDP weighted by the costates
+    (`lam_{k+1} . f_xx` etc.: the exact Newton step of `J(U)`, Pantoja 1988, as `scan`'s pass);
     without them this is the Gauss-Newton (iLQR) pass. `limits: (m,)` bounds the controls,
     `|u_k| <= limits`: each step's `k` solves the box QP (control-limited DDP, Tassa, Mansard &
     Todorov 2014) and the clamped controls get no feedback.
@@ -156,10 +157,10 @@ def backward_pass(
         Qxx = Q + AtVxx @ Ak
         Quu = R + BtVxx @ Bk
         Qux = BtVxx @ Ak
-        if hessians is not None:
-            Qxx = Qxx + (Vx @ fxx[k]).reshape(n, n)
-            Qux = Qux + (Vx @ fxu[k]).reshape(n, m).T
-            Quu = Quu + (Vx @ fuu[k]).reshape(m, m)
+        if hessians is not None:  # weighted by the costate: the exact Newton step of J(U) (Pantoja 1988)
+            Qxx = Qxx + (lam @ fxx[k]).reshape(n, n)
+            Qux = Qux + (lam @ fxu[k]).reshape(n, m).T
+            Quu = Quu + (lam @ fuu[k]).reshape(m, m)
         gradient[k] = lu + Bk.T @ lam
         lam = lx + Ak.T @ lam
         Quu_inv = _inverse_if_positive_definite(Quu + eye_m)
