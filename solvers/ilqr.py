@@ -406,6 +406,7 @@ class _Run:
     history: list[float]
     mu: float
     retries: int
+    gauss_newton_steps: int
 
 
 def _optimize(
@@ -432,7 +433,7 @@ def _optimize(
     mu, delta = options.mu_init, 1.0
     history = [J]
     status, reason = Status.MAX_ITERATIONS, f"reached max_iterations={options.max_iterations}"
-    iterations = retries = 0
+    iterations = retries = gauss_newton_steps = 0
     best = options.line_search == "best"
     settled = None  # why the cost test last fired, while the gradient was still above GRADIENT_SLACK tolerances
     while True:
@@ -465,9 +466,11 @@ def _optimize(
                 _predict(bp_gn, A, B)
                 index, X_new, U_new, reduction = backend.line_search(problem, X, U, bp_gn, alphas, options.armijo, best)
                 bp = bp_gn if index is not None else bp
+                ddp_step = index is None
         step_size = 0.0
         expected_full = -(bp.dV[0] + bp.dV[1])
         if index is not None:
+            gauss_newton_steps += options.ddp and not ddp_step
             step_size = float(alphas[index])
             J_old, J = J, J - reduction
             X, U = X_new, U_new
@@ -495,7 +498,7 @@ def _optimize(
         if mu > options.mu_max:
             status, reason = Status.FAILED, f"no descent step found up to mu_max={options.mu_max:g}"
             break
-    return _Run(start, X, U, J, status, reason, iterations, history, mu, retries)
+    return _Run(start, X, U, J, status, reason, iterations, history, mu, retries, gauss_newton_steps)
 
 
 def ilqr(
@@ -520,7 +523,8 @@ def ilqr(
     (else the iterations go on); a solve that cannot decrease J any more with a larger gradient
     is `stalled`.
     `info` holds `init` (the start kept), `starts` (each start's final cost, status and
-    iterations), `gradient_norm` (`max |dJ/dU|` at the plan), `mu` and `reason` (why it stopped).
+    iterations), `gradient_norm` (`max |dJ/dU|` at the plan), `mu`, `reason` (why it stopped)
+    and, with DDP, `gauss_newton_steps` (accepted steps that were Gauss-Newton's).
     """
     begin = time.perf_counter()
     if U_init is None:
@@ -573,6 +577,7 @@ def ilqr(
             "ddp": options.ddp,
             "backend": backend.name,
             "gauss_newton_retries": run.retries,
+            "gauss_newton_steps": run.gauss_newton_steps,
             **({"sequential_rollouts": backend.sequential_rollouts} if isinstance(backend, ParallelBackend) else {}),
         },
     )

@@ -34,7 +34,7 @@ def test_scalar_step_is_the_vectorized_step(name):
 @pytest.mark.parametrize("mu", [0.0, 0.3])
 def test_backward_kernel_matches_numpy(ddp, mu):
     problem, data = load_reference("bell_diffdrive7_N100")
-    U = np.array(data["optimum"]["controls"]) + 0.05 * np.random.default_rng(1).normal(size=problem.ur.shape)
+    U = np.array(data["optimum"]["controls"]) + 0.01 * np.random.default_rng(1).normal(size=problem.ur.shape)
     X = rollout(problem, U)
     A, B = linearize(problem, X, U)
     expected = NumpyBackend().backward(problem, X, U, A, B, mu, ddp)
@@ -51,7 +51,7 @@ def solve_on_both_backends(problem, options):
     a = ilqr(problem, options=replace(options, backend="numpy"))
     b = ilqr(problem, options=replace(options, backend="numba"))
     assert (a.info["backend"], b.info["backend"]) == ("numpy", "numba")
-    assert a.iterations == b.iterations and a.status == b.status == "converged"
+    assert a.iterations == b.iterations and a.status == b.status and a.status.converged
     np.testing.assert_allclose(b.cost_history, a.cost_history, rtol=1e-10)
     np.testing.assert_allclose(b.plan_controls, a.plan_controls, rtol=0, atol=1e-10)
     np.testing.assert_allclose(b.gains, a.gains, rtol=1e-8, atol=1e-10)

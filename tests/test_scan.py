@@ -2,6 +2,7 @@
 recursions written out here, the sequential backward pass, the model's own rollouts, and a
 finite-difference Newton step."""
 
+from dataclasses import replace
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -176,11 +177,15 @@ def test_newton_rollout_reports_non_convergence():
     assert closed_loop_scan(problem.model, problem.dt, problem.x0, X, U, bp.K, bp.k, max_iterations=8) is None
 
 
-def test_parallel_backend_falls_back_to_open_loop_steps_and_still_converges():
+def test_parallel_backend_falls_back_to_the_plain_loop_and_takes_the_sequential_steps():
     problem, data = load_reference("bell_unicycle3_N500")
     options = ILQROptions(backend="parallel", ddp=True, tolerance=0.0, gradient_tolerance=1e-9, init="nominal")
     result = ilqr(problem, options=options)
-    assert result.status == "converged" and result.info["open_loop_steps"] >= 1
+    sequential = ilqr(problem, options=replace(options, backend="numpy"))
+    assert result.status.converged and result.info["sequential_rollouts"] >= 1
+    assert abs(result.iterations - sequential.iterations) <= 1  # the same steps; the last one below 1e-9 or not
+    common = min(result.iterations, sequential.iterations)
+    np.testing.assert_allclose(result.cost_history[:common], sequential.cost_history[:common], rtol=1e-9)
     assert np.abs(cost_gradient(problem, result.plan_controls)).max() < 1e-8
     assert result.cost == pytest.approx(data["optimum"]["J"], rel=1e-9)
     assert np.all(np.diff(result.cost_history) <= 0.0)

@@ -54,7 +54,7 @@ def test_ilqr_reaches_the_ipopt_optimum_from_the_nominal_start(reference, ddp, b
     problem, data = reference
     result = ilqr(problem, options=replace(TIGHT[ddp], backend=backend))
     J_star = data["optimum"]["J"]
-    assert result.status == "converged", result.info["reason"]
+    assert result.status.converged, result.info["reason"]
     assert abs(result.cost - J_star) <= 1e-8 * J_star
     gradient = cost_gradient(problem, result.plan_controls)
     assert np.abs(gradient).max() < GRADIENT_BOUND[ddp]
@@ -100,7 +100,7 @@ def test_default_start_reaches_a_local_optimum_no_worse_than_lqr(reference):
     problem, data = reference
     lqr = per_waypoint_lqr(problem)
     result = ilqr(problem, options=ILQROptions(tolerance=0.0, gradient_tolerance=1e-7, max_iterations=2000), lqr=lqr)
-    assert result.status == "converged"
+    assert result.status.converged
     assert result.cost <= lqr.cost
     assert np.abs(cost_gradient(problem, result.plan_controls)).max() < 1e-5
     known = [m["J"] for m in data["local_minima"]["minima"]]
@@ -154,10 +154,10 @@ def test_warm_start_from_the_optimum_needs_no_iterations():
     first = ilqr(problem, options=TIGHT[True])
     again = ilqr(problem, U_init=first.plan_controls, options=ILQROptions(gradient_tolerance=1e-6))
     assert again.info["init"] == "given" and again.iterations == 0
-    assert again.cost == pytest.approx(first.cost, rel=1e-14)
+    assert again.cost == pytest.approx(first.cost, rel=1e-11)  # the same controls rolled out by the loop and by Newton
 
 
-def test_rejected_ddp_step_is_retried_as_gauss_newton():
+def test_ddp_takes_gauss_newton_steps_where_its_hessian_is_indefinite():
     # crocoddyl's regulation problem from rest: DDP's early second-order models are poor
     problem = TrackingProblem(
         get_model("unicycle3"),
@@ -172,8 +172,8 @@ def test_rejected_ddp_step_is_retried_as_gauss_newton():
     options = replace(TIGHT[True], backend="numpy")
     retried = ilqr(problem, options=options)
     plain = ilqr(problem, options=replace(options, gauss_newton_retry=False))
-    assert retried.info["gauss_newton_retries"] >= 1 and plain.info["gauss_newton_retries"] == 0
-    assert retried.status == plain.status == "converged"
+    assert retried.info["gauss_newton_steps"] >= 1 and plain.info["gauss_newton_retries"] == 0
+    assert retried.status.converged and plain.status.converged
     assert retried.cost == pytest.approx(plain.cost, rel=1e-12)
     assert np.all(np.diff(retried.cost_history) <= 0.0)
 
@@ -228,7 +228,7 @@ def test_zero_position_weight_makes_per_waypoint_lqr_a_clear_error():
     assert info.value.field == "Q"
     # TVLQR and iLQR remain defined (the terminal weight still sees x and y)
     assert np.isfinite(tvlqr(blind).cost)
-    assert ilqr(blind, options=ILQROptions(init="best")).status == "converged"
+    assert ilqr(blind, options=ILQROptions(init="best")).status.converged
 
 
 @pytest.mark.parametrize(
@@ -286,7 +286,7 @@ def test_bad_inputs_name_the_argument(field, change, message):
 def test_ilqr_never_increases_the_cost_and_beats_its_start(seed, name, N, ddp, backend):
     problem = _small_problem(np.random.default_rng(seed), name, N)
     result = ilqr(problem, options=ILQROptions(ddp=ddp, max_iterations=50, backend=backend))
-    assert result.status in ("converged", "max_iterations")
+    assert result.status.converged or result.status == "max_iterations"
     assert np.all(np.diff(result.cost_history) <= 0.0)
     assert result.cost <= result.cost_history[0] * (1 + 1e-12)
     assert np.all(np.isfinite(result.states))
@@ -350,7 +350,7 @@ def test_control_limited_ilqr_respects_the_box_and_is_stationary():
         for ddp in (False, True)
     ]
     for result in results:
-        assert result.status == "converged"
+        assert result.status.converged
         assert np.all(np.abs(result.plan_controls) <= np.array(limits) + 1e-12)
         assert np.abs(result.plan_controls[:, 0]).max() == pytest.approx(1.3), "the limit is active"
         g = cost_gradient(problem, result.plan_controls)  # KKT: projected gradient vanishes
