@@ -77,8 +77,24 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _yaml_scalar(value: object) -> str:
+    """A value as YAML writes it (`null`, `false`, `1.0e-06`)."""
+    return yaml.safe_dump(value, default_flow_style=True).removesuffix("\n...\n").strip()
+
+
 def _list_params() -> str:
-    return "\n".join(f"{p.key:28s} {p.range_text():34s} default {p.default!r:12} {p.help}" for p in PARAMS.values())
+    return "\n".join(
+        f"{p.key:28s} {p.range_text():34s} default {_yaml_scalar(p.default):12} {p.help}" for p in PARAMS.values()
+    )
+
+
+def _json_target(path: str) -> None:
+    """Refuse a `--json` path whose folder does not exist (before solving)."""
+    folder = Path(path).resolve().parent
+    if not folder.is_dir():
+        raise ConfigError([("--json", f"folder {folder} does not exist")])
+    if Path(path).is_dir():
+        raise ConfigError([("--json", f"{path} is a folder; expected a file name")])
 
 
 def cmd_solve(args: argparse.Namespace) -> int:
@@ -86,6 +102,8 @@ def cmd_solve(args: argparse.Namespace) -> int:
     from .session import build_scenario, solve
 
     config, base_dir = resolve_config(args.config, args.set)
+    if args.json:
+        _json_target(args.json)
     solution = solve(build_scenario(config, base_dir))
     if args.json:
         write_atomically(args.json, json.dumps(solution_json(solution)), backup=False)

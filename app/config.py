@@ -18,11 +18,16 @@ from typing import Any
 
 import yaml
 
+from solvers import get_model
+
 from .params import DEFAULTS, FILE_SHAPE, PARAMS, Param
 
 VERSION = 1
 MAX_CONFIG_BYTES = 1_000_000
 IGNORED_SECTIONS = ("results",)  # written on export for people to read, ignored on load
+# one rule for booleans, wherever they come from (YAML 1.1 reads yes/on as true but 1 as a number)
+BOOLEAN_WORDS = {"true": True, "yes": True, "on": True, "1": True}
+BOOLEAN_WORDS |= {"false": False, "no": False, "off": False, "0": False}
 
 
 class ConfigError(ValueError):
@@ -47,7 +52,10 @@ def coerce(param: Param, value: Any) -> Any:
     if param.kind == "bool":
         if isinstance(value, bool):
             return value
-        raise ValueError(f"{value!r} is not true or false")
+        word = str(value).strip().lower() if isinstance(value, int | str) else None
+        if word in BOOLEAN_WORDS:
+            return BOOLEAN_WORDS[word]
+        raise ValueError(f"{value!r} is not a boolean; allowed: {param.range_text()}")
     if param.kind == "choice":
         if isinstance(value, str) and value in param.choices:
             return value
@@ -99,6 +107,16 @@ class Config(Mapping[str, Any]):
                     f"null is only allowed for path.shape 'file'; allowed: {PARAMS['path.waypoints'].range_text()}",
                 )
             )
+        if not errors and merged["mpc.enabled"]:
+            delay = get_model(merged["model"]).pose_delay()
+            if merged["mpc.horizon"] < delay:
+                errors.append(
+                    (
+                        "mpc.horizon",
+                        f"{merged['mpc.horizon']} cannot see the pose: {merged['model']}'s controls reach it "
+                        f"after {delay} steps; allowed: {delay} or more",
+                    )
+                )
         if errors:
             raise ConfigError(errors)
         self._values = merged
@@ -246,12 +264,36 @@ def dump_yaml(config: Config, results: Mapping[str, Any] | None = None) -> str:
     return yaml.safe_dump(doc, sort_keys=False, default_flow_style=False)
 
 
+def _existing_mode(path: Path) -> int:
+    """The file's current permission bits, or for a new file what the umask allows (0644 under 022)."""
+    try:
+        return path.stat().st_mode & 0o777
+    except FileNotFoundError:
+        return 0o666 & ~_umask()
+
+
+def _umask() -> int:
+    """The process's umask, read without changing it where Linux shows it (setting it, even
+    briefly, would race with other threads creating files)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except OSError:
+        pass
+    umask = os.umask(0o022)
+    os.umask(umask)
+    return umask
+
+
 def write_atomically(path: str | Path, text: str, backup: bool = True) -> Path | None:
     """Write `text` to `path` through a temp file and a rename, so a failed write leaves the
-    old file intact. An existing file is first copied to `<path>.bak` (returned)."""
+    old file intact. An existing file is first copied to `<path>.bak` (returned). The file
+    keeps the old file's permissions; a new one gets the umask's (like `open`)."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.chmod(tmp, _existing_mode(path))  # mkstemp makes it owner-only
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(text)
             f.flush()

@@ -49,10 +49,11 @@ class Param:
         if self.kind == "choice":
             return "one of " + ", ".join(self.choices)
         if self.kind == "bool":
-            return "true or false"
+            return "true or false (also yes/no, on/off, 1/0)"
         if self.kind == "text":
             return "a file path" + (" or null" if self.nullable else "")
-        return f"[{self.min:g}, {self.max:g}]" + (" or null" if self.nullable else "")
+        bounds = f"[{self.min:d}, {self.max:d}]" if self.kind == "int" else f"[{self.min:g}, {self.max:g}]"
+        return bounds + (" or null" if self.nullable else "")
 
 
 def _state_names() -> list[str]:

@@ -16,6 +16,8 @@ SCHEMA = "tracktune.solve/1"
 TABLE_ROWS = (
     ("RMS position error [m]", "rms_position_error", "{:.4f}", True),
     ("max position error [m]", "max_position_error", "{:.4f}", True),
+    ("RMS pos. error after start [m]", "rms_position_error_after_start", "{:.4f}", True),
+    ("max pos. error after start [m]", "max_position_error_after_start", "{:.4f}", True),
     ("final position error [m]", "final_position_error", "{:.4f}", True),
     ("RMS heading error [rad]", "rms_heading_error", "{:.4f}", True),
     ("control effort [m²/s, rad²/s]", "control_effort", "{:.3f}", False),
@@ -31,7 +33,7 @@ LABELS = {"lqr": "LQR", "ilqr": "iLQR", "mpc": "MPC"}
 
 def comparison_rows(solution: Solution) -> list[tuple[str, ...]]:
     """`(label, one cell per controller..., better)` rows, controllers in `solution.results()`
-    order; `better` names the lowest value where they differ as shown."""
+    order; `better` names the controller(s) whose value prints lowest, blank where all print equal."""
     results = solution.results()
     rows = []
     for label, key, fmt, lower_is_better in TABLE_ROWS:
@@ -46,8 +48,12 @@ def comparison_rows(solution: Solution) -> list[tuple[str, ...]]:
         cells = [cell(res) for res in results.values()]
         comparable = {name: res[key] for name, res in results.items() if key in res}
         better = ""
-        if lower_is_better and len(comparable) > 1 and len(set(cells)) > 1:
-            better = LABELS[min(comparable, key=comparable.get)]
+        if lower_is_better and len(comparable) > 1:
+            shown = dict(zip(results, cells, strict=True))
+            lowest = shown[min(comparable, key=comparable.get)]
+            tied = [LABELS[name] for name in comparable if shown[name] == lowest]  # equal as printed: no winner
+            if len(tied) < len(comparable):
+                better = ", ".join(tied)
         rows.append((label, *cells, better))
     return rows
 
@@ -86,8 +92,12 @@ def _controller_json(result: ControllerResult, with_iterations: bool) -> dict[st
         "gains": result.gains.tolist(),
         "cost": float(result.cost),
         "metrics": {k: float(v) for k, v in result.metrics.items()},
-        "status": result.status,
+        "status": str(result.status),
     }
+    if "reason" in result.info:
+        doc["reason"] = str(result.info["reason"])
+    if "windows_at_max_iterations" in result.info:
+        doc["windows_at_max_iterations"] = int(result.info["windows_at_max_iterations"])
     if result.info.get("undefined_knots"):
         doc["undefined_knots"] = result.info["undefined_knots"]
     if with_iterations:

@@ -23,6 +23,7 @@ from solvers import (
     per_waypoint_lqr,
     rollout,
     tvlqr,
+    wrap_angle,
 )
 from solvers.ilqr import Callback
 from solvers.mpc import mpc
@@ -73,7 +74,8 @@ def build_scenario(config: Config, base_dir: Path | None = None, waypoints: np.n
     model = get_model(config["model"])
     r, ur = model.lift_reference(kin.positions, kin.headings, kin.speeds, kin.turn_rates)
     x0 = r[0].copy()
-    x0[POSE] += [config["initial_offset.dx"], config["initial_offset.dy"], config["initial_offset.dtheta"]]
+    # the heading offset wrapped to [-pi, pi): offsets that differ by 2 pi are one pose and one problem
+    x0[POSE] += [config["initial_offset.dx"], config["initial_offset.dy"], wrap_angle(config["initial_offset.dtheta"])]
 
     def weights(matrix: str, names: tuple[str, ...]) -> np.ndarray:
         return np.diag([config[f"cost.{matrix}.{name}"] for name in names])
@@ -163,12 +165,16 @@ class Solution:
                 out[name] = {"status": "error", "error": self.lqr_error}
                 continue
             out[name] = {
-                "status": result.status,
+                "status": str(result.status),
                 "cost": float(result.cost),
                 **{k: float(v) for k, v in result.metrics.items()},
                 "iterations": int(result.iterations),
                 "solve_time_s": float(result.solve_time_s),
             }
+            if "reason" in result.info:
+                out[name]["reason"] = str(result.info["reason"])
+            if "windows_at_max_iterations" in result.info:
+                out[name]["windows_at_max_iterations"] = int(result.info["windows_at_max_iterations"])
         return out
 
 

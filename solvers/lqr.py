@@ -7,10 +7,11 @@ import time
 import numpy as np
 import scipy.linalg
 
-from .problem import ControllerResult, Plant, ProblemError, TrackingProblem, evaluate_controller
+from .problem import ControllerResult, Plant, ProblemError, Status, TrackingProblem, evaluate_controller
 from .riccati import backward_pass
 
 STABLE_RADIUS = 1.0 - 1e-9  # a closed loop at or above this spectral radius is not stabilizing
+DIVERGED_SENSITIVITY = 1.0 / np.sqrt(np.finfo(float).eps)  # ~6.7e7: beyond it half the digits are round-off
 
 
 class LQRUndefinedError(ProblemError):
@@ -153,18 +154,53 @@ def per_waypoint_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarra
     return K, undefined
 
 
+def closed_loop_sensitivity(problem: TrackingProblem, result: ControllerResult) -> float:
+    """`max_k max |d x_k / d x_0|` of the closed loop of `result` (its states and gains): the
+    product of `A_j + B_j G_j` along the trajectory, renormalized as it grows (a finite-time
+    Lyapunov measure). A perturbation of x0 (or round-off) is amplified by up to this factor."""
+    A, B = linearize(problem, result.states, result.controls)
+    M = A + B @ result.gains
+    P, log_scale, worst = np.eye(problem.model.n), 0.0, 0.0
+    with np.errstate(all="ignore"):
+        for k in range(M.shape[0]):
+            P = M[k] @ P
+            scale = np.abs(P).max()
+            if not np.isfinite(scale) or scale == 0.0:
+                return np.inf if not np.isfinite(scale) else float(np.exp(worst))
+            log_scale += np.log(scale)
+            P /= scale
+            worst = max(worst, log_scale)
+    return float(np.exp(min(worst, 700.0)))
+
+
+def _check_divergence(problem: TrackingProblem, result: ControllerResult) -> ControllerResult:
+    """Status `diverged` where the closed loop is not finite or amplifies round-off in x0 past
+    `DIVERGED_SENSITIVITY` (its trajectory and cost are then digits of round-off, not a result)."""
+    finite = np.all(np.isfinite(result.states)) and np.isfinite(result.cost)
+    sensitivity = closed_loop_sensitivity(problem, result) if finite else np.inf
+    result.info["sensitivity"] = sensitivity
+    if not sensitivity < DIVERGED_SENSITIVITY:
+        result.status = Status.DIVERGED
+        result.info["reason"] = (
+            f"closed loop diverged: a change of x0 is amplified {sensitivity:.1e}x "
+            f"(limit {DIVERGED_SENSITIVITY:.1e}); its trajectory and cost are round-off"
+        )
+    return result
+
+
 def per_waypoint_lqr(problem: TrackingProblem, plant: Plant | None = None) -> ControllerResult:
     """The paper's controller: at each knot the DARE gain of the model linearized at
     `(r_k, ur_k)`, law `u_k = ur_k - K_k (x_k - r_k)`.
 
     `info["undefined_knots"]` lists the knots where the DARE had no stabilizing solution and
-    the held gain was used instead (`info["undefined_reasons"]` says why).
+    the held gain was used instead (`info["undefined_reasons"]` says why). `status` is
+    `diverged` where the closed loop ran away (`closed_loop_sensitivity`), else `ok`.
     """
     start = time.perf_counter()
     A, B = linearize(problem, problem.r, problem.ur)
     K, undefined = per_waypoint_gains(A, B, problem.Q, problem.R)
     elapsed = time.perf_counter() - start
-    return evaluate_controller(
+    result = evaluate_controller(
         problem,
         "lqr",
         problem.r,
@@ -179,6 +215,7 @@ def per_waypoint_lqr(problem: TrackingProblem, plant: Plant | None = None) -> Co
             "fallback": "hold_previous_gain" if undefined else None,
         },
     )
+    return _check_divergence(problem, result)
 
 
 def tvlqr_gains(problem: TrackingProblem) -> np.ndarray:
@@ -197,6 +234,7 @@ def tvlqr(problem: TrackingProblem, plant: Plant | None = None) -> ControllerRes
     start = time.perf_counter()
     G = tvlqr_gains(problem)
     elapsed = time.perf_counter() - start
-    return evaluate_controller(
+    result = evaluate_controller(
         problem, "tvlqr", problem.r, problem.ur, G, plant, solve_time_s=elapsed, info={"mode": "tvlqr"}
     )
+    return _check_divergence(problem, result)

@@ -221,13 +221,19 @@ def tracking_metrics(problem: TrackingProblem, X: np.ndarray, U: np.ndarray) -> 
     """Tracking quality of `X: (N, n)`, `U: (N-1, m)` against the reference.
 
     Position errors in m (distance to the reference point at each knot), heading error in rad
-    (wrapped), `control_effort = dt * sum_k |u_k|^2`.
+    (wrapped), `control_effort = dt * sum_k |u_k|^2`. The `*_after_start` errors leave out the
+    knots no control can change (the initial offset at knot 0, and with `diffdrive7` knot 1 too:
+    knots `< model.pose_delay()`), so they tell controllers apart where the others include the
+    same initial error for everyone.
     """
     position_error = np.hypot(X[:, 0] - problem.r[:, 0], X[:, 1] - problem.r[:, 1])
     heading_error = wrap_angle(X[:, 2] - problem.r[:, 2])
+    reachable = position_error[min(problem.model.pose_delay(), len(position_error) - 1) :]
     return {
         "rms_position_error": float(np.sqrt(np.mean(position_error**2))),
         "max_position_error": float(position_error.max()),
+        "rms_position_error_after_start": float(np.sqrt(np.mean(reachable**2))),
+        "max_position_error_after_start": float(reachable.max()),
         "final_position_error": float(position_error[-1]),
         "rms_heading_error": float(np.sqrt(np.mean(heading_error**2))),
         "control_effort": float(problem.dt * np.sum(U**2)),

@@ -3,6 +3,7 @@ recursions written out here, the sequential backward pass, the model's own rollo
 finite-difference Newton step."""
 
 from dataclasses import replace
+
 import numpy as np
 import pytest
 from hypothesis import given, settings

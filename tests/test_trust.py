@@ -1,0 +1,259 @@
+"""Numbers a controls engineer can trust (issue 12): each result checked against an independent
+computation — scipy's L-BFGS-B on the controls with the adjoint gradient, finite differences,
+the unclamped Riccati recursion, hand-computed metrics."""
+
+import itertools
+import json
+import os
+import stat
+import subprocess
+import sys
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import scipy.optimize
+
+from app.cli import main
+from app.config import Config, ConfigError
+from app.report import comparison_rows
+from app.session import build_scenario, ilqr_options, rerun_on_plant, solve
+from solvers import ProblemError, Status, cost_gradient, fast, ilqr, linearize, per_waypoint_lqr, rollout
+from solvers.ilqr import initial_guesses
+from solvers.lqr import DIVERGED_SENSITIVITY
+from solvers.mpc import mpc
+from solvers.problem import GRADIENT_SLACK
+from solvers.riccati import backward_pass
+
+BACKENDS = ["numpy", "parallel"] + (["numba"] if fast.AVAILABLE else [])
+
+
+def lbfgs(problem, U0: np.ndarray) -> float:
+    """J at scipy's L-BFGS-B optimum of J(U) from `U0`, with the adjoint gradient."""
+    T, m = U0.shape
+
+    def f(u):
+        U = u.reshape(T, m)
+        return float(problem.cost(rollout(problem, U), U)), cost_gradient(problem, U).ravel()
+
+    options = {"maxiter": 5000, "gtol": 1e-8, "ftol": 1e-15, "maxcor": 20}
+    return float(scipy.optimize.minimize(f, U0.ravel(), jac=True, method="L-BFGS-B", options=options).fun)
+
+
+def scenario(**updates):
+    return build_scenario(Config().replace(updates))
+
+
+# item 2: the feedback that runs on the plant where the plan sits at a control bound
+def test_limited_ilqr_feeds_back_on_clamped_controls_and_does_better_on_a_noisy_plant():
+    noisy = {
+        "plant.limits.enabled": True,
+        "plant.limits.v_max": 1.2,
+        "plant.limits.omega_max": 2.0,
+        **{f"plant.process_noise.{s}": 0.02 for s in ("x", "y", "theta")},
+        **{f"plant.actuator_noise.{c}": 0.05 for c in ("v", "omega")},
+    }
+    sc = scenario(**noisy)
+    problem = sc.problem
+    result = ilqr(problem, options=ilqr_options(sc.config))
+    at_bound = np.isclose(np.abs(result.plan_controls[:, 0]), 1.2)
+    assert at_bound.sum() > 50, "the plan holds v at its bound on most knots"
+    A, B = linearize(problem, result.plan_states, result.plan_controls)
+    unclamped = backward_pass(problem, result.plan_states, result.plan_controls, A, B).K
+    np.testing.assert_allclose(result.gains, unclamped, rtol=1e-9, atol=1e-12)
+    assert np.abs(result.gains[at_bound, 0]).max() > 0.1, "v gets feedback where the plan is at its bound"
+    # the box-QP pass's law (no feedback on clamped rows) against the shipped one, same plan, same noise
+    box = backward_pass(problem, result.plan_states, result.plan_controls, A, B, limits=np.array([1.2, 2.0])).K
+    assert np.all(box[at_bound, 0] == 0.0)
+    clamped = replace(result, gains=box)
+    runs = range(30)
+    shipped = np.mean([rerun_on_plant(sc, result, i).cost for i in runs])
+    zeroed = np.mean([rerun_on_plant(sc, clamped, i).cost for i in runs])
+    assert shipped < 0.95 * zeroed, (shipped, zeroed)
+
+
+# item 3: DDP no longer stalls with mu bouncing; it reaches the L-BFGS-B optimum
+def test_ddp_reaches_the_lbfgs_optimum_on_the_long_coarse_unicycle_path():
+    sc = scenario(
+        **{"model": "unicycle3", "dt": 1.0, "path.waypoints": 300, "lqr.mode": "tvlqr"},
+        **{"initial_offset.dx": 0.3, "initial_offset.dy": -5, "initial_offset.dtheta": 2},
+    )
+    problem = sc.problem
+    result = ilqr(problem, options=ilqr_options(sc.config))
+    assert result.status.converged, result.info["reason"]
+    assert result.iterations < 100
+    optimum = lbfgs(problem, np.array(problem.ur))
+    assert result.cost == pytest.approx(optimum, rel=1e-6)
+    assert np.abs(cost_gradient(problem, result.plan_controls)).max() < GRADIENT_SLACK * 1e-6
+
+
+# items 4 and 5: one config, one answer on every backend; the better of both starts
+GRID = [
+    ("unicycle3", 0.1, (-5.0, -5.0, -3.14159)),  # the issue's CLI-vs-dashboard case
+    ("unicycle3", 0.1, (-5.0, -5.0, -3.0)),
+    ("unicycle3", 0.5, (5.0, 5.0, -3.0)),
+    ("diffdrive7", 0.1, (2.0, -2.0, 1.0)),
+]
+
+
+@pytest.mark.parametrize(("model", "dt", "offset"), GRID)
+def test_every_backend_gives_the_same_answer_within_1_percent_of_lbfgs(model, dt, offset):
+    dx, dy, dtheta = offset
+    sc = scenario(
+        model=model, dt=dt, **{"initial_offset.dx": dx, "initial_offset.dy": dy, "initial_offset.dtheta": dtheta}
+    )
+    problem, options = sc.problem, ilqr_options(sc.config)
+    results = {b: ilqr(problem, options=replace(options, backend=b)) for b in BACKENDS}
+    statuses = {r.status for r in results.values()}
+    assert len(statuses) == 1 and statuses.pop().converged, {b: r.status for b, r in results.items()}
+    costs = np.array([r.cost for r in results.values()])
+    assert costs.max() - costs.min() <= 1e-6 * costs.min(), costs
+    best_lbfgs = min(lbfgs(problem, U) for _, U in initial_guesses(problem, "best"))
+    assert costs.max() <= 1.01 * best_lbfgs
+    # init best keeps the lower final cost of its starts
+    starts = results["numpy"].info["starts"]
+    assert len(starts) == 2 and results["numpy"].cost == pytest.approx(min(s["cost"] for s in starts.values()))
+
+
+def test_init_best_keeps_the_lower_final_cost_not_the_lower_start():
+    sc = scenario(
+        model="unicycle3", **{"initial_offset.dx": -5, "initial_offset.dy": -5, "initial_offset.dtheta": -3.14159}
+    )
+    problem, options = sc.problem, ilqr_options(sc.config)
+    from_lqr = ilqr(problem, options=replace(options, init="lqr"))
+    from_nominal = ilqr(problem, options=replace(options, init="nominal"))
+    best = ilqr(problem, options=options)
+    assert from_nominal.cost < from_lqr.cost
+    assert best.cost == pytest.approx(from_nominal.cost, rel=1e-12) and best.info["init"] == "nominal"
+    assert best.cost == pytest.approx(lbfgs(problem, np.array(problem.ur)), rel=1e-6)
+
+
+# item 6: the status says which test stopped it; a loose tolerance does not make a large gradient converged
+def test_a_loose_cost_tolerance_is_not_converged_with_a_large_gradient():
+    sc = scenario(
+        model="unicycle3",
+        **{"initial_offset.dx": 5, "initial_offset.dy": -5, "initial_offset.dtheta": 3.14159, "ilqr.tolerance": 0.1},
+    )
+    problem = sc.problem
+    result = ilqr(problem, options=ilqr_options(sc.config))
+    gradient = np.abs(cost_gradient(problem, result.plan_controls)).max()  # independently of the solver
+    assert result.status in (Status.CONVERGED_COST_CHANGE, Status.CONVERGED_GRADIENT)
+    assert gradient <= GRADIENT_SLACK * sc.config["ilqr.gradient_tolerance"]
+    assert result.cost == pytest.approx(lbfgs(problem, np.array(problem.ur)), rel=1e-6)
+    tight = ilqr(problem, options=replace(ilqr_options(sc.config), tolerance=1e-15, gradient_tolerance=1e-8))
+    assert tight.status == Status.CONVERGED_GRADIENT and tight.info["reason"].startswith("gradient")
+    assert json.loads(json.dumps({"s": tight.status})) == {"s": "converged_gradient"}
+
+
+def test_the_iteration_limit_is_reported_as_such():
+    sc = scenario(model="unicycle3", **{"initial_offset.dy": -5, "ilqr.max_iterations": 3})
+    result = ilqr(sc.problem, options=ilqr_options(sc.config))
+    assert result.status == Status.MAX_ITERATIONS and not result.status.converged
+
+
+# item 7: MPC reports its windows
+def test_mpc_reports_windows_cut_by_the_iteration_limit_and_refuses_blind_horizons():
+    sc = scenario(**{"path.waypoints": 30, "ilqr.max_iterations": 1, "initial_offset.dy": 0.5})
+    result = mpc(sc.problem, 10, ilqr_options(sc.config))
+    cut = sum(s == Status.MAX_ITERATIONS for s in result.info["window_statuses"])
+    assert cut > 0 and result.info["windows_at_max_iterations"] == cut
+    assert result.status == Status.MAX_ITERATIONS
+    relaxed = mpc(sc.problem, 10, replace(ilqr_options(sc.config), max_iterations=100))
+    assert relaxed.status.converged and relaxed.info["windows_at_max_iterations"] == 0
+    with pytest.raises(ProblemError, match="mpc.horizon"):
+        mpc(sc.problem, 1, ilqr_options(sc.config))  # diffdrive7: the pose moves 2 steps after a control
+    with pytest.raises(ConfigError, match="mpc.horizon"):
+        Config().replace({"mpc.enabled": True, "mpc.horizon": 1})
+    assert mpc(scenario(model="unicycle3", **{"path.waypoints": 10}).problem, 1).status.converged
+
+
+# item 9: metrics that exclude the knots no controller can change
+def test_after_start_metrics_leave_out_the_unreachable_knots():
+    for model, first in (("unicycle3", 1), ("diffdrive7", 2)):
+        sc = scenario(model=model)
+        result = solve(sc).ilqr
+        X, r = result.states, sc.problem.r
+        error = np.sqrt((X[:, 0] - r[:, 0]) ** 2 + (X[:, 1] - r[:, 1]) ** 2)
+        assert result.metrics["max_position_error"] == pytest.approx(np.hypot(0.3, 0.3), rel=1e-9)  # knot 0
+        assert result.metrics["max_position_error_after_start"] == pytest.approx(error[first:].max(), rel=1e-12)
+        assert result.metrics["rms_position_error_after_start"] == pytest.approx(
+            np.sqrt(np.mean(error[first:] ** 2)), rel=1e-12
+        )
+    lqr, il = solve(scenario()).lqr, solve(scenario()).ilqr
+    assert lqr.metrics["max_position_error"] == il.metrics["max_position_error"]
+    assert lqr.metrics["max_position_error_after_start"] != il.metrics["max_position_error_after_start"]
+
+
+# item 10: +-pi heading offsets are one pose
+def test_plus_and_minus_pi_heading_offsets_are_one_problem():
+    plus, minus = (scenario(**{"initial_offset.dtheta": s * np.pi}) for s in (1.0, -1.0))
+    np.testing.assert_array_equal(plus.problem.x0, minus.problem.x0)
+    a, b = solve(plus), solve(minus)
+    assert a.ilqr.cost == b.ilqr.cost and a.lqr.cost == b.lqr.cost
+    assert plus.problem.x0[2] - plus.problem.r[0, 2] == pytest.approx(-np.pi)
+
+
+# item 11: a diverged LQR closed loop says so
+def test_a_chaotic_lqr_closed_loop_is_reported_as_diverged():
+    sc = scenario(
+        **{"path.waypoints": 199, "initial_offset.dx": -5, "initial_offset.dy": -5, "initial_offset.dtheta": 3}
+    )
+    lqr = solve(sc).lqr
+    assert lqr.status == Status.DIVERGED and lqr.info["sensitivity"] > DIVERGED_SENSITIVITY
+    # independently: a 1e-12 m change of x0 moves the trajectory by far more than 1e-12
+    problem = sc.problem
+    moved = per_waypoint_lqr(problem.with_x0(problem.x0 + np.r_[1e-12, np.zeros(problem.model.n - 1)]))
+    assert np.abs(moved.states - lqr.states).max() > 1e-12 * np.sqrt(DIVERGED_SENSITIVITY)
+    calm = solve(scenario()).lqr
+    assert calm.status == Status.OK and calm.info["sensitivity"] < 1e3
+    problem = scenario().problem
+    nudged = per_waypoint_lqr(problem.with_x0(problem.x0 + np.r_[1e-9, np.zeros(problem.model.n - 1)]))
+    assert np.abs(nudged.states - calm.states).max() <= 1.01e-9 * calm.info["sensitivity"]
+
+
+# item 12: the small ones
+def test_json_into_a_missing_folder_is_exit_2_and_files_follow_the_umask(tmp_path, capsys):
+    assert main(["solve", "--quiet", "--json", str(tmp_path / "missing" / "out.json")]) == 2
+    assert "--json" in capsys.readouterr().err
+    out = tmp_path / "out.json"
+    argv = ["solve", "--quiet", "--json", str(out), "--set", "path.waypoints=20"]
+    code = f"import os, sys; os.umask(0o022); from app.cli import main; sys.exit(main({argv!r}))"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=os.getcwd())
+    assert proc.returncode == 0, proc.stderr
+    assert stat.S_IMODE(out.stat().st_mode) == 0o644
+    assert json.loads(out.read_text())["controllers"]["ilqr"]["status"].startswith("converged")
+
+
+@pytest.mark.parametrize(
+    ("text", "value"),
+    list(itertools.product(["true", "yes", "on", "1", "True", "ON"], [True]))
+    + list(itertools.product(["false", "no", "off", "0", "False"], [False])),
+)
+def test_one_rule_for_booleans(text, value):
+    from app.cli import parse_assignments
+
+    for key in ("plant.limits.enabled", "ilqr.ddp", "mpc.enabled"):
+        assert Config().replace(parse_assignments([f"{key}={text}"]))[key] is value
+    with pytest.raises(ConfigError, match="ilqr.ddp"):
+        Config().replace({"ilqr.ddp": 2})
+
+
+def test_config_list_prints_yaml_and_whole_number_ranges(capsys):
+    assert main(["config", "--list"]) == 0
+    out = capsys.readouterr().out
+    lines = {line.split()[0]: line for line in out.splitlines()}
+    assert "default null" in lines["path.file"] and "default false" in lines["plant.limits.enabled"]
+    assert "[0, 2147483647]" in lines["plant.seed"]
+    assert "None" not in out and "False" not in out and "e+09" not in out
+
+
+def test_the_better_column_names_no_winner_between_values_that_print_equal():
+    solution = solve(scenario())
+    rows = {row[0]: row for row in comparison_rows(solution)}
+    for _label, *cells, better in rows.values():
+        if better:
+            named = better.split(", ")
+            shown = dict(zip(["LQR", "iLQR"], cells, strict=True))
+            assert len({shown[n] for n in named}) == 1 and len(named) < len(shown)
+    # knot 0's error prints the same for both: no winner
+    assert rows["max position error [m]"][-1] == ""
