@@ -103,7 +103,8 @@ def initial_guesses(
 ) -> list[tuple[str, np.ndarray]]:
     """The starts `(name, controls (N-1, m))` for `init`: `"nominal"` (`U = ur`), `"lqr"` (the
     closed-loop controls of `lqr`, computed with the per-waypoint LQR, or TVLQR where that is
-    undefined, when not given) or `"best"`: both (one where they coincide), lower cost first.
+    undefined, when not given) or `"best"`: both (one where they coincide, or where the LQR
+    closed loop diverged), lower cost first.
     """
     if init not in INITS:
         raise ValueError(f"ilqr.init: unknown initial guess {init!r}; allowed: {', '.join(INITS)}")
@@ -118,8 +119,8 @@ def initial_guesses(
     from_lqr = ("lqr", np.array(lqr.controls))
     if init == "lqr":
         return [from_lqr]
-    if np.array_equal(from_lqr[1], nominal) or not np.all(np.isfinite(from_lqr[1])):
-        return [("nominal", nominal)]
+    if lqr.status == Status.DIVERGED or np.array_equal(from_lqr[1], nominal) or not np.all(np.isfinite(from_lqr[1])):
+        return [("nominal", nominal)]  # a diverged closed loop is round-off: no start for one answer per config
     if lqr.cost <= problem.cost(rollout(problem, nominal), nominal):
         return [from_lqr, ("nominal", nominal)]
     return [("nominal", nominal), from_lqr]

@@ -64,7 +64,7 @@ def test_solve_json_satisfies_its_contract(tmp_path):
         assert m["control_effort"] == pytest.approx(dt * np.sum(U**2), rel=1e-12)
     lqr, il = doc["controllers"]["lqr"], doc["controllers"]["ilqr"]
     np.testing.assert_array_equal(lqr["plan_states"], r)
-    assert il["status"] == "converged" and il["iterations"] == len(il["cost_history"]) - 1
+    assert il["status"].startswith("converged_") and il["iterations"] == len(il["cost_history"]) - 1
     assert il["cost"] <= lqr["cost"] and np.all(np.diff(il["cost_history"]) <= 0)
     assert il["solve_time_s"] > 0
 

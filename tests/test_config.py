@@ -45,7 +45,7 @@ def test_several_errors_reported_together_naming_key_value_and_range():
 cost:
   Q: {x: -1, yy: 3}
   R: {v: 0}
-ilqr: {tolerance: abc, max_iterations: 2.5, ddp: "yes"}
+ilqr: {tolerance: abc, max_iterations: 2.5, ddp: "maybe"}
 dt: .nan
 modle: unicycle3
 path: {shape: circel}
@@ -58,7 +58,7 @@ path: {shape: circel}
     assert errors["cost.R.v"] == "0 is out of range; allowed: [0.0001, 1000]"
     assert "not a number" in errors["ilqr.tolerance"]
     assert "whole number" in errors["ilqr.max_iterations"]
-    assert "not true or false" in errors["ilqr.ddp"]
+    assert errors["ilqr.ddp"].startswith("'maybe' is not a boolean; allowed: true or false")
     assert "not finite" in errors["dt"]
     assert "did you mean 'model'" in errors["modle"]
     assert "did you mean 'circle'" in errors["path.shape"]

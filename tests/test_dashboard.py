@@ -220,7 +220,7 @@ def test_core_install_dashboard_solves_with_the_parallel_passes(monkeypatch):
         dash.controls["cost.Q.theta"].main.value = 3.0
         assert dash.wait_idle(120) and dash.published == 2
         shown = dash.solution.ilqr
-        assert shown.info["backend"] == "parallel" and shown.status == "converged"
+        assert shown.info["backend"] == "parallel" and shown.status.converged
         problem = dash.solution.scenario.problem
         sequential = ilqr(problem, U_init=warm, options=ILQROptions(ddp=True, backend="numpy", tolerance=1e-12))
         assert shown.cost == pytest.approx(sequential.cost, rel=1e-9)

@@ -172,7 +172,7 @@ def test_any_values_within_the_bounds_solve_to_finite_results_or_a_named_error(v
             continue
         assert np.all(np.isfinite(result.states)) and np.all(np.isfinite(result.controls))
         assert np.isfinite(result.cost)
-    assert solution.ilqr.status in ("converged", "max_iterations", "failed")
+    assert solution.ilqr.status.converged or solution.ilqr.status in ("max_iterations", "stalled", "failed")
     if solution.ilqr.status == "failed":
         assert solution.ilqr.info["reason"]
 
