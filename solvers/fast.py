@@ -37,7 +37,7 @@ def wanted(knots: int) -> bool:
 
 
 def kernels() -> SimpleNamespace:
-    """`backward` and `cost_change`, compiled (or loaded from numba's cache) on first use
+    """`backward`, `cost_change` and `linear_step`, compiled (or loaded from numba's cache) on first use
     (the rollouts, one per model: `compiled_rollout`)."""
     global _kernels
     if _kernels is None:
@@ -47,7 +47,9 @@ def kernels() -> SimpleNamespace:
         global _box_corner, _clamp_step
         _box_corner = jit(box_corner)  # called from `_clamp_step`, which `_backward` calls: compiled first
         _clamp_step = jit(_clamp_step_py)
-        _kernels = SimpleNamespace(backward=jit(_backward), cost_change=jit(_cost_change))
+        _kernels = SimpleNamespace(
+            backward=jit(_backward), cost_change=jit(_cost_change), linear_step=jit(_linear_step)
+        )
     return _kernels
 
 
@@ -281,6 +283,27 @@ def _rollout_with(step):
         return True
 
     return rollout
+
+
+def _linear_step(A, B, k_ff, K_fb, step_X, step_U):
+    """Fill `step_X (N, n)`, `step_U (N-1, m)` with the linearized closed loop of the full step,
+    `dx_{t+1} = A_t dx_t + B_t du_t`, `du_t = k_t + K_t dx_t`, `dx_0 = 0` (as `ilqr.linear_step`)."""
+    T, n, m = B.shape
+    for i in range(n):
+        step_X[0, i] = 0.0
+    for t in range(T):
+        for a in range(m):
+            s = k_ff[t, a]
+            for j in range(n):
+                s += K_fb[t, a, j] * step_X[t, j]
+            step_U[t, a] = s
+        for i in range(n):
+            s = 0.0
+            for j in range(n):
+                s += A[t, i, j] * step_X[t, j]
+            for a in range(m):
+                s += B[t, i, a] * step_U[t, a]
+            step_X[t + 1, i] = s
 
 
 def _cost_change(X, U, X_new, U_new, r, ur, Q, R, Qf):

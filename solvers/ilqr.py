@@ -218,7 +218,11 @@ class NumbaBackend:
             K,
             gradient,
         )
-        return BackwardPass(k, K, (dV1, dV2), gradient) if ok else None
+        if not ok:
+            return None
+        step_X, step_U = np.empty((T + 1, n)), np.empty((T, m))
+        fast.kernels().linear_step(A, B, k, K, step_X, step_U)
+        return BackwardPass(k, K, (dV1, dV2), gradient, step=(step_X, step_U))
 
     def line_search(self, problem, X, U, bp, alphas, armijo, best):
         """As `NumpyBackend.line_search`; backtracking stops at the first accepted step size."""

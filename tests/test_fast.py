@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from solvers import MODELS, ILQROptions, backward_pass, fast, get_model, ilqr, linearize, rollout
-from solvers.ilqr import NumbaBackend, NumpyBackend
+from solvers.ilqr import NumbaBackend, NumpyBackend, linear_step
 
 from conftest import REFERENCE_NAMES, load_reference
 
@@ -43,6 +43,8 @@ def test_backward_kernel_matches_numpy(ddp, mu):
     for field in ("k", "K", "gradient"):
         np.testing.assert_allclose(getattr(got, field), getattr(expected, field), rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(got.dV, expected.dV, rtol=1e-10)
+    for got_step, expected_step in zip(got.step, linear_step(A, B, expected.k, expected.K), strict=True):
+        np.testing.assert_allclose(got_step, expected_step, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(got.gradient, backward_pass(problem, X, U, A, B).gradient, rtol=1e-10, atol=1e-12)
 
 
