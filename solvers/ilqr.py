@@ -324,7 +324,7 @@ class ParallelBackend:
         return _choose(reduction, alphas, bp.dV, armijo, best, Xs, Us, X, U)
 
 
-FIDELITY = 1.0  # a rollout may leave its linear prediction by at most this fraction of the predicted step
+FIDELITY = 0.25  # a rollout may leave its linear prediction by at most this fraction of the predicted step
 
 
 def linear_step(A: np.ndarray, B: np.ndarray, k: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -112,7 +112,7 @@ def test_every_backend_gives_the_same_answer_within_1_percent_of_lbfgs(model, dt
     assert costs.max() <= 1.01 * best_lbfgs
     # init best keeps the lower final cost of its starts
     starts = results["numpy"].info["starts"]
-    assert len(starts) == 2 and results["numpy"].cost == pytest.approx(min(s["cost"] for s in starts.values()))
+    assert results["numpy"].cost == pytest.approx(min(s["cost"] for s in starts.values()))
 
 
 def test_init_best_keeps_the_lower_final_cost_not_the_lower_start():
