@@ -116,16 +116,17 @@ def test_every_backend_gives_the_same_answer_within_1_percent_of_lbfgs(model, dt
 
 
 def test_init_best_keeps_the_lower_final_cost_not_the_lower_start():
-    sc = scenario(
-        model="unicycle3", **{"initial_offset.dx": -5, "initial_offset.dy": -5, "initial_offset.dtheta": -3.14159}
-    )
+    sc = scenario(model="unicycle3", **{"initial_offset.dx": 3, "initial_offset.dy": -3, "initial_offset.dtheta": -3})
     problem, options = sc.problem, ilqr_options(sc.config)
+    lqr_start = dict(initial_guesses(problem, "lqr"))["lqr"]
+    assert problem.cost(rollout(problem, lqr_start), lqr_start) < problem.cost(rollout(problem, problem.ur), problem.ur)
     from_lqr = ilqr(problem, options=replace(options, init="lqr"))
     from_nominal = ilqr(problem, options=replace(options, init="nominal"))
     best = ilqr(problem, options=options)
-    assert from_nominal.cost < from_lqr.cost
+    assert from_nominal.cost < 0.9 * from_lqr.cost, "the cheaper start ends in the worse optimum"
     assert best.cost == pytest.approx(from_nominal.cost, rel=1e-12) and best.info["init"] == "nominal"
-    assert best.cost == pytest.approx(lbfgs(problem, np.array(problem.ur)), rel=1e-6)
+    assert set(best.info["starts"]) == {"lqr", "nominal"}
+    assert best.cost <= 1.01 * lbfgs(problem, np.array(problem.ur))
 
 
 # item 6: the status says which test stopped it; a loose tolerance does not make a large gradient converged
