@@ -195,7 +195,7 @@ def _build_table() -> list[Param]:
             "float",
             1e-6,
             "iLQR",
-            "stop when the relative cost change is below this",
+            "stop when the relative cost change is below this (once max |dJ/du| < 100 x gradient_tolerance)",
             1e-15,
             1e-1,
             log=True,

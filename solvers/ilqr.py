@@ -3,14 +3,17 @@
 Each iteration: linearize along the current rollout (vectorized over the horizon), one
 backward pass for `k, K` (with the adjoint gradient `dJ/dU` on the way), then a line search
 over the step sizes that accepts a step whose actual cost reduction is at least `armijo`
-times the expected one (the largest such step, or the best of all). The Levenberg-Marquardt
-term `mu` on `Quu` becomes bolder (smaller) after an accepted step and more careful (larger)
-after a rejected one (Tassa, Erez & Todorov 2012); past `mu_max` the solve has failed.
+times the expected one (the largest such step, or the best of all) and whose rollout stays
+near its linear prediction (`FIDELITY`: a trust region that keeps chaotic closed loops out).
+DDP's second-order terms are weighted by the costates (Pantoja's exact Newton step); where its
+Hessian is indefinite the iteration takes the Gauss-Newton step. The Levenberg-Marquardt term
+`mu` on `Quu` becomes bolder (smaller) after an accepted step and more careful (larger) after a
+rejected one (Tassa, Erez & Todorov 2012); past `mu_max` the solve has failed.
 
 The recursions run in numpy (`NumpyBackend`: all step sizes rolled out at once) or, with the
 optional extra installed, as compiled loops (`NumbaBackend`, `solvers.fast`); both compute
 the same iterates. Without numba, long horizons use `ParallelBackend`: every pass
-vectorized over the horizon (`solvers.scan`), the same optimum by a slightly different path.
+vectorized over the horizon (`solvers.scan`), the same steps (to round-off) and the same answer.
 """
 
 from __future__ import annotations
@@ -43,18 +46,21 @@ LINE_SEARCHES = ("backtracking", "best")
 class ILQROptions:
     """Stopping rules, line search and regularization schedule.
 
-    `tolerance`: stop when the relative cost change of an accepted step is below it.
+    `tolerance`: stop when the relative cost change of an accepted step is below it and
+    `max |dJ/dU|` is within `GRADIENT_SLACK` times `gradient_tolerance`.
     `gradient_tolerance`: stop when `max |dJ/dU|` is below it. `ddp`: add the second-order
-    dynamics terms. `init`: `"best"` (the better of nominal and LQR), `"nominal"` (`U = ur`)
-    or `"lqr"` (the LQR closed-loop controls); a given `U_init` overrides it. The line search
+    dynamics terms. `init`: `"best"` (solve from nominal and from LQR, keep the lower final
+    cost), `"nominal"` (`U = ur`) or `"lqr"` (the LQR closed-loop controls); a given `U_init`
+    overrides it. The line search
     accepts a step size whose actual reduction is at least `armijo` times the expected one:
     the largest such (`"backtracking"`), or the one that reduces the cost most (`"best"`).
     `backend`: where the recursions run (`get_backend`: `"auto"` picks numba when installed,
     else the parallel-in-time numpy passes on long horizons). `control_limits`
     plans within `|u_i| <= control_limits[i]` (control-limited DDP; numba or numpy backend); the
-    gradient test then uses the projected gradient. `gauss_newton_retry`: where no step size is
-    accepted for DDP's step (its second-order model is poor there), the iteration first tries the
-    Gauss-Newton step before raising `mu`.
+    gradient test then uses the projected gradient; the feedback gains of the result are the
+    unclamped TVLQR gains. `gauss_newton_retry`: where no step size is accepted for DDP's step
+    (its second-order model is poor there), the iteration first tries the Gauss-Newton step
+    before raising `mu` (where DDP's Hessian is indefinite it takes that step anyway).
     """
 
     tolerance: float = 1e-6
