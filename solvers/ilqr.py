@@ -342,7 +342,8 @@ def linear_step(A: np.ndarray, B: np.ndarray, k: np.ndarray, K: np.ndarray) -> t
 
 def _faithful(Xs: np.ndarray, X: np.ndarray, alphas: np.ndarray, step_X: np.ndarray) -> np.ndarray:
     """`(L,)`: whether each rollout `Xs: (L, N, n)` of step size `alphas: (L,)` stays within
-    `FIDELITY` times its predicted step of the linear prediction `X + alpha dX`.
+    `FIDELITY` times its predicted step of the linear prediction `X + alpha dX` (plus the
+    round-off of a rollout, `sqrt(eps)` of the states' scale).
 
     A trust region on the step: far from the optimum the closed loop of a large step can be
     chaotic (its states then depend on the round-off of the machine that rolled it out, and so
@@ -350,7 +351,8 @@ def _faithful(Xs: np.ndarray, X: np.ndarray, alphas: np.ndarray, step_X: np.ndar
     takes the same steps."""
     with np.errstate(all="ignore"):
         deviation = np.abs(Xs - X - alphas[:, None, None] * step_X).max(axis=(1, 2))
-        return deviation <= FIDELITY * alphas * np.abs(step_X).max()
+        floor = np.sqrt(np.finfo(float).eps) * (1.0 + np.abs(X).max())  # round-off of a rollout: no test below it
+        return deviation <= FIDELITY * alphas * np.abs(step_X).max() + floor
 
 
 def _gradient_norm(gradient: np.ndarray, U: np.ndarray, limits: np.ndarray | None) -> float:

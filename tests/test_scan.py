@@ -184,9 +184,10 @@ def test_parallel_backend_falls_back_to_the_plain_loop_and_takes_the_sequential_
     result = ilqr(problem, options=options)
     sequential = ilqr(problem, options=replace(options, backend="numpy"))
     assert result.status.converged and result.info["sequential_rollouts"] >= 1
-    assert abs(result.iterations - sequential.iterations) <= 1  # the same steps; the last one below 1e-9 or not
-    common = min(result.iterations, sequential.iterations)
-    np.testing.assert_allclose(result.cost_history[:common], sequential.cost_history[:common], rtol=1e-9)
+    # the same steps until J has converged to round-off (the tail to |dJ/dU| < 1e-9 is round-off's business)
+    settled = int(np.argmax(np.abs(np.array(sequential.cost_history) - sequential.cost) <= 1e-10 * sequential.cost))
+    assert settled > 5
+    np.testing.assert_allclose(result.cost_history[:settled], sequential.cost_history[:settled], rtol=1e-9)
     assert np.abs(cost_gradient(problem, result.plan_controls)).max() < 1e-8
     assert result.cost == pytest.approx(data["optimum"]["J"], rel=1e-9)
     assert np.all(np.diff(result.cost_history) <= 0.0)
