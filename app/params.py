@@ -51,14 +51,15 @@ class Param:
         if self.kind == "choice":
             return "one of " + ", ".join(self.choices)
         if self.kind == "bool":
-            return "true or false"
+            return "true or false (also yes/no, on/off, 1/0)"
         if self.kind == "text":
             return "a file path" + (" or null" if self.nullable else "")
         if self.kind == "points":
             return f"a list of {self.min:g} to {self.max:g} rows [x, y] (2 to 5 numbers, all of one length)" + (
                 " or null" if self.nullable else ""
             )
-        return f"[{self.min:g}, {self.max:g}]" + (" or null" if self.nullable else "")
+        bounds = f"[{self.min:d}, {self.max:d}]" if self.kind == "int" else f"[{self.min:g}, {self.max:g}]"
+        return bounds + (" or null" if self.nullable else "")
 
 
 def _state_names() -> list[str]:
@@ -279,7 +280,7 @@ def _build_table() -> list[Param]:
             "float",
             1e-6,
             "iLQR",
-            "stop when the relative cost change is below this",
+            "stop when the relative cost change is below this (once max |dJ/du| < 100 x gradient_tolerance)",
             1e-15,
             1e-1,
             log=True,

@@ -1,7 +1,7 @@
 """Trajectory-tracking solvers for differential-drive robots: models, the tracking problem,
 per-waypoint LQR, TVLQR and iLQR/DDP. Knows nothing of the GUI or of config files."""
 
-from .ilqr import ILQROptions, IterationInfo, forward_pass, ilqr, initial_controls
+from .ilqr import ILQROptions, IterationInfo, forward_pass, ilqr, initial_guesses
 from .lqr import LQRUndefinedError, dare_gain, linearize, per_waypoint_gains, per_waypoint_lqr, tvlqr
 from .models import MODELS, POSE, DiffDrive7, Model, Unicycle3, get_model
 from .policy import AffinePolicy, PolicyError, load_policy
@@ -9,6 +9,7 @@ from .problem import (
     ControllerResult,
     Plant,
     ProblemError,
+    Status,
     TrackingProblem,
     closed_loop,
     cost_gradient,
@@ -32,6 +33,7 @@ __all__ = [
     "Plant",
     "PolicyError",
     "ProblemError",
+    "Status",
     "TrackingProblem",
     "Unicycle3",
     "backward_pass",
@@ -41,7 +43,7 @@ __all__ = [
     "forward_pass",
     "get_model",
     "ilqr",
-    "initial_controls",
+    "initial_guesses",
     "linearize",
     "load_policy",
     "per_waypoint_gains",

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from enum import Enum
 
 import numpy as np
 
@@ -220,17 +221,74 @@ def tracking_metrics(problem: TrackingProblem, X: np.ndarray, U: np.ndarray) -> 
     """Tracking quality of `X: (N, n)`, `U: (N-1, m)` against the reference.
 
     Position errors in m (distance to the reference point at each knot), heading error in rad
-    (wrapped), `control_effort = dt * sum_k |u_k|^2`.
+    (wrapped), `control_effort = dt * sum_k |u_k|^2`. The `*_after_start` errors leave out the
+    knots no control can change (the initial offset at knot 0, and with `diffdrive7` knot 1 too:
+    knots `< model.pose_delay()`), so they tell controllers apart where the others include the
+    same initial error for everyone.
     """
     position_error = np.hypot(X[:, 0] - problem.r[:, 0], X[:, 1] - problem.r[:, 1])
     heading_error = wrap_angle(X[:, 2] - problem.r[:, 2])
+    reachable = position_error[min(problem.model.pose_delay(), len(position_error) - 1) :]
     return {
         "rms_position_error": float(np.sqrt(np.mean(position_error**2))),
         "max_position_error": float(position_error.max()),
+        "rms_position_error_after_start": float(np.sqrt(np.mean(reachable**2))),
+        "max_position_error_after_start": float(reachable.max()),
         "final_position_error": float(position_error[-1]),
         "rms_heading_error": float(np.sqrt(np.mean(heading_error**2))),
         "control_effort": float(problem.dt * np.sum(U**2)),
     }
+
+
+class Status(str, Enum):
+    """How a controller's solve ended; a `str`, so JSON and YAML hold the plain value.
+
+    iLQR (which test stopped it): `converged_gradient` (`max |dJ/dU|`, projected on the box with
+    limits, below `gradient_tolerance`), `converged_cost_change` (the relative cost change of
+    a step below `tolerance`, or no step could measure a change above round-off, with the
+    gradient within `GRADIENT_SLACK` times `gradient_tolerance`), `stalled` (that cost test
+    fired but the gradient is still far above: not an optimum), `max_iterations`, `stopped`
+    (by the caller), `failed` (no descent direction up to `mu_max`).
+    LQR: `ok`, or `diverged` (the closed loop ran away: `closed_loop_diverged`).
+    MPC: the worst of its windows' statuses (`worst_status`).
+    """
+
+    CONVERGED_GRADIENT = "converged_gradient"
+    CONVERGED_COST_CHANGE = "converged_cost_change"
+    STALLED = "stalled"
+    MAX_ITERATIONS = "max_iterations"
+    STOPPED = "stopped"
+    FAILED = "failed"
+    DIVERGED = "diverged"
+    OK = "ok"
+
+    def __str__(self) -> str:
+        return self.value
+
+    @property
+    def converged(self) -> bool:
+        """Whether the plan is an optimum to the configured tolerances."""
+        return self in (Status.CONVERGED_GRADIENT, Status.CONVERGED_COST_CHANGE)
+
+
+GRADIENT_SLACK = 100.0  # a cost-change stop counts as converged up to this many gradient tolerances
+
+# best first: MPC reports its worst window by this order
+STATUS_ORDER = (
+    Status.OK,
+    Status.CONVERGED_GRADIENT,
+    Status.CONVERGED_COST_CHANGE,
+    Status.STALLED,
+    Status.MAX_ITERATIONS,
+    Status.STOPPED,
+    Status.DIVERGED,
+    Status.FAILED,
+)
+
+
+def worst_status(statuses: list[Status]) -> Status:
+    """The worst of `statuses` in `STATUS_ORDER`."""
+    return max(statuses, key=STATUS_ORDER.index)
 
 
 @dataclass
@@ -240,8 +298,8 @@ class ControllerResult:
     The plan (`plan_states: (N, n)`, `plan_controls: (N-1, m)`) and gains `(N-1, m, n)` define
     the law `u_k = plan_controls[k] + gains[k] @ (x_k - plan_states[k])`; `states: (N, n)` and
     `controls: (N-1, m)` are its closed-loop rollout on the plant, `cost` its J.
-    `status` is `"ok"` for the LQR controllers and `converged | max_iterations | failed |
-    stopped` for iLQR; `info` holds solver-specific facts (e.g. LQR fallback knots).
+    `status` is a `Status` (`ok` or `diverged` for the LQR controllers, which test stopped
+    iLQR, MPC's worst window); `info` holds solver-specific facts (e.g. LQR fallback knots).
     """
 
     name: str
@@ -252,7 +310,7 @@ class ControllerResult:
     controls: np.ndarray
     cost: float
     metrics: dict[str, float]
-    status: str = "ok"
+    status: Status = Status.OK
     iterations: int = 0
     cost_history: list[float] = field(default_factory=list)
     solve_time_s: float = 0.0

@@ -176,7 +176,7 @@ def test_a_newer_change_stops_a_running_mpc(dashboard, monkeypatch):
     d.controls["cost.Q.x"].commit("25")
     assert d.wait_idle(300)
     assert "stopped" in statuses
-    assert d.solution.scenario.config["cost.Q.x"] == 25.0 and d.solution.mpc.status == "converged"
+    assert d.solution.scenario.config["cost.Q.x"] == 25.0 and d.solution.mpc.status.converged
     assert np.all(np.isfinite(d.solution.mpc.states))
 
 
