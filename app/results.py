@@ -56,7 +56,7 @@ METRICS: dict[str, Metric] = {
     "solve_time_s": Metric("solve time", "ms", ".1f", None, scale=1e3),
 }
 _WORDS = {"rms": "RMS", "k0": "knot 0", "ilqr": "iLQR", "lqr": "LQR", "mpc": "MPC", "p95": "p95"}
-_NOT_SHOWN = ("status", "error")
+_NOT_SHOWN = ("status", "error", "reason")  # words, shown beside the table
 
 
 def metric(key: str) -> Metric:
@@ -92,7 +92,8 @@ def _values(solution: Solution) -> dict[str, dict[str, float]]:
             continue
         terms = {f"cost_{t}": float(v.sum()) for t, v in cost_terms(problem, result.states, result.controls).items()}
         res = results[key]
-        out[key] = {k: v for k, v in res.items() if k not in _NOT_SHOWN} | terms
+        numbers = {k: v for k, v in res.items() if k not in _NOT_SHOWN and isinstance(v, int | float)}
+        out[key] = numbers | terms
     return out
 
 
