@@ -16,10 +16,12 @@ import numpy as np
 
 from . import fast
 from .models import Model
+from .plants import feedback
 from .scan import closed_loop_scan, costates
 
 Plant = Callable[[np.ndarray, np.ndarray], np.ndarray]
-"""A plant maps the state `(n,)` and the applied control `(m,)` to the next state `(n,)`."""
+"""A plant maps the state `(n,)` and the command `(m,)` to the next state `(n,)`; the closed
+loops take a `plants.Plant`, which also has `observe(x)` and the applied `history`."""
 
 
 class ProblemError(ValueError):
@@ -194,6 +196,22 @@ def cost_gradient(problem: TrackingProblem, U: np.ndarray) -> np.ndarray:
     return adjoint_gradient(problem, X, U, A, B)[1]
 
 
+def plant_loop(
+    problem: TrackingProblem, plan_states: np.ndarray, plan_controls: np.ndarray, gains: np.ndarray, plant: Plant
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The closed loop on a stateful `plants.Plant`, one period at a time from the problem's x0:
+    the law acts on what the plant lets the controller see (`plant.observe`). Returns the true
+    states `(N, n)`, the applied controls `(N-1, m)` (what the robot ran) and the commands `(N-1, m)`."""
+    N = plan_states.shape[0]
+    X, commands = np.empty((N, problem.model.n)), np.empty(plan_controls.shape)
+    X[0] = problem.x0
+    start = len(plant.history)
+    for k in range(N - 1):
+        commands[k] = feedback(plan_controls[k], gains[k], plant.observe(X[k]) - plan_states[k])
+        X[k + 1] = plant(X[k], commands[k])
+    return X, np.array(plant.history[start:]).reshape(commands.shape), commands
+
+
 def closed_loop(
     problem: TrackingProblem,
     plan_states: np.ndarray,
@@ -203,12 +221,13 @@ def closed_loop(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Run `u_k = plan_controls[k] + gains[k] @ (x_k - plan_states[k])` from the problem's x0.
 
-    `plan_states: (N, n)`, `plan_controls: (N-1, m)`, `gains: (N-1, m, n)`; `plant` defaults
-    to the model itself. Returns the states `(N, n)` and applied controls `(N-1, m)`.
+    `plan_states: (N, n)`, `plan_controls: (N-1, m)`, `gains: (N-1, m, n)`; `plant` (a
+    `plants.Plant`) defaults to the model itself. Returns the true states `(N, n)` and the
+    applied controls `(N-1, m)` (on a plant: what the robot ran, see `plant_loop`).
     """
     if plant is None:
         return _model_closed_loop(problem, problem.x0, plan_states, plan_controls, gains)
-    return _loop(plant, problem.x0, plan_states, plan_controls, gains)
+    return plant_loop(problem, plan_states, plan_controls, gains, plant)[:2]
 
 
 def wrap_angle(angle: np.ndarray) -> np.ndarray:
@@ -239,7 +258,8 @@ class ControllerResult:
 
     The plan (`plan_states: (N, n)`, `plan_controls: (N-1, m)`) and gains `(N-1, m, n)` define
     the law `u_k = plan_controls[k] + gains[k] @ (x_k - plan_states[k])`; `states: (N, n)` and
-    `controls: (N-1, m)` are its closed-loop rollout on the plant, `cost` its J.
+    `controls: (N-1, m)` are its closed-loop rollout on the plant (the true states and the
+    applied controls: what the robot ran), `cost` its J.
     `status` is `"ok"` for the LQR controllers and `converged | max_iterations | failed |
     stopped` for iLQR; `info` holds solver-specific facts (e.g. LQR fallback knots).
     """
@@ -257,6 +277,32 @@ class ControllerResult:
     cost_history: list[float] = field(default_factory=list)
     solve_time_s: float = 0.0
     info: dict = field(default_factory=dict)
+    commands: np.ndarray | None = None  # on a plant: what the controller commanded `(N-1, m)` (controls: applied)
+
+
+def measured_result(
+    problem: TrackingProblem,
+    name: str,
+    plan: tuple[np.ndarray, np.ndarray, np.ndarray],
+    states: np.ndarray,
+    controls: np.ndarray,
+    commands: np.ndarray | None = None,
+    **extra,
+) -> ControllerResult:
+    """A `ControllerResult` of a closed loop: `plan` is (plan_states, plan_controls, gains);
+    cost and metrics are measured on the true `states` and the applied `controls`."""
+    return ControllerResult(
+        name=name,
+        plan_states=plan[0],
+        plan_controls=plan[1],
+        gains=plan[2],
+        states=states,
+        controls=controls,
+        cost=float(problem.cost(states, controls)),
+        metrics=tracking_metrics(problem, states, controls),
+        commands=commands,
+        **extra,
+    )
 
 
 def evaluate_controller(
@@ -268,16 +314,12 @@ def evaluate_controller(
     plant: Plant | None = None,
     **extra,
 ) -> ControllerResult:
-    """Close the loop of a plan and its gains on the plant and measure it."""
-    X, U = closed_loop(problem, plan_states, plan_controls, gains, plant)
-    return ControllerResult(
-        name=name,
-        plan_states=plan_states,
-        plan_controls=plan_controls,
-        gains=gains,
-        states=X,
-        controls=U,
-        cost=float(problem.cost(X, U)),
-        metrics=tracking_metrics(problem, X, U),
-        **extra,
-    )
+    """Close the loop of a plan and its gains on the plant (default: the model) and measure
+    it: cost and metrics of the true states and the applied controls; on a plant the
+    commands are kept in `commands`."""
+    plan = (plan_states, plan_controls, gains)
+    if plant is None:
+        X, U = closed_loop(problem, *plan)
+        return measured_result(problem, name, plan, X, U, **extra)
+    X, applied, commands = plant_loop(problem, *plan, plant)
+    return measured_result(problem, name, plan, X, applied, commands, **extra)

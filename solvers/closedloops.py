@@ -1,0 +1,187 @@
+"""Many closed loops of one controller on a plant at once: one per seed, batched over a leading
+seed axis.
+
+The same periods as `plants.Plant` driven by `problem.plant_loop` (see `solvers.plants` for
+the order: sensor, law, delay, lag, actuator noise, saturation, mismatch, step, process
+noise), with every seed's noise drawn up front (`plants.draw_noise`, the values `Plant` draws
+one period at a time). Two backends:
+
+- `numpy`: a loop over the N-1 periods, each one numpy call per stage over all S seeds; every
+  seed's row gets exactly the bits of its own one-seed loop (tests/test_plants.py);
+- `numba` (the `fast` extra): one compiled loop over seeds and periods through the model's
+  scalar `step_into`; equal to the numpy backend to round-off (1e-12; `sin`/`cos` may differ
+  in the last bit).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import fast
+from .models import POSE
+from .plants import PLANT_KINDS, PlantSpec, draw_noise, feedback, move, saturate_and_scale
+from .problem import TrackingProblem, tracking_metrics
+
+BACKENDS = ("auto", "numpy", "numba")
+NUMBA_MIN_WORK = 5_000  # "auto" compiles from this many seed-periods on (loading the kernel costs ~0.5 s once)
+
+
+@dataclass(frozen=True)
+class ClosedLoops:
+    """`S` closed loops: true `states: (S, N, n)`, applied `controls: (S, N-1, m)` (what the
+    robot ran) and `commands: (S, N-1, m)`, for `seeds` (S,)."""
+
+    seeds: tuple[int, ...]
+    states: np.ndarray
+    controls: np.ndarray
+    commands: np.ndarray
+
+    def measures(self, problem: TrackingProblem) -> dict[str, np.ndarray]:
+        """`{"cost": (S,), metric: (S,) ...}`: J and `tracking_metrics` of each loop, applied controls."""
+        rows = [
+            {"cost": float(problem.cost(X, U)), **tracking_metrics(problem, X, U)}
+            for X, U in zip(self.states, self.controls, strict=True)
+        ]
+        return {key: np.array([row[key] for row in rows]) for key in rows[0]}
+
+
+def closed_loops(
+    problem: TrackingProblem,
+    plan_states: np.ndarray,
+    plan_controls: np.ndarray,
+    gains: np.ndarray,
+    spec: PlantSpec,
+    seeds: list[int] | range,
+    backend: str = "auto",
+) -> ClosedLoops:
+    """The law `u_k = plan_controls[k] + gains[k] @ (y_k - plan_states[k])` closed on `spec`'s
+    plant once per seed (the spec's own `seed` is ignored), from the problem's x0.
+
+    `plan_states: (N, n)`, `plan_controls: (N-1, m)`, `gains: (N-1, m, n)`; `backend` one of
+    `BACKENDS` ("auto": numba where installed and the batch is large enough).
+    """
+    if spec.kind not in PLANT_KINDS:
+        raise ValueError(f"plant.kind: unknown plant {spec.kind!r}; allowed: {', '.join(PLANT_KINDS)}")
+    if backend not in BACKENDS:
+        raise ValueError(f"backend: {backend!r} is not one of {', '.join(BACKENDS)}")
+    seeds = [int(s) for s in seeds]
+    T = plan_states.shape[0] - 1
+    noise = draw_noise(spec, T, seeds)
+    use_numba = backend == "numba" or (backend == "auto" and fast.AVAILABLE and len(seeds) * T >= NUMBA_MIN_WORK)
+    run = _numba_loops if use_numba else _numpy_loops
+    X, applied, commands = run(problem, plan_states, plan_controls, gains, spec, noise)
+    return ClosedLoops(tuple(seeds), X, applied, commands)
+
+
+def _numpy_loops(problem, plan_states, plan_controls, gains, spec, noise):
+    S, (N, n), m = noise.process.shape[0], plan_states.shape, plan_controls.shape[1]
+    X, applied, commands = np.empty((S, N, n)), np.empty((S, N - 1, m)), np.empty((S, N - 1, m))
+    X[:, 0] = problem.x0
+    lag, alpha = None, spec.lag_gain(problem.dt)
+    for k in range(N - 1):
+        seen = X[:, k].copy()
+        seen[:, POSE] += noise.sensor[:, k]
+        commands[:, k] = feedback(plan_controls[k], gains[k], seen - plan_states[k])
+        arrived = commands[:, max(0, k - spec.delay_steps)]
+        lag = arrived if lag is None else lag + alpha * (arrived - lag)
+        applied[:, k] = saturate_and_scale(spec, lag + noise.actuator[:, k])
+        X[:, k + 1] = move(problem.model, problem.dt, spec, X[:, k], applied[:, k], noise.process[:, k])
+    return X, applied, commands
+
+
+def _numba_loops(problem, plan_states, plan_controls, gains, spec, noise):
+    S, (N, n), m = noise.process.shape[0], plan_states.shape, plan_controls.shape[1]
+    X, applied, commands = np.empty((S, N, n)), np.empty((S, N - 1, m)), np.empty((S, N - 1, m))
+    kernel = compiled_loops(problem.model)
+    kernel(
+        np.asarray(problem.x0, dtype=float),
+        np.ascontiguousarray(plan_states, dtype=float),
+        np.ascontiguousarray(plan_controls, dtype=float),
+        np.ascontiguousarray(gains, dtype=float),
+        noise.sensor,
+        noise.actuator,
+        noise.process,
+        float(problem.dt),
+        int(spec.delay_steps),
+        spec.lag_gain(problem.dt),
+        np.asarray(spec.limits, dtype=float),
+        np.asarray(spec.mismatch, dtype=float),
+        spec.kind == "continuous",
+        int(spec.substeps),
+        problem.model.name == "diffdrive7",
+        X,
+        applied,
+        commands,
+    )
+    return X, applied, commands
+
+
+_compiled: dict = {}
+
+
+def compiled_loops(model) -> object:
+    """The numba kernel of the batched loop for `model` (compiled, or loaded from numba's cache, once)."""
+    if model.name not in _compiled:
+        import numba
+
+        _compiled[model.name] = numba.njit(cache=True)(_loops_with(fast.compiled_step(model)))
+    return _compiled[model.name]
+
+
+def _loops_with(step):
+    """The batched loop as scalar code around the model's compiled `step_into`."""
+    import math
+
+    def loops(
+        x0, plan_X, plan_U, K, sensor, actuator, process, dt, delay, alpha, limits, scale, continuous, substeps,
+        pose_from_state, X, applied, commands,
+    ):  # fmt: skip
+        S, N, n = X.shape
+        m = plan_U.shape[1]
+        seen = np.empty(n)
+        lag = np.empty(m)
+        nxt = np.empty(n)
+        h = dt / substeps
+        for s in range(S):
+            X[s, 0] = x0
+            for k in range(N - 1):
+                for i in range(n):
+                    seen[i] = X[s, k, i]
+                for i in range(3):
+                    seen[i] += sensor[s, k, i]
+                for j in range(m):
+                    acc = 0.0
+                    for i in range(n):
+                        acc += K[k, j, i] * (seen[i] - plan_X[k, i])
+                    commands[s, k, j] = plan_U[k, j] + acc
+                arrived = max(0, k - delay)
+                for j in range(m):
+                    c = commands[s, arrived, j]
+                    lag[j] = c if k == 0 else lag[j] + alpha * (c - lag[j])
+                    a = min(max(lag[j] + actuator[s, k, j], -limits[j]), limits[j])
+                    applied[s, k, j] = a * scale[j]
+                step(X[s, k], applied[s, k], dt, nxt)
+                if continuous:
+                    v = X[s, k, 3] if pose_from_state else applied[s, k, 0]
+                    w = X[s, k, 4] if pose_from_state else applied[s, k, 1]
+                    px, py, pt = X[s, k, 0], X[s, k, 1], X[s, k, 2]
+                    for _ in range(substeps):
+                        k1x, k1y = v * math.cos(pt), v * math.sin(pt)
+                        t2 = pt + 0.5 * h * w
+                        k2x, k2y = v * math.cos(t2), v * math.sin(t2)
+                        k3x, k3y = k2x, k2y
+                        t4 = pt + h * w
+                        k4x, k4y = v * math.cos(t4), v * math.sin(t4)
+                        px = px + (h / 6.0) * (k1x + 2 * k2x + 2 * k3x + k4x)
+                        py = py + (h / 6.0) * (k1y + 2 * k2y + 2 * k3y + k4y)
+                        pt = pt + (h / 6.0) * (w + 2 * w + 2 * w + w)
+                    nxt[0], nxt[1], nxt[2] = px, py, pt
+                for i in range(3):
+                    nxt[i] += process[s, k, i]
+                for i in range(n):
+                    X[s, k + 1, i] = nxt[i]
+
+    return loops
+
