@@ -65,9 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("config", nargs="?", help="YAML config (set plant.process_noise etc. there or with --set)")
     compare.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=_set_help())
     compare.add_argument(
-        "--runs", type=int, default=None, help="runs, seeds plant.seed .. +runs-1 (default: montecarlo.runs)"
+        "--runs", type=int, default=None, help="runs [2, 1000], seeds plant.seed .. +runs-1 (default: montecarlo.runs)"
     )
-    compare.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
+    _add_pool_arguments(compare, "runs")
     compare.add_argument("--json", metavar="OUT", help="write the per-run metrics and the summary as JSON")
     compare.add_argument("--quiet", action="store_true", help="no progress bar")
     config = sub.add_parser("config", help="print the resolved config as YAML (the defaults with no arguments)")
@@ -100,25 +100,63 @@ def cmd_solve(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_compare(args: argparse.Namespace) -> int:
-    from solvers.montecarlo import monte_carlo, summarize
-
-    from .session import build_scenario, plant_spec, solve
-
-    config, base_dir = resolve_config(args.config, args.set)
-    args.runs = config["montecarlo.runs"] if args.runs is None else args.runs
-    if args.runs < 1:
-        raise ConfigError([("--runs", f"{args.runs} is out of range; allowed: 1 or more")])
-    solution = solve(build_scenario(config, base_dir))
-    controllers = {"lqr": solution.lqr, "ilqr": solution.ilqr} if solution.lqr else {"ilqr": solution.ilqr}
-
-    def progress(done: int, runs: int) -> None:
-        if not args.quiet:
-            bar = "#" * (30 * done // runs)
-            print(f"\r  runs [{bar:<30}] {done}/{runs}", end="", file=sys.stderr, flush=True)
+def _count(key: str, value: int | None, argument: str) -> int:
+    """`value` checked against the parameter `key`'s range, the error naming `argument`."""
+    from .config import coerce
 
     try:
-        values = monte_carlo(solution.scenario.problem, controllers, plant_spec(config), args.runs, args.jobs, progress)
+        return coerce(PARAMS[key], value)
+    except ValueError as exc:
+        raise ConfigError([(argument, str(exc))]) from None
+
+
+def _add_pool_arguments(sub: argparse.ArgumentParser, what: str) -> None:
+    where = sub.add_mutually_exclusive_group()
+    where.add_argument(
+        "--jobs", type=int, default=None, help=f"local worker processes for the {what} (default: all cores)"
+    )
+    where.add_argument(
+        "--scheduler", metavar="tcp://HOST:PORT", help=f"evaluate the {what} on this Dask cluster (extra: distributed)"
+    )
+
+
+def _progress_bar(label: str, done: int, total: int, note: str = "") -> None:
+    bar = "#" * (30 * done // max(total, 1))
+    print(f"\r  {label} [{bar:<30}] {done}/{total}{note}", end="", file=sys.stderr, flush=True)
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from solvers.montecarlo import RecedingHorizon, monte_carlo, summarize
+
+    from .executors import check_jobs, open_pool
+    from .report import LABELS
+    from .session import build_scenario, ilqr_options, plant_spec, solve
+
+    config, base_dir = resolve_config(args.config, args.set)
+    runs = config["montecarlo.runs"] if args.runs is None else _count("montecarlo.runs", args.runs, "--runs")
+    if args.scheduler is None:
+        check_jobs(args.jobs)
+    solution = solve(build_scenario(config, base_dir))
+    controllers: dict = {"lqr": solution.lqr} if solution.lqr else {}
+    controllers["ilqr"] = solution.ilqr
+    if solution.mpc is not None:  # MPC re-plans on every run's plant
+        controllers["mpc"] = RecedingHorizon(config["mpc.horizon"], ilqr_options(config), solution.ilqr.plan_controls)
+
+    def progress(done: int, total: int) -> None:
+        if not args.quiet:
+            _progress_bar("runs", done, total)
+
+    try:
+        with open_pool(args.jobs, args.scheduler) as pool:
+            values = monte_carlo(
+                solution.scenario.problem,
+                controllers,
+                plant_spec(config),
+                runs,
+                progress=progress,
+                executor=pool.executor,
+                workers=pool.workers,
+            )
     except KeyboardInterrupt:
         print("\ntracktune: cancelled", file=sys.stderr)
         return 130
@@ -127,13 +165,12 @@ def cmd_compare(args: argparse.Namespace) -> int:
     summary = {name: summarize(v) for name, v in values.items()}
     spec = plant_spec(config)
     print(
-        f"{args.runs} runs on the {spec.kind} plant (noise: {'yes' if spec.noisy else 'no'}, seeds {spec.seed}.."
-        f"{spec.seed + args.runs - 1}); {solution.scenario.describe()}"
+        f"{runs} runs on the {spec.kind} plant (noise: {'yes' if spec.noisy else 'no'}, seeds {spec.seed}.."
+        f"{spec.seed + runs - 1}; {pool.where}); {solution.scenario.describe()}"
     )
+    print("applied controls and true states: effort and cost J are of what the robot ran")
     names = list(summary)
-    header = ["metric"] + [
-        f"{n.upper() if n == 'lqr' else 'iLQR'} {s}" for n in names for s in ("mean", "p95", "worst")
-    ]
+    header = ["metric"] + [f"{LABELS[n]} {s}" for n in names for s in ("mean", "p95", "worst")]
     rows = [
         [key] + [f"{summary[n][key][s]:.4g}" for n in names for s in ("mean", "p95", "worst")]
         for key in summary[names[0]]
@@ -145,7 +182,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         doc = {
             "schema": "tracktune.compare/1",
             "config": config.nested(),
-            "runs": args.runs,
+            "runs": runs,
             "summary": summary,
             "values": {n: {k: v.tolist() for k, v in vals.items() if k != "xy"} for n, vals in values.items()},
         }

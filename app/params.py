@@ -258,6 +258,41 @@ def _build_table() -> list[Param]:
             )
             for name, unit in (("v", "m/s"), ("omega", "rad/s"))
         ],
+        *[
+            Param(
+                f"plant.sensor_noise.{name}",
+                "float",
+                0.0,
+                "Plant",
+                f"std of the noise on the {name} the controller sees (the metrics use the true state)",
+                0.0,
+                1.0,
+                0.001,
+                unit=unit,
+            )
+            for name, unit in (("x", "m"), ("y", "m"), ("theta", "rad"))
+        ],
+        Param(
+            "plant.delay_steps",
+            "int",
+            0,
+            "Plant",
+            "command delay: each command is applied this many control periods late",
+            0,
+            50,
+            1,
+        ),
+        Param(
+            "plant.actuator_lag",
+            "float",
+            0.0,
+            "Plant",
+            "time constant of the first-order lag of the applied v and omega (0: none)",
+            0.0,
+            5.0,
+            0.01,
+            unit="s",
+        ),
         Param(
             "plant.mismatch.v_scale",
             "float",

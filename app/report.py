@@ -88,6 +88,8 @@ def _controller_json(result: ControllerResult, with_iterations: bool) -> dict[st
         "metrics": {k: float(v) for k, v in result.metrics.items()},
         "status": result.status,
     }
+    if result.commands is not None:  # on a plant: what was commanded (`controls` is what was applied)
+        doc["commands"] = result.commands.tolist()
     if result.info.get("undefined_knots"):
         doc["undefined_knots"] = result.info["undefined_knots"]
     if with_iterations:
@@ -110,6 +112,9 @@ def plant_json(solution: Solution) -> dict[str, Any]:
             "actuator_noise": list(spec.actuator_noise),
             "mismatch": list(spec.mismatch),
             "limits": None if np.isinf(spec.limits[0]) else list(spec.limits),
+            "sensor_noise": list(spec.sensor_noise),
+            "delay_steps": spec.delay_steps,
+            "actuator_lag": spec.actuator_lag,
             "seed": spec.seed,
         }
     return doc

@@ -102,6 +102,9 @@ def plant_spec(config: Config, seed_offset: int = 0) -> PlantSpec:
         mismatch=(config["plant.mismatch.v_scale"], config["plant.mismatch.omega_scale"]),
         limits=limits if config["plant.limits.enabled"] else (np.inf, np.inf),
         seed=config["plant.seed"] + seed_offset,
+        sensor_noise=tuple(config.section("plant.sensor_noise").values()),
+        delay_steps=config["plant.delay_steps"],
+        actuator_lag=config["plant.actuator_lag"],
     )
 
 

@@ -85,7 +85,7 @@ def _numpy_loops(problem, plan_states, plan_controls, gains, spec, noise):
         seen[:, POSE] += noise.sensor[:, k]
         commands[:, k] = feedback(plan_controls[k], gains[k], seen - plan_states[k])
         arrived = commands[:, max(0, k - spec.delay_steps)]
-        lag = arrived if lag is None else lag + alpha * (arrived - lag)
+        lag = arrived if lag is None or alpha == 1.0 else lag + alpha * (arrived - lag)
         applied[:, k] = saturate_and_scale(spec, lag + noise.actuator[:, k])
         X[:, k + 1] = move(problem.model, problem.dt, spec, X[:, k], applied[:, k], noise.process[:, k])
     return X, applied, commands
@@ -159,7 +159,7 @@ def _loops_with(step):
                 arrived = max(0, k - delay)
                 for j in range(m):
                     c = commands[s, arrived, j]
-                    lag[j] = c if k == 0 else lag[j] + alpha * (c - lag[j])
+                    lag[j] = c if k == 0 or alpha == 1.0 else lag[j] + alpha * (c - lag[j])
                     a = min(max(lag[j] + actuator[s, k, j], -limits[j]), limits[j])
                     applied[s, k, j] = a * scale[j]
                 step(X[s, k], applied[s, k], dt, nxt)
@@ -184,4 +184,3 @@ def _loops_with(step):
                     X[s, k + 1, i] = nxt[i]
 
     return loops
-

@@ -1,79 +1,130 @@
-"""Many closed-loop runs of fixed controllers on a noisy plant, spread over processes.
+"""Many closed-loop runs of fixed controllers on a noisy plant, spread over an executor.
 
 Run i uses the plant's seed + i for every controller (common random numbers: all controllers
-meet the same noise), so the results are identical however the runs are split over workers.
+meet the same noise). The runs go out in blocks of seeds (one task per block: each task of a
+process pool or a Dask cluster costs ~1 ms); inside a block the fixed-gain controllers run as
+one computation over the seeds (`solvers.closedloops`), where every seed's loop has the bits of
+its own one-seed run, so the result is identical however the runs are split and wherever they
+run.
 """
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import replace
+from concurrent.futures import Executor, ProcessPoolExecutor
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .closedloops import closed_loops
+from .ilqr import ILQROptions
+from .mpc import mpc
 from .plants import Plant, PlantSpec
-from .problem import ControllerResult, TrackingProblem, closed_loop, tracking_metrics
+from .problem import ControllerResult, TrackingProblem, tracking_metrics
 
-Plan = tuple[np.ndarray, np.ndarray, np.ndarray]  # plan_states (N, n), plan_controls (N-1, m), gains
+MAX_BLOCK = 50  # seeds per task at most
 
 
-def _runs(problem: TrackingProblem, plans: dict[str, Plan], spec: PlantSpec, seeds: range, keep: int) -> list[dict]:
-    out = []
-    for seed in seeds:
-        row = {}
-        for name, (states, controls, gains) in plans.items():
-            X, U = closed_loop(
-                problem, states, controls, gains, Plant(problem.model, problem.dt, replace(spec, seed=seed))
-            )
-            row[name] = {"cost": float(problem.cost(X, U)), **tracking_metrics(problem, X, U)}
-            if seed - spec.seed < keep:
-                row[name]["xy"] = X[:, :2]
-        out.append(row)
+@dataclass(frozen=True)
+class RecedingHorizon:
+    """A controller re-planned on the plant every period (MPC): `horizon` steps, iLQR `options`,
+    the first window seeded with `U_init: (N-1, m)`."""
+
+    horizon: int
+    options: ILQROptions
+    U_init: np.ndarray
+
+
+Controller = ControllerResult | RecedingHorizon
+"""A fixed plan with gains (LQR, iLQR: its plan, plan controls and gains are used) or MPC."""
+
+
+def _fixed(result: ControllerResult) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return result.plan_states, result.plan_controls, result.gains
+
+
+def run_block(
+    problem: TrackingProblem, controllers: dict[str, Controller], spec: PlantSpec, seeds: range, keep: int = 0
+) -> dict[str, dict[str, np.ndarray]]:
+    """`{controller: {"cost": (S,), metric: (S,), "xy": (kept, N, 2)}}` of one block of seeds;
+    "xy" holds the paths of the seeds below `spec.seed + keep`. A task of `monte_carlo`."""
+    out = {}
+    kept = [i for i, seed in enumerate(seeds) if seed - spec.seed < keep]
+    for name, controller in controllers.items():
+        if isinstance(controller, RecedingHorizon):
+            runs = [
+                mpc(problem, controller.horizon, controller.options, Plant(problem.model, problem.dt,
+                    replace(spec, seed=seed)), U_init=controller.U_init)
+                for seed in seeds
+            ]  # fmt: skip
+            rows = [{"cost": r.cost, **tracking_metrics(problem, r.states, r.controls)} for r in runs]
+            values = {key: np.array([row[key] for row in rows]) for key in rows[0]}
+            states = np.array([r.states for r in runs])
+        else:
+            loops = closed_loops(problem, *_fixed(controller), spec, seeds)
+            values, states = loops.measures(problem), loops.states
+        values["xy"] = states[kept, :, :2]
+        out[name] = values
     return out
+
+
+def seed_blocks(first: int, runs: int, workers: int) -> list[range]:
+    """`runs` seeds from `first` in blocks of at most `MAX_BLOCK`, about four per worker."""
+    size = max(1, min(MAX_BLOCK, math.ceil(runs / (4 * max(1, workers)))))
+    return [range(first + i, first + min(i + size, runs)) for i in range(0, runs, size)]
 
 
 def monte_carlo(
     problem: TrackingProblem,
-    controllers: dict[str, ControllerResult],
+    controllers: dict[str, Controller],
     spec: PlantSpec,
     runs: int,
     jobs: int | None = None,
     progress: Callable[[int, int], object] | None = None,
     keep_paths: int = 0,
+    executor: Executor | None = None,
+    workers: int | None = None,
 ) -> dict[str, dict[str, np.ndarray]]:
-    """`{controller: {metric: (runs,) values}}` of `runs` closed loops on `spec`'s plant, and
-    the xy paths `(keep_paths, N, 2)` of the first `keep_paths` runs under `"xy"`.
+    """`{controller: {metric: (runs,) values}}` of `runs` closed loops on `spec`'s plant (the
+    applied controls and the true states), and the xy paths `(keep_paths, N, 2)` of the first
+    `keep_paths` runs under `"xy"`.
 
-    `jobs` worker processes (default: the machine's cores; 1 runs here); `progress(done,
-    runs)` is called as batches finish; returning "stop" cancels what has not started (the
-    result then holds the runs done so far).
+    The blocks run on `executor` when given (`workers`: how many it has, for the block size),
+    else on `jobs` worker processes (default: the machine's cores; 1 runs here).
+    `progress(done, runs)` is called as blocks finish; returning "stop" cancels what has not
+    started (the result then holds the runs done so far).
     """
-    plans = {name: (r.plan_states, r.plan_controls, r.gains) for name, r in controllers.items()}
-    jobs = max(1, min(jobs or os.cpu_count() or 1, runs))
-    batch = max(1, min(25, runs // (4 * jobs) or 1))
-    chunks = [range(spec.seed + i, spec.seed + min(i + batch, runs)) for i in range(0, runs, batch)]
-    rows: list[dict] = []
-    if jobs == 1:
-        for chunk in chunks:
-            rows += _runs(problem, plans, spec, chunk, keep_paths)
-            if progress is not None and progress(len(rows), runs) == "stop":
+    if executor is None:
+        jobs = max(1, min(jobs or os.cpu_count() or 1, runs))
+        if jobs > 1:
+            with ProcessPoolExecutor(jobs) as pool:
+                return monte_carlo(problem, controllers, spec, runs, None, progress, keep_paths, pool, jobs)
+    blocks = seed_blocks(spec.seed, runs, workers or jobs or 1)
+    parts: list[dict] = []
+    done = 0
+
+    def finished(part: dict) -> bool:
+        nonlocal done
+        parts.append(part)
+        done += len(next(iter(part.values()))["cost"])
+        return progress is not None and progress(done, runs) == "stop"
+
+    if executor is None:
+        for block in blocks:
+            if finished(run_block(problem, controllers, spec, block, keep_paths)):
                 break
     else:
-        with ProcessPoolExecutor(jobs) as pool:
-            futures = [pool.submit(_runs, problem, plans, spec, chunk, keep_paths) for chunk in chunks]
-            for future in futures:  # in order: the same result as a serial run
-                rows += future.result()
-                if progress is not None and progress(len(rows), runs) == "stop":
-                    for f in futures:
-                        f.cancel()
-                    break
-    metrics = [key for key in rows[0][next(iter(plans))] if key != "xy"]
-    out = {name: {key: np.array([row[name][key] for row in rows]) for key in metrics} for name in plans}
-    for name in plans:
-        out[name]["xy"] = np.array([row[name]["xy"] for row in rows if "xy" in row[name]])
-    return out
+        futures = [executor.submit(run_block, problem, controllers, spec, block, keep_paths) for block in blocks]
+        for future in futures:  # in order: the same result as a serial run
+            if finished(future.result()):
+                for f in futures:
+                    f.cancel()
+                break
+    return {
+        name: {key: np.concatenate([p[name][key] for p in parts]) for key in parts[0][name]} for name in controllers
+    }
 
 
 def summarize(values: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:

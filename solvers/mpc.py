@@ -36,6 +36,7 @@ def mpc(
     start = time.perf_counter()
     N, n, m = problem.N, problem.model.n, problem.model.m
     step = plant if plant is not None else problem.step
+    see = plant.observe if plant is not None else np.asarray  # the window starts from the measured state
     guess = np.array(problem.ur if U_init is None else U_init, dtype=float)
     X, U = np.empty((N, n)), np.empty((N - 1, m))
     X[0] = problem.x0
@@ -51,7 +52,7 @@ def mpc(
             problem.Q,
             problem.R,
             problem.Qf if end == N - 1 else problem.Q,
-            X[k],
+            see(X[k]),
         )
         result = ilqr(window, U_init=guess[: end - k], options=window_options)
         per_window.append(result.iterations)
@@ -59,17 +60,19 @@ def mpc(
         X[k + 1] = step(X[k], U[k])
         shifted = result.plan_controls[1:]
         guess = np.concatenate([shifted, problem.ur[end : min(k + 1 + horizon, N - 1)]])  # extend with the reference
+    applied = U if plant is None else np.array(plant.history[-(N - 1) :])  # what the robot ran
     return ControllerResult(
         name="mpc",
         plan_states=X,
         plan_controls=U,
         gains=np.zeros((N - 1, m, n)),
         states=X,
-        controls=U,
-        cost=float(problem.cost(X, U)),
-        metrics=tracking_metrics(problem, X, U),
+        controls=applied,
+        cost=float(problem.cost(X, applied)),
+        metrics=tracking_metrics(problem, X, applied),
         status="converged",
         iterations=int(sum(per_window)),
         solve_time_s=time.perf_counter() - start,
         info={"horizon": horizon, "window_iterations": per_window},
+        commands=None if plant is None else U,
     )

@@ -186,10 +186,8 @@ class Plant:
         saturation, mismatch (recorded in `history`)."""
         self._commands.append(np.array(u, dtype=float))
         arrived = self._commands[max(0, len(self._commands) - 1 - self.spec.delay_steps)]
-        if self._lag is None:
-            self._lag = arrived
-        else:
-            self._lag = self._lag + self.spec.lag_gain(self.dt) * (arrived - self._lag)
+        alpha = self.spec.lag_gain(self.dt)
+        self._lag = arrived if self._lag is None or alpha == 1.0 else self._lag + alpha * (arrived - self._lag)
         applied = saturate_and_scale(self.spec, self._lag + self._draw("actuator", self.spec.actuator_noise))
         self.history.append(applied)
         return applied

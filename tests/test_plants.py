@@ -42,9 +42,9 @@ def test_continuous_plant_approaches_the_discrete_model_as_dt_shrinks(name):
 
 
 def test_limits_and_mismatch_shape_what_reaches_the_robot():
-    plant = Plant(get_model("unicycle3"), 0.1, PlantSpec(limits=(0.5, 1.0), mismatch=(1.1, 0.9)))
-    np.testing.assert_allclose(plant.applied(np.array([2.0, -3.0])), [0.55, -0.9])
-    np.testing.assert_allclose(plant.applied(np.array([0.2, 0.5])), [0.22, 0.45])
+    model, spec = get_model("unicycle3"), PlantSpec(limits=(0.5, 1.0), mismatch=(1.1, 0.9))
+    np.testing.assert_allclose(Plant(model, 0.1, spec).actuate(np.array([2.0, -3.0])), [0.55, -0.9])
+    np.testing.assert_allclose(Plant(model, 0.1, spec).actuate(np.array([0.2, 0.5])), [0.22, 0.45])
 
 
 def test_noise_is_reproducible_for_a_seed():
@@ -74,20 +74,29 @@ def test_solve_on_a_noisy_continuous_plant_is_reproducible_and_reported():
     law = first.ilqr.plan_controls + np.einsum(
         "kij,kj->ki", first.ilqr.gains, first.ilqr.states[:-1] - first.ilqr.plan_states[:-1]
     )
-    np.testing.assert_allclose(first.ilqr.controls, law, atol=1e-12)
+    np.testing.assert_allclose(first.ilqr.commands, law, atol=1e-12)  # no sensor noise: the law sees x
+    assert not np.allclose(first.ilqr.controls, first.ilqr.commands), "the actuator noise is in what ran"
     doc = solution_json(first)
     assert doc["plant"]["kind"] == "continuous" and doc["plant"]["noise"] is True and doc["plant"]["seed"] == 11
+    np.testing.assert_array_equal(doc["controllers"]["ilqr"]["commands"], first.ilqr.commands)
 
 
-def test_limits_are_respected_in_the_closed_loop():
+def test_limits_are_respected_in_the_closed_loop_and_reports_show_what_was_applied():
+    """Issue 12 item 1: controls, effort and J are of the applied (saturated) controls."""
     config = Config({"plant.limits.enabled": True, "plant.limits.v_max": 1.0, "plant.limits.omega_max": 0.5})
     solution = solve(build_scenario(config))
-    plant = Plant(solution.scenario.problem.model, 0.1, plant_spec(config))
+    problem = solution.scenario.problem
     for result in (solution.lqr, solution.ilqr):
-        applied = np.array([plant.applied(u) for u in result.controls])
-        assert np.abs(applied[:, 0]).max() <= 1.0 and np.abs(applied[:, 1]).max() <= 0.5
-        assert np.abs(result.states[1:, 3]).max() <= 1.0 + 1e-12, "diffdrive7's v state holds the applied v"
-    assert np.abs(solution.lqr.controls).max() > 1.0, "LQR commands more than the limits give: it saturates"
+        assert np.abs(result.controls[:, 0]).max() <= 1.0 and np.abs(result.controls[:, 1]).max() <= 0.5
+        np.testing.assert_array_equal(result.controls, np.clip(result.commands, [-1.0, -0.5], [1.0, 0.5]))
+        np.testing.assert_array_equal(result.states[1:, 3:5], result.controls, "diffdrive7's v, omega: the applied")
+        assert result.metrics["control_effort"] == pytest.approx(0.1 * np.sum(result.controls**2), rel=1e-12)
+        assert result.cost == pytest.approx(float(problem.cost(result.states, result.controls)), rel=1e-12)
+        doc = solution_json(solution)["controllers"][result.name]
+        np.testing.assert_array_equal(doc["controls"], result.controls)
+        assert doc["metrics"]["control_effort"] == result.metrics["control_effort"]
+    assert np.abs(solution.lqr.commands).max() > 1.0, "LQR commands more than the limits give: it saturates"
+    assert solution.lqr.metrics["control_effort"] < 0.1 * np.sum(solution.lqr.commands**2)
     assert np.abs(solution.ilqr.plan_controls[:, 0]).max() <= 1.0 + 1e-12, "iLQR plans within the limits"
     assert np.abs(solution.ilqr.plan_controls[:, 1]).max() <= 0.5 + 1e-12
 
@@ -138,3 +147,128 @@ def test_mpc_on_a_noisy_plant_is_reproducible():
     b = mpc(problem, 15, plant=Plant(problem.model, problem.dt, spec))
     np.testing.assert_array_equal(a.states, b.states)
     assert np.all(np.isfinite(a.states)) and a.metrics["final_position_error"] < 0.1
+
+
+ROBOT = {  # everything a real robot adds at once
+    "plant.process_noise.x": 0.01,
+    "plant.process_noise.y": 0.01,
+    "plant.process_noise.theta": 0.005,
+    "plant.actuator_noise.v": 0.05,
+    "plant.actuator_noise.omega": 0.05,
+    "plant.sensor_noise.x": 0.02,
+    "plant.sensor_noise.y": 0.02,
+    "plant.sensor_noise.theta": 0.01,
+    "plant.delay_steps": 2,
+    "plant.actuator_lag": 0.15,
+    "plant.limits.enabled": True,
+    "plant.limits.v_max": 1.3,
+    "plant.limits.omega_max": 1.0,
+    "plant.mismatch.v_scale": 1.05,
+    "plant.mismatch.omega_scale": 0.95,
+    "plant.seed": 7,
+}
+
+
+def simulate(model: str, kind: str, x0, plan_X, plan_U, K, dt: float, c: Config, seed: int):
+    """An independent simulation of the robot, scalar Python: the documented period (sensor,
+    law, delay, lag, actuator noise, saturation, mismatch, motion, process noise) and the
+    documented noise streams (children process, actuator, sensor of SeedSequence(seed)); the
+    continuous robot moves along the exact arc. Returns states, applied controls, commands."""
+    process, actuator, sensor = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3))
+    std = {
+        "process": [c["plant.process_noise.x"], c["plant.process_noise.y"], c["plant.process_noise.theta"]],
+        "sensor": [c["plant.sensor_noise.x"], c["plant.sensor_noise.y"], c["plant.sensor_noise.theta"]],
+        "actuator": [c["plant.actuator_noise.v"], c["plant.actuator_noise.omega"]],
+    }
+    limits = [c["plant.limits.v_max"], c["plant.limits.omega_max"]] if c["plant.limits.enabled"] else [1e300] * 2
+    scale = [c["plant.mismatch.v_scale"], c["plant.mismatch.omega_scale"]]
+    tau, delay = c["plant.actuator_lag"], c["plant.delay_steps"]
+    x, states, commands, applied, level = list(x0), [list(x0)], [], [], None
+    for k in range(len(plan_U)):
+        seen = list(x)
+        for i, e in enumerate(sensor.standard_normal(3)):
+            seen[i] += e * std["sensor"][i]
+        u = [plan_U[k][j] + sum(K[k][j][i] * (seen[i] - plan_X[k][i]) for i in range(len(x))) for j in range(2)]
+        commands.append(u)
+        arrived = commands[max(0, k - delay)]
+        if level is None or tau == 0:
+            level = list(arrived)
+        else:
+            level = [lv + (1 - np.exp(-dt / tau)) * (a - lv) for lv, a in zip(level, arrived, strict=True)]
+        noise = actuator.standard_normal(2)
+        a = [min(max(level[j] + noise[j] * std["actuator"][j], -limits[j]), limits[j]) * scale[j] for j in range(2)]
+        applied.append(a)
+        v, w = (x[3], x[4]) if model == "diffdrive7" else (a[0], a[1])
+        if kind == "continuous" and abs(w) > 1e-9:
+            pose = list(exact_unicycle(x[:3], v, w, dt))
+        else:
+            pose = [x[0] + v * np.cos(x[2]) * dt, x[1] + v * np.sin(x[2]) * dt, x[2] + w * dt]
+        x = pose + ([a[0], a[1], a[0] - x[3], a[1] - x[4]] if model == "diffdrive7" else [])
+        for i, e in enumerate(process.standard_normal(3)):
+            x[i] += e * std["process"][i]
+        states.append(list(x))
+    return np.array(states), np.array(applied), np.array(commands)
+
+
+@pytest.mark.parametrize("model,kind", [("unicycle3", "model"), ("diffdrive7", "model"), ("diffdrive7", "continuous")])
+def test_sensor_noise_delay_and_lag_match_an_independent_simulation_for_both_controllers(model, kind):
+    config = Config({**ROBOT, "model": model, "plant.kind": kind, "plant.substeps": 40})
+    solution = solve(build_scenario(config))
+    problem = solution.scenario.problem
+    atol = 1e-10 if kind == "model" else 1e-6  # RK4 against the exact arc
+    for result in (solution.lqr, solution.ilqr):  # the same seed: both meet the same realization
+        X, A, C = simulate(
+            model, kind, problem.x0, result.plan_states, result.plan_controls, result.gains, problem.dt, config, 7
+        )
+        np.testing.assert_allclose(result.states, X, atol=atol)
+        np.testing.assert_allclose(result.controls, A, atol=atol)
+        np.testing.assert_allclose(result.commands, C, atol=atol * 100)
+    assert solution.lqr.metrics["rms_position_error"] > 0.0
+
+
+def test_each_new_plant_effect_changes_the_closed_loop():
+    base = solve(build_scenario(Config({"plant.seed": 3}))).ilqr
+    for key, value in (("plant.sensor_noise.x", 0.05), ("plant.delay_steps", 3), ("plant.actuator_lag", 0.3)):
+        other = solve(build_scenario(Config({"plant.seed": 3, key: value}))).ilqr
+        assert np.abs(other.states - base.states).max() > 1e-3, key
+    delayed = solve(build_scenario(Config({"plant.delay_steps": 3}))).ilqr
+    np.testing.assert_array_equal(delayed.controls[3:], delayed.commands[:-3])  # u_k runs at k + 3
+    np.testing.assert_array_equal(delayed.controls[:3], np.repeat(delayed.commands[:1], 3, axis=0))
+
+
+@pytest.mark.parametrize("kind", ["model", "continuous"])
+def test_batched_closed_loops_have_the_bits_of_the_one_at_a_time_loop(kind):
+    from dataclasses import replace
+
+    from solvers import fast
+    from solvers.closedloops import closed_loops
+    from solvers.problem import plant_loop
+
+    config = Config({**ROBOT, "plant.kind": kind})
+    solution = solve(build_scenario(config))
+    problem, spec, r = solution.scenario.problem, plant_spec(config), solution.lqr
+    seeds = range(20, 26)
+    batch = closed_loops(problem, r.plan_states, r.plan_controls, r.gains, spec, seeds, backend="numpy")
+    for i, seed in enumerate(seeds):
+        one = plant_loop(
+            problem, r.plan_states, r.plan_controls, r.gains, Plant(problem.model, 0.1, replace(spec, seed=seed))
+        )
+        for got, want in zip((batch.states[i], batch.controls[i], batch.commands[i]), one, strict=True):
+            np.testing.assert_array_equal(got, want)
+    assert len({float(c) for c in batch.measures(problem)["cost"]}) == len(seeds)
+    if fast.AVAILABLE:
+        compiled = closed_loops(problem, r.plan_states, r.plan_controls, r.gains, spec, seeds, backend="numba")
+        np.testing.assert_allclose(compiled.states, batch.states, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(compiled.controls, batch.controls, rtol=0, atol=1e-12)
+
+
+def test_monte_carlo_with_mpc_reruns_mpc_on_every_seed():
+    from app.session import ilqr_options
+    from solvers.montecarlo import RecedingHorizon
+
+    config = Config({**NOISY, "path.waypoints": 30, "mpc.enabled": True, "mpc.horizon": 8})
+    solution = solve(build_scenario(config))
+    controllers = {"ilqr": solution.ilqr, "mpc": RecedingHorizon(8, ilqr_options(config), solution.ilqr.plan_controls)}
+    values = monte_carlo(solution.scenario.problem, controllers, plant_spec(config), runs=3, jobs=1)
+    assert values["mpc"]["cost"][0] == pytest.approx(solution.mpc.cost, rel=1e-12), "run 0: the solve's own seed"
+    assert len(set(values["mpc"]["cost"])) == 3
