@@ -70,6 +70,33 @@ def build_parser() -> argparse.ArgumentParser:
     _add_pool_arguments(compare, "runs")
     compare.add_argument("--json", metavar="OUT", help="write the per-run metrics and the summary as JSON")
     compare.add_argument("--quiet", action="store_true", help="no progress bar")
+    tune = sub.add_parser("tune", help="search the weights for the closed loop on the plant (extra: tune)")
+    tune.add_argument("config", nargs="?", help="YAML config to start from (its weights are the warm start)")
+    tune.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=_set_help())
+    tune.add_argument(
+        "--free", action="append", default=[], metavar="KEY", help="a setting to search (default: every Q and R weight)"
+    )
+    tune.add_argument(
+        "--objective",
+        action="append",
+        default=[],
+        metavar="METRIC",
+        help="metric to minimize (default rms_position_error; twice: a Pareto front)",
+    )
+    tune.add_argument("--stat", default="mean", help="statistic over the runs: mean, p95 or worst (default mean)")
+    tune.add_argument("--controller", default="ilqr", help="ilqr, lqr or mpc (default ilqr)")
+    tune.add_argument(
+        "--constraint", action="append", default=[], metavar="METRIC<=VALUE", help="bound on another metric's stat"
+    )
+    tune.add_argument("--runs", type=int, default=10, help="K closed loops per trial, seeds plant.seed .. +K-1")
+    tune.add_argument("--trials", type=int, default=40, help="trials (default 40)")
+    tune.add_argument("--sampler", default="cmaes", help="cmaes, tpe, gp or random (default cmaes)")
+    tune.add_argument("--batch", type=int, default=4, help="trials asked and evaluated together (default 4)")
+    tune.add_argument("--seed", type=int, default=0, help="seed of the search (default 0)")
+    _add_pool_arguments(tune, "trials")
+    tune.add_argument("--out", required=True, metavar="TUNED.yaml", help="write the tuned config here")
+    tune.add_argument("--json", metavar="OUT", help="write every trial as tracktune.tune/1 JSON")
+    tune.add_argument("--quiet", action="store_true", help="no progress bar")
     config = sub.add_parser("config", help="print the resolved config as YAML (the defaults with no arguments)")
     config.add_argument("config", nargs="?", help="YAML config to resolve")
     config.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=_set_help())
@@ -190,6 +217,112 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_writable(path: str, argument: str) -> None:
+    folder = Path(path).resolve().parent
+    if not folder.is_dir():
+        raise ConfigError([(argument, f"folder {str(folder)!r} does not exist")])
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from .executors import check_jobs, open_pool
+    from .tune import TuneSpec, metric_names, parse_constraint, result_json, run_tuning, tuned_yaml
+
+    config, base_dir = resolve_config(args.config, args.set)
+    _check_writable(args.out, "--out")
+    if args.json:
+        _check_writable(args.json, "--json")
+    if args.scheduler is None:
+        check_jobs(args.jobs)
+    metrics = metric_names(config, base_dir)
+    spec = TuneSpec(
+        free=tuple(args.free),
+        objectives=tuple(args.objective) or ("rms_position_error",),
+        stat=args.stat,
+        controller=args.controller,
+        constraints=tuple(parse_constraint(c, metrics) for c in args.constraint),
+        runs=args.runs,
+        trials=args.trials,
+        sampler=args.sampler,
+        seed=args.seed,
+        batch=args.batch,
+    )
+    cancel = threading.Event()
+
+    def interrupted(signum, frame) -> None:  # first Ctrl-C: finish the running batch, keep the best
+        cancel.set()
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        print("\ntracktune: stopping after the running trials (Ctrl-C again to abort)", file=sys.stderr)
+
+    def progress(done: int, total: int, best, trials) -> None:
+        if not args.quiet:
+            note = f"  best {best.values[0]:.5g} (trial {best.number})" if best is not None else ""
+            _progress_bar("trials", done, total, note)
+
+    previous = signal.signal(signal.SIGINT, interrupted)
+    try:
+        with open_pool(args.jobs, args.scheduler) as pool:
+            result = run_tuning(config, spec, pool.executor, progress, cancel, base_dir)
+    except KeyboardInterrupt:
+        print("\ntracktune: aborted", file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if not args.quiet:
+        print(file=sys.stderr)
+    write_atomically(args.out, tuned_yaml(result), backup=False)
+    if args.json:
+        write_atomically(args.json, json.dumps(result_json(result)), backup=False)
+    print(_tune_summary(result, pool.where))
+    return 0 if result.best else 1
+
+
+def _tune_summary(result, where: str) -> str:
+    spec = result.spec
+    failed = sum(t.error is not None for t in result.trials)
+    lines = [
+        f"{len(result.trials)} trials ({failed} failed{', cancelled' if result.cancelled else ''})"
+        f" with {result.sampler}"
+        f" on {where} in {result.elapsed_s:.1f} s; {spec.stat} over seeds {result.train_seeds.start}.."
+        f"{result.train_seeds.stop - 1} (train) and {result.heldout_seeds.start}..{result.heldout_seeds.stop - 1}"
+        " (held out)"
+    ]
+    if not result.best:
+        lines.append("no trial met the constraints" if result.trials else "no trial finished")
+        return "\n".join(lines)
+    start = next((t for t in result.trials if t.number == 0 and t.error is None), None)
+    header = ["", *(f"{o} train" for o in spec.objectives), *(f"{o} held-out" for o in spec.objectives)]
+    rows = []
+    if start is not None:
+        held = result.heldout.get("start", {})
+        rows.append(
+            [
+                "start",
+                *(f"{v:.5g}" for v in start.values),
+                *(f"{held.get(o, float('nan')):.5g}" for o in spec.objectives),
+            ]
+        )
+    for t in result.best:
+        held = result.heldout.get("tuned" if len(result.best) == 1 else f"trial {t.number}", {})
+        rows.append(
+            [
+                f"trial {t.number}",
+                *(f"{v:.5g}" for v in t.values),
+                *(f"{held.get(o, float('nan')):.5g}" for o in spec.objectives),
+            ]
+        )
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+    for r in [header, *rows]:
+        lines.append(
+            "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True)))
+        )
+    best = result.best[0]
+    lines.append("tuned: " + ", ".join(f"{k}={v:.4g}" for k, v in best.params.items()))
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -197,6 +330,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_solve(args)
         if args.command == "compare":
             return cmd_compare(args)
+        if args.command == "tune":
+            return cmd_tune(args)
         if args.command == "config":
             if args.list:
                 print(_list_params())

@@ -22,7 +22,7 @@ from .params import DEFAULTS, FILE_SHAPE, PARAMS, Param
 
 VERSION = 1
 MAX_CONFIG_BYTES = 1_000_000
-IGNORED_SECTIONS = ("results",)  # written on export for people to read, ignored on load
+IGNORED_SECTIONS = ("results", "provenance")  # written for people to read (export, tune), ignored on load
 
 
 class ConfigError(ValueError):
