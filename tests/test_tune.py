@@ -1,0 +1,215 @@
+"""`tracktune tune` and `app.tune.run_tuning`: reproducible, honest about held-out seeds, and
+every trial's value re-measured by an independent closed loop."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from app.config import Config, load_yaml
+from app.session import build_scenario, plant_spec, solve
+from app.tune import Constraint, TuneSpec, run_tuning, tuned_yaml
+from solvers.plants import Plant
+from solvers.problem import plant_loop, tracking_metrics
+
+pytest.importorskip("optuna")
+
+ROBOT = {
+    "path.waypoints": 30,
+    "plant.sensor_noise.x": 0.02,
+    "plant.sensor_noise.y": 0.02,
+    "plant.actuator_noise.v": 0.05,
+    "plant.delay_steps": 1,
+    "plant.seed": 4,
+}
+SMALL = TuneSpec(free=("cost.Q.x", "cost.Q.y", "cost.R.v"), runs=3, trials=9, batch=4, seed=1)
+
+
+def measured(config: Config, controller: str, seeds: range, metric: str) -> float:
+    """The mean of a metric over one-at-a-time closed loops of `controller` on the plant."""
+    solution = solve(build_scenario(config))
+    problem, r = solution.scenario.problem, getattr(solution, controller)
+    values = []
+    for seed in seeds:
+        X, U, _ = plant_loop(
+            problem,
+            r.plan_states,
+            r.plan_controls,
+            r.gains,
+            Plant(problem.model, problem.dt, plant_spec(config, seed - config["plant.seed"])),
+        )
+        values.append(float(problem.cost(X, U)) if metric == "cost" else tracking_metrics(problem, X, U)[metric])
+    return float(np.mean(values))
+
+
+@pytest.fixture(scope="module")
+def tuned():
+    return run_tuning(Config(ROBOT), SMALL)
+
+
+def test_tuning_is_reproducible_and_its_values_are_what_the_closed_loop_measures(tuned):
+    again = run_tuning(Config(ROBOT), SMALL)
+    assert [t.params for t in again.trials] == [t.params for t in tuned.trials]
+    assert [t.values for t in again.trials] == [t.values for t in tuned.trials]
+    assert len(tuned.trials) == 9 and tuned.trials[0].params == {"cost.Q.x": 10.0, "cost.Q.y": 10.0, "cost.R.v": 0.1}
+    best = tuned.best[0]
+    assert best.values[0] == min(t.values[0] for t in tuned.trials if t.feasible)
+    config = Config(ROBOT).replace(best.params)
+    assert best.values[0] == pytest.approx(measured(config, "ilqr", range(4, 7), "rms_position_error"), rel=1e-12)
+    held = measured(config, "ilqr", range(7, 10), "rms_position_error")  # held-out: seeds plant.seed + K ..
+    assert tuned.heldout["tuned"]["rms_position_error"] == pytest.approx(held, rel=1e-12)
+    start_held = measured(Config(ROBOT), "ilqr", range(7, 10), "rms_position_error")
+    assert tuned.heldout["start"]["rms_position_error"] == pytest.approx(start_held, rel=1e-12)
+    assert len({t.values[0] for t in tuned.trials}) > 5, "the search moves"
+
+
+def test_tuned_yaml_loads_for_solve_and_compare_with_its_provenance(tuned, tmp_path):
+    path = tmp_path / "TUNED.yaml"
+    path.write_text(tuned_yaml(tuned))
+    config = load_yaml(path)
+    for key, value in tuned.best[0].params.items():
+        assert config[key] == pytest.approx(value, rel=1e-15)
+    assert config["plant.delay_steps"] == 1
+    doc = __import__("yaml").safe_load(path.read_text())
+    prov = doc["provenance"]
+    assert (
+        prov["objective"] == ["rms_position_error"]
+        and prov["train_seeds"] == [4, 6]
+        and prov["heldout_seeds"] == [7, 9]
+    )
+    assert prov["value"]["train"]["rms_position_error"] == tuned.best[0].values[0]
+    assert main(["solve", str(path), "--quiet"]) == 0
+    assert main(["compare", str(path), "--runs", "2", "--jobs", "1", "--quiet"]) == 0
+
+
+def test_a_process_pool_gives_the_same_trials():
+    with ProcessPoolExecutor(2) as pool:
+        pooled = run_tuning(Config(ROBOT), replace(SMALL, trials=5), executor=pool)
+    local = run_tuning(Config(ROBOT), replace(SMALL, trials=5))
+    assert [t.values for t in pooled.trials] == [t.values for t in local.trials]
+    assert pooled.heldout == local.heldout
+
+
+def test_constraints_are_met_by_the_best_and_lqr_can_be_tuned():
+    bound = 0.4
+    result = run_tuning(
+        Config(ROBOT),
+        replace(
+            SMALL,
+            controller="lqr",
+            objectives=("rms_position_error",),
+            constraints=(Constraint("control_effort", bound),),
+            sampler="tpe",
+        ),
+    )
+    for t in result.trials:
+        assert t.feasible == (t.stats["control_effort"] <= bound)
+    if result.best:
+        assert result.best[0].stats["control_effort"] <= bound
+    start = result.trials[0]
+    assert start.stats["rms_position_error"] == pytest.approx(
+        measured(Config(ROBOT), "lqr", range(4, 7), "rms_position_error"), rel=1e-12
+    )
+
+
+def test_two_objectives_give_a_pareto_front():
+    result = run_tuning(
+        Config(ROBOT), replace(SMALL, objectives=("rms_position_error", "control_effort"), sampler="random", trials=8)
+    )
+    front = result.best
+    assert front
+    feasible = [t for t in result.trials if t.feasible]
+    for t in front:
+        assert not any(
+            o.values[0] <= t.values[0] and o.values[1] <= t.values[1] and o.values != t.values for o in feasible
+        )
+    for t in feasible:
+        if t not in front:
+            assert any(f.values[0] <= t.values[0] and f.values[1] <= t.values[1] for f in front)
+
+
+def test_cancel_keeps_the_best_so_far():
+    cancel = threading.Event()
+
+    def progress(done, total, best, trials):
+        if done >= 3:
+            cancel.set()
+
+    result = run_tuning(Config(ROBOT), replace(SMALL, trials=40, batch=2), progress=progress, cancel=cancel)
+    assert result.cancelled and 3 <= len(result.trials) < 40
+    assert result.best[0].values[0] == min(t.values[0] for t in result.trials if t.feasible)
+    assert "tuned" in result.heldout
+
+
+@pytest.mark.parametrize(
+    "args,argument",
+    [
+        (["--trials", "0"], "--trials"),
+        (["--objective", "nope"], "--objective"),
+        (["--constraint", "max_position_error<0.5"], "--constraint"),
+        (["--constraint", "unknown<=0.5"], "--constraint"),
+        (["--free", "cost.Q.nope"], "--free"),
+        (["--free", "ilqr.ddp"], "--free"),
+        (["--stat", "median"], "--stat"),
+        (["--controller", "pid"], "--controller"),
+        (["--jobs", "0"], "--jobs"),
+        (["--runs", "5000"], "--runs"),
+        (["--sampler", "cmaes", "--objective", "cost", "--objective", "control_effort"], "--sampler"),
+    ],
+)
+def test_bad_input_is_exit_2_naming_the_argument(args, argument, tmp_path, capsys):
+    assert main(["tune", "--out", str(tmp_path / "t.yaml"), *args]) == 2
+    err = capsys.readouterr().err
+    assert f"tracktune: {argument}:" in err and "Traceback" not in err
+    assert not (tmp_path / "t.yaml").exists()
+
+
+def test_cli_writes_tuned_yaml_and_every_trial(tmp_path, capsys):
+    out, js = tmp_path / "TUNED.yaml", tmp_path / "trials.json"
+    argv = ["tune", "--free", "cost.Q.x", "--free", "cost.R.omega", "--runs", "2", "--trials", "5", "--jobs", "1"]
+    argv += [*sum((["--set", f"{k}={v}"] for k, v in ROBOT.items()), []), "--out", str(out), "--json", str(js)]
+    assert main(argv) == 0
+    doc = json.loads(js.read_text())
+    assert doc["schema"] == "tracktune.tune/1" and len(doc["trials"]) == 5
+    assert set(doc["heldout"]) == {"start", "tuned"}
+    assert "held-out" in capsys.readouterr().out
+    assert load_yaml(out)["cost.Q.x"] == doc["trials"][doc["best"][0]]["params"]["cost.Q.x"]
+
+
+def test_ctrl_c_stops_and_keeps_the_best(tmp_path):
+    out = tmp_path / "TUNED.yaml"
+    argv = [
+        sys.executable,
+        "-m",
+        "app.cli",
+        "tune",
+        "--runs",
+        "2",
+        "--trials",
+        "2000",
+        "--jobs",
+        "1",
+        "--out",
+        str(out),
+    ]
+    argv += sum((["--set", f"{k}={v}"] for k, v in ROBOT.items()), [])
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ})
+    seen = ""
+    while "3/2000" not in seen:  # progress reached a few trials
+        char = proc.stderr.read(1)
+        assert char, f"tune ended early: {seen[-300:]}"
+        seen += char
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0, stderr[-500:]
+    prov = __import__("yaml").safe_load(out.read_text())["provenance"]
+    assert prov["cancelled"] is True and 3 <= prov["trials"] < 2000
+    assert "cancelled" in stdout
