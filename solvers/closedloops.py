@@ -8,7 +8,7 @@ one period at a time). Two backends:
 
 - `numpy`: a loop over the N-1 periods, each one numpy call per stage over all S seeds; every
   seed's row gets exactly the bits of its own one-seed loop (tests/test_plants.py);
-- `numba` (the `fast` extra): one compiled loop over seeds and periods through the model's
+- `numba` (the `fast` extra, `closedloops_kernel.py`): one compiled loop over seeds and periods through the model's
   scalar `step_into`; equal to the numpy backend to round-off (1e-12; `sin`/`cos` may differ
   in the last bit).
 """
@@ -25,7 +25,7 @@ from .plants import PLANT_KINDS, PlantSpec, draw_noise, feedback, move, saturate
 from .problem import TrackingProblem, tracking_metrics
 
 BACKENDS = ("auto", "numpy", "numba")
-NUMBA_MIN_WORK = 5_000  # "auto" compiles from this many seed-periods on (loading the kernel costs ~0.5 s once)
+NUMBA_MIN_WORK = 2_000  # "auto" uses numba from this many seed-periods on (loading the cached kernel: ~0.5 s per process)
 
 
 @dataclass(frozen=True)
@@ -94,8 +94,10 @@ def _numpy_loops(problem, plan_states, plan_controls, gains, spec, noise):
 def _numba_loops(problem, plan_states, plan_controls, gains, spec, noise):
     S, (N, n), m = noise.process.shape[0], plan_states.shape, plan_controls.shape[1]
     X, applied, commands = np.empty((S, N, n)), np.empty((S, N - 1, m)), np.empty((S, N - 1, m))
-    kernel = compiled_loops(problem.model)
-    kernel(
+    from .closedloops_kernel import MODEL_INDEX, loops
+
+    loops(
+        MODEL_INDEX[problem.model.name],
         np.asarray(problem.x0, dtype=float),
         np.ascontiguousarray(plan_states, dtype=float),
         np.ascontiguousarray(plan_controls, dtype=float),
@@ -116,71 +118,3 @@ def _numba_loops(problem, plan_states, plan_controls, gains, spec, noise):
         commands,
     )
     return X, applied, commands
-
-
-_compiled: dict = {}
-
-
-def compiled_loops(model) -> object:
-    """The numba kernel of the batched loop for `model` (compiled, or loaded from numba's cache, once)."""
-    if model.name not in _compiled:
-        import numba
-
-        _compiled[model.name] = numba.njit(cache=True)(_loops_with(fast.compiled_step(model)))
-    return _compiled[model.name]
-
-
-def _loops_with(step):
-    """The batched loop as scalar code around the model's compiled `step_into`."""
-    import math
-
-    def loops(
-        x0, plan_X, plan_U, K, sensor, actuator, process, dt, delay, alpha, limits, scale, continuous, substeps,
-        pose_from_state, X, applied, commands,
-    ):  # fmt: skip
-        S, N, n = X.shape
-        m = plan_U.shape[1]
-        seen = np.empty(n)
-        lag = np.empty(m)
-        nxt = np.empty(n)
-        h = dt / substeps
-        for s in range(S):
-            X[s, 0] = x0
-            for k in range(N - 1):
-                for i in range(n):
-                    seen[i] = X[s, k, i]
-                for i in range(3):
-                    seen[i] += sensor[s, k, i]
-                for j in range(m):
-                    acc = 0.0
-                    for i in range(n):
-                        acc += K[k, j, i] * (seen[i] - plan_X[k, i])
-                    commands[s, k, j] = plan_U[k, j] + acc
-                arrived = max(0, k - delay)
-                for j in range(m):
-                    c = commands[s, arrived, j]
-                    lag[j] = c if k == 0 or alpha == 1.0 else lag[j] + alpha * (c - lag[j])
-                    a = min(max(lag[j] + actuator[s, k, j], -limits[j]), limits[j])
-                    applied[s, k, j] = a * scale[j]
-                step(X[s, k], applied[s, k], dt, nxt)
-                if continuous:
-                    v = X[s, k, 3] if pose_from_state else applied[s, k, 0]
-                    w = X[s, k, 4] if pose_from_state else applied[s, k, 1]
-                    px, py, pt = X[s, k, 0], X[s, k, 1], X[s, k, 2]
-                    for _ in range(substeps):
-                        k1x, k1y = v * math.cos(pt), v * math.sin(pt)
-                        t2 = pt + 0.5 * h * w
-                        k2x, k2y = v * math.cos(t2), v * math.sin(t2)
-                        k3x, k3y = k2x, k2y
-                        t4 = pt + h * w
-                        k4x, k4y = v * math.cos(t4), v * math.sin(t4)
-                        px = px + (h / 6.0) * (k1x + 2 * k2x + 2 * k3x + k4x)
-                        py = py + (h / 6.0) * (k1y + 2 * k2y + 2 * k3y + k4y)
-                        pt = pt + (h / 6.0) * (w + 2 * w + 2 * w + w)
-                    nxt[0], nxt[1], nxt[2] = px, py, pt
-                for i in range(3):
-                    nxt[i] += process[s, k, i]
-                for i in range(n):
-                    X[s, k + 1, i] = nxt[i]
-
-    return loops
