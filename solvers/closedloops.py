@@ -8,8 +8,8 @@ one period at a time). Two backends:
 
 - `numpy`: a loop over the N-1 periods, each one numpy call per stage over all S seeds; every
   seed's row gets exactly the bits of its own one-seed loop (tests/test_plants.py);
-- `numba` (the `fast` extra, `closedloops_kernel.py`): one compiled loop over seeds and periods through the model's
-  scalar `step_into`; equal to the numpy backend to round-off (1e-12; `sin`/`cos` may differ
+- `numba` (the `fast` extra, `closedloops_kernel.py`): one compiled loop over seeds and periods
+  through the model's scalar `step_into`; equal to the numpy backend to round-off (1e-12; `sin`/`cos` may differ
   in the last bit).
 """
 
@@ -25,7 +25,6 @@ from .plants import PLANT_KINDS, PlantSpec, draw_noise, feedback, move, saturate
 from .problem import TrackingProblem, tracking_metrics
 
 BACKENDS = ("auto", "numpy", "numba")
-NUMBA_MIN_WORK = 2_000  # "auto" uses numba from this many seed-periods on (loading the cached kernel: ~0.5 s per process)
 
 
 @dataclass(frozen=True)
@@ -60,7 +59,9 @@ def closed_loops(
     plant once per seed (the spec's own `seed` is ignored), from the problem's x0.
 
     `plan_states: (N, n)`, `plan_controls: (N-1, m)`, `gains: (N-1, m, n)`; `backend` one of
-    `BACKENDS` ("auto": numba where installed and the batch is large enough).
+    `BACKENDS` ("auto": numba where installed, whatever the batch, so that a run's result
+    does not depend on how its seeds were split into batches; loading the kernel from numba's
+    disk cache costs ~0.5 s once per process, compiling it the first time ~10 s).
     """
     if spec.kind not in PLANT_KINDS:
         raise ValueError(f"plant.kind: unknown plant {spec.kind!r}; allowed: {', '.join(PLANT_KINDS)}")
@@ -69,7 +70,7 @@ def closed_loops(
     seeds = [int(s) for s in seeds]
     T = plan_states.shape[0] - 1
     noise = draw_noise(spec, T, seeds)
-    use_numba = backend == "numba" or (backend == "auto" and fast.AVAILABLE and len(seeds) * T >= NUMBA_MIN_WORK)
+    use_numba = backend == "numba" or (backend == "auto" and fast.AVAILABLE)
     run = _numba_loops if use_numba else _numpy_loops
     X, applied, commands = run(problem, plan_states, plan_controls, gains, spec, noise)
     return ClosedLoops(tuple(seeds), X, applied, commands)
