@@ -47,6 +47,9 @@ CONTROLLERS = ("ilqr", "lqr", "mpc")
 SAMPLERS = ("cmaes", "tpe", "gp", "random")
 PENALTY = 1e3
 LOG_FLOOR = 1e-4  # lower bound of a log-scale search where the table allows 0
+# CMA-ES, measured best of the variants tried here (benchmarks/tune_quality.py, README "Tuning"): separable
+# covariance, a small population, steps of 0.05 of the (log) box: the good weights lie in a narrow valley
+CMA_SIGMA0, CMA_POPSIZE = 0.05, 4
 SCHEMA = "tracktune.tune/1"
 
 
@@ -249,7 +252,14 @@ def _sampler(spec: TuneSpec, free: list[FreeParam], start: dict[str, float]):
     if spec.sampler == "cmaes":
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # x0 / sigma0 are flagged as deprecated, and are what a warm start needs
-            return optuna.samplers.CmaEsSampler(x0=start, sigma0=0.1, seed=spec.seed, warn_independent_sampling=False)
+            return optuna.samplers.CmaEsSampler(
+                x0=start,
+                sigma0=CMA_SIGMA0,
+                popsize=CMA_POPSIZE,
+                use_separable_cma=True,
+                seed=spec.seed,
+                warn_independent_sampling=False,
+            )
     if spec.sampler == "tpe":
         return optuna.samplers.TPESampler(seed=spec.seed, multivariate=True)
     if spec.sampler == "gp":
