@@ -9,6 +9,7 @@ functions either way, so the results are identical.
 from __future__ import annotations
 
 import os
+import signal
 from collections.abc import Iterator
 from concurrent.futures import Executor, ProcessPoolExecutor
 from contextlib import contextmanager
@@ -38,6 +39,11 @@ def check_jobs(jobs: int | None, argument: str = "--jobs") -> int:
     return jobs
 
 
+def _ignore_interrupts() -> None:
+    """In a pool worker: Ctrl-C is for the parent (which stops after the running tasks), not the tasks."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 @contextmanager
 def open_pool(
     jobs: int | None = None, scheduler: str | None = None, timeout_s: float = CONNECT_TIMEOUT_S
@@ -50,7 +56,7 @@ def open_pool(
         if jobs == 1:
             yield Pool(None, 1, "this process")
             return
-        with ProcessPoolExecutor(jobs) as pool:
+        with ProcessPoolExecutor(jobs, initializer=_ignore_interrupts) as pool:
             yield Pool(pool, jobs, f"{jobs} local processes")
         return
     try:

@@ -184,7 +184,9 @@ def test_cli_writes_tuned_yaml_and_every_trial(tmp_path, capsys):
     assert load_yaml(out)["cost.Q.x"] == doc["trials"][doc["best"][0]]["params"]["cost.Q.x"]
 
 
-def test_ctrl_c_stops_and_keeps_the_best(tmp_path):
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_ctrl_c_stops_and_keeps_the_best(tmp_path, jobs):
+    """SIGINT to the whole process group, as a terminal sends it (pool workers included)."""
     out = tmp_path / "TUNED.yaml"
     argv = [
         sys.executable,
@@ -196,20 +198,20 @@ def test_ctrl_c_stops_and_keeps_the_best(tmp_path):
         "--trials",
         "2000",
         "--jobs",
-        "1",
+        jobs,
         "--out",
         str(out),
     ]
     argv += sum((["--set", f"{k}={v}"] for k, v in ROBOT.items()), [])
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ})
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     seen = ""
-    while "3/2000" not in seen:  # progress reached a few trials
+    while "6/2000" not in seen:  # progress reached a few trials
         char = proc.stderr.read(1)
         assert char, f"tune ended early: {seen[-300:]}"
         seen += char
-    proc.send_signal(signal.SIGINT)
+    os.killpg(proc.pid, signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 0, stderr[-500:]
     prov = __import__("yaml").safe_load(out.read_text())["provenance"]
-    assert prov["cancelled"] is True and 3 <= prov["trials"] < 2000
+    assert prov["cancelled"] is True and 6 <= prov["trials"] < 2000
     assert "cancelled" in stdout
