@@ -76,6 +76,18 @@ _R = {"v": 0.1, "omega": 0.1}
 _WEIGHT_UNIT = {"x": "1/m²", "y": "1/m²", "theta": "1/rad²", "v": "s²/m²", "omega": "s²/rad²"}
 
 
+_POSE_AXES = (("x", "m"), ("y", "m"), ("theta", "rad"))
+_SPEED_AXES = (("v", "m/s"), ("omega", "rad/s"))
+
+
+def _axis_noise(prefix: str, help_text: str, high: float, axes: tuple[tuple[str, str], ...]) -> list[Param]:
+    """One noise std per axis, `prefix.<axis>` in [0, high], help `help_text.format(axis)`."""
+    return [
+        Param(f"{prefix}.{name}", "float", 0.0, "Plant", help_text.format(name), 0.0, high, 0.001, unit=unit)
+        for name, unit in axes
+    ]
+
+
 def _build_table() -> list[Param]:
     table = [
         Param(
@@ -230,48 +242,14 @@ def _build_table() -> list[Param]:
             choices=PLANT_KINDS,
         ),
         Param("plant.substeps", "int", 10, "Plant", "RK4 steps per control period (continuous plant)", 1, 200, 1),
-        *[
-            Param(
-                f"plant.process_noise.{name}",
-                "float",
-                0.0,
-                "Plant",
-                f"std of the {name} noise added each step",
-                0.0,
-                1.0,
-                0.001,
-                unit=unit,
-            )
-            for name, unit in (("x", "m"), ("y", "m"), ("theta", "rad"))
-        ],
-        *[
-            Param(
-                f"plant.actuator_noise.{name}",
-                "float",
-                0.0,
-                "Plant",
-                f"std of the noise on the applied {name}",
-                0.0,
-                2.0,
-                0.001,
-                unit=unit,
-            )
-            for name, unit in (("v", "m/s"), ("omega", "rad/s"))
-        ],
-        *[
-            Param(
-                f"plant.sensor_noise.{name}",
-                "float",
-                0.0,
-                "Plant",
-                f"std of the noise on the {name} the controller sees (the metrics use the true state)",
-                0.0,
-                1.0,
-                0.001,
-                unit=unit,
-            )
-            for name, unit in (("x", "m"), ("y", "m"), ("theta", "rad"))
-        ],
+        *_axis_noise("plant.process_noise", "std of the {} noise added each step", 1.0, _POSE_AXES),
+        *_axis_noise("plant.actuator_noise", "std of the noise on the applied {}", 2.0, _SPEED_AXES),
+        *_axis_noise(
+            "plant.sensor_noise",
+            "std of the noise on the {} the controller sees (the metrics use the true state)",
+            1.0,
+            _POSE_AXES,
+        ),  # fmt: skip
         Param(
             "plant.delay_steps",
             "int",

@@ -31,15 +31,19 @@ from solvers.closedloops import closed_loops  # noqa: E402
 from solvers.plants import Plant  # noqa: E402
 from solvers.problem import plant_loop  # noqa: E402
 
-PLANT = {
+PLANT = {  # a noisy, delayed, lagged, limited robot (benchmarks/tune_quality.py tunes for it too)
     "plant.process_noise.x": 0.01,
     "plant.process_noise.y": 0.01,
     "plant.actuator_noise.v": 0.05,
-    "plant.sensor_noise.x": 0.02,
-    "plant.sensor_noise.y": 0.02,
+    "plant.actuator_noise.omega": 0.05,
+    "plant.sensor_noise.x": 0.03,
+    "plant.sensor_noise.y": 0.03,
+    "plant.sensor_noise.theta": 0.02,
     "plant.delay_steps": 2,
     "plant.actuator_lag": 0.1,
     "plant.limits.enabled": True,
+    "plant.limits.v_max": 1.5,
+    "plant.limits.omega_max": 1.5,
 }
 
 
@@ -81,7 +85,7 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--kind", default="model", choices=("model", "continuous"))
     args = parser.parse_args()
-    print(f"plant: {args.kind}, sensor/process/actuator noise, delay 2, lag 0.1 s, limits; numba: {fast.AVAILABLE}")
+    print(f"plant: {args.kind}, {PLANT}; numba: {fast.AVAILABLE}")
     print("| N | K | method | time ms | closed loops/s | x loop |")
     print("|---:|---:|---|---:|---:|---:|")
     for N in (100, 1000):

@@ -228,8 +228,9 @@ def main() -> None:
                         problem,
                         repeat,
                         t_ipopt,
-                        lambda r, p=problem, J=J_ipopt: f"max abs dJ/dU "
-                        f"{np.abs(cost_gradient(p, r.plan_controls)).max():.1e}, {optimum(r.cost, J)}",
+                        lambda r, p=problem, J=J_ipopt: (
+                            f"max abs dJ/dU {np.abs(cost_gradient(p, r.plan_controls)).max():.1e}, {optimum(r.cost, J)}"
+                        ),
                         ddp=ddp,
                         backend=backend,
                     )

@@ -31,23 +31,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from closed_loops import PLANT  # noqa: E402
+
 from app.config import Config  # noqa: E402
 from app.tune import TuneResult, TuneSpec, evaluate, run_tuning  # noqa: E402
 
-PLANT = {
-    "plant.process_noise.x": 0.01,
-    "plant.process_noise.y": 0.01,
-    "plant.actuator_noise.v": 0.05,
-    "plant.actuator_noise.omega": 0.05,
-    "plant.sensor_noise.x": 0.03,
-    "plant.sensor_noise.y": 0.03,
-    "plant.sensor_noise.theta": 0.02,
-    "plant.delay_steps": 2,
-    "plant.actuator_lag": 0.1,
-    "plant.limits.enabled": True,
-    "plant.limits.v_max": 1.5,
-    "plant.limits.omega_max": 1.5,
-}
 SCENARIOS = {
     "bell": Config(PLANT),
     "figure_eight": Config({**PLANT, "path.shape": "figure_eight"}),
