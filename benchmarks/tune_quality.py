@@ -158,7 +158,7 @@ def plot(curves: list[tuple], path: Path) -> None:
             ax.plot(np.arange(1, len(best) + 1), best, color=colours[sampler], label=label, alpha=0.85)
         ax.set_xscale("log")
         ax.set_xlabel("trials")
-        ax.set_ylabel("best mean RMS position error so far [m] (training seeds)")
+        ax.set_ylabel("best so far: mean RMS position error [m]")
         ax.set_title(f"tracktune tune: {name}, noisy delayed limited plant")
         ax.grid(True, alpha=0.3)
         ax.legend()
