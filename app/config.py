@@ -25,7 +25,7 @@ from .params import DEFAULTS, FILE_SHAPE, PARAMS, Param
 
 VERSION = 1
 MAX_CONFIG_BYTES = 4_000_000  # 20,000 inline path points with speed and half-widths fit
-IGNORED_SECTIONS = ("results",)  # written on export for people to read, ignored on load
+IGNORED_SECTIONS = ("results", "provenance")  # written for people to read (export, tune), ignored on load
 # one rule for booleans, wherever they come from (YAML 1.1 reads yes/on as true but 1 as a number)
 BOOLEAN_WORDS = {"true": True, "yes": True, "on": True, "1": True}
 BOOLEAN_WORDS |= {"false": False, "no": False, "off": False, "0": False}
