@@ -41,6 +41,7 @@ from .results import legend_html, monte_carlo_markdown, results_markdown, trajec
 from .scene import TrackScene
 from .session import Solution, config_waypoints, with_uploaded_path
 from .state import DashboardState, Outcome, Verdict
+from .tune_panel import TunePanel
 
 log = logging.getLogger(__name__)
 PLAYBACK_HZ = 15.0
@@ -119,6 +120,8 @@ class Dashboard:
             self.upload_path = gui.add_upload_button(
                 "Upload path (CSV x,y / YAML)", icon=viser.Icon.ROUTE, mime_type="*/*"
             )
+        with self.panel.tabs.add_tab("Auto-tune"):
+            self.tune = TunePanel(gui, lambda: self.state.config, self._apply_config)
         with self.panel.tabs.add_tab("File"):
             self.export = gui.add_button("Export YAML", icon=viser.Icon.DOWNLOAD)
             self.upload = gui.add_upload_button("Load YAML", icon=viser.Icon.UPLOAD, mime_type="*/*")
@@ -485,6 +488,7 @@ class Dashboard:
     def close(self) -> None:
         """Stop playback and both jobs (a running Monte Carlo included); returns when they ended."""
         self._closed.set()
+        self.tune.close()
         self.panel.close()
         self.jobs.close()
         self._player.join(2.0)

@@ -439,3 +439,22 @@ def test_export_controller_downloads_the_gain_schedule_that_runs(browser_page, t
         out = subprocess.run([str(tmp_path / "run")], capture_output=True, text=True, check=True).stdout
         np.testing.assert_allclose([float(v) for v in out.split()], solution.ilqr.controls[0], atol=1e-9)
     wait_until(lambda: "Exported" in dash.status.content, message="the status to say what was exported")
+
+
+def test_auto_tune_tab_runs_and_applies_in_the_browser(browser_page):
+    pytest.importorskip("optuna")
+    dash, page = browser_page
+    page.get_by_role("tab", name="Auto-tune", exact=True).click()
+    dash.tune.runs.value, dash.tune.trials.value = 2, 4
+    before = dash.config
+    page.get_by_role("button", name="Run auto-tune").click()
+    wait_until(lambda: "Auto-tune done" in dash.tune.status.content, timeout=300, message="the tuning to finish")
+    page.get_by_text("Auto-tune done").first.wait_for()
+    page.get_by_text("held-out").first.wait_for()
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / "auto-tune.png"))
+    tuned = dash.tune.result.best[0]
+    page.get_by_role("button", name="Apply tuned weights").click()
+    wait_until(lambda: all(dash.config[k] == v for k, v in tuned.params.items()), message="the tuned weights")
+    page.get_by_role("button", name="Undo").click()
+    wait_until(lambda: dash.config == before, message="undo of the applied tuning")
