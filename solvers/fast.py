@@ -4,11 +4,19 @@ The same mathematics as `riccati.backward_pass` and `ilqr.forward_pass` with exp
 `ilqr` uses them when numba is installed and the horizon is long enough to pay for loading
 them (`wanted`); the tests check both backends agree to 1e-10. Models provide their scalar
 dynamics as `Model.step_into`. numba is imported only when a kernel is first needed.
+
+Every kernel is compiled for one explicit signature (`_signatures`: read-only inputs of any
+layout, fresh C-ordered outputs), eagerly, when it is first asked for: numba then keeps one
+cache entry per kernel and a fresh process loads them all from its cache (`solvers/__pycache__`,
+or `NUMBA_CACHE_DIR`) instead of compiling. The time that takes is `setup_time_s`, apart from
+any solve. numba does not see an edit to a model's `step_into` inside the cached rollout:
+delete the cache after changing one.
 """
 
 from __future__ import annotations
 
 import importlib.util
+import time
 from collections.abc import Callable
 from types import SimpleNamespace
 from typing import TYPE_CHECKING
@@ -28,6 +36,7 @@ _kernels: SimpleNamespace | None = None
 _steps: dict = {}
 _rollouts: dict = {}
 _ready = False  # set by `preload`: every kernel is compiled for the signatures the solvers use
+_setup_s = 0.0  # seconds this process spent loading (or compiling) kernels: `setup_time_s`
 
 
 def wanted(knots: int) -> bool:
@@ -36,44 +45,88 @@ def wanted(knots: int) -> bool:
     return AVAILABLE and (knots >= MIN_KNOTS or _ready)
 
 
+def _signatures() -> SimpleNamespace:
+    """The kernels' argument types, one signature each: inputs read-only or not (C-ordered; the
+    rollout's may be views of any layout, e.g. a broadcast start), outputs writable C arrays."""
+    from numba import types
+
+    f8, flag = types.float64, types.boolean
+
+    def In(ndim, layout="C"):  # noqa: N802  (a type)
+        return types.Array(f8, ndim, layout, readonly=True)
+
+    def Out(ndim):  # noqa: N802
+        return types.Array(f8, ndim, "C")
+
+    def View(ndim):  # noqa: N802
+        return In(ndim, "A")
+
+    return SimpleNamespace(
+        # A, B, dX, dU, Q, R, Qf, mu, fxx, fxu, fuu, ddp, U, limits -> k_ff, K_fb, gradient
+        backward=(In(3), In(3), In(2), In(2), In(2), In(2), In(2), f8, In(4), In(4), In(4), flag, In(2), In(1))
+        + (Out(2), Out(3), Out(2)),
+        # X, U, X_new, U_new, r, ur, Q, R, Qf
+        cost_change=(In(2),) * 9,
+        # x0, X, U, k_ff, K_fb, alpha, dt, limits -> X_new, U_new
+        rollout=(View(1), View(2), View(2), View(2), View(3), f8, f8, View(1), Out(2), Out(2)),
+    )
+
+
+def _timed_setup(build: Callable):
+    """`build()`, its time added to `setup_time_s`."""
+    global _setup_s
+    start = time.perf_counter()
+    try:
+        return build()
+    finally:
+        _setup_s += time.perf_counter() - start
+
+
+def setup_time_s() -> float:
+    """Seconds this process has spent loading the kernels from numba's cache (or compiling
+    them, the first time on this machine), on top of any solve time: what to report as
+    `setup_time_s` next to `solve_time_s`."""
+    return _setup_s
+
+
 def kernels() -> SimpleNamespace:
     """`backward` and `cost_change`, compiled (or loaded from numba's cache) on first use
     (the rollouts, one per model: `compiled_rollout`)."""
     global _kernels
     if _kernels is None:
-        import numba
-
-        jit = numba.njit(cache=True)
-        global _box_corner, _clamp_step
-        _box_corner = jit(box_corner)  # called from `_clamp_step`, which `_backward` calls: compiled first
-        _clamp_step = jit(_clamp_step_py)
-        _kernels = SimpleNamespace(backward=jit(_backward), cost_change=jit(_cost_change))
+        _kernels = _timed_setup(_build_kernels)
     return _kernels
 
 
+def _build_kernels() -> SimpleNamespace:
+    import numba
+
+    global _box_corner, _clamp_step
+    jit, sig = numba.njit(cache=True), _signatures()
+    _box_corner = jit(box_corner)  # called from `_clamp_step`, which `_backward` calls: compiled first
+    _clamp_step = jit(_clamp_step_py)
+    return SimpleNamespace(
+        backward=numba.njit(sig.backward, cache=True)(_backward),
+        cost_change=numba.njit(sig.cost_change, cache=True)(_cost_change),
+    )
+
+
+def load(model: Model) -> float:
+    """Load (or compile) every kernel `model` needs; returns the seconds it took (0 once loaded)."""
+    before = _setup_s
+    kernels()
+    compiled_rollout(model)
+    return _setup_s - before
+
+
 def preload() -> None:
-    """Compile (or load from numba's cache) every kernel for every model, by solving a tiny
-    problem through the same calls as a real solve; then short horizons use them too.
-    For long-running processes (the dashboard): the first compile takes seconds."""
+    """Load (or compile) every kernel for every model; then short horizons use them too.
+    For long-running processes (the dashboard): the first compile on a machine takes seconds."""
     global _ready
-    from .ilqr import ILQROptions, ilqr
     from .models import MODELS
-    from .problem import TrackingProblem
 
     for model in MODELS.values():
-        N = 4
-        problem = TrackingProblem(
-            model,
-            0.1,
-            np.zeros((N, model.n)),
-            np.ones((N - 1, model.m)),
-            np.eye(model.n),
-            np.eye(model.m),
-            np.eye(model.n),
-            np.full(model.n, 0.1),
-        )
-        for ddp in (False, True):
-            ilqr(problem, options=ILQROptions(backend="numba", ddp=ddp, init="nominal", max_iterations=2))
+        load(model)
     _ready = True
 
 
@@ -90,10 +143,20 @@ def compiled_rollout(model: Model) -> Callable:
     """The closed-loop rollout of `model`, compiled: `(x0, X, U, k_ff, K_fb, alpha, dt, limits,
     X_new, U_new) -> ok` (see `_rollout_with`)."""
     if model.name not in _rollouts:
-        import numba
-
-        _rollouts[model.name] = numba.njit(cache=True)(_rollout_with(compiled_step(model)))
+        _rollouts[model.name] = _timed_setup(lambda: _build_rollout(model))
     return _rollouts[model.name]
+
+
+def _build_rollout(model: Model) -> Callable:
+    import numba
+    from numba.extending import register_jitable
+
+    # The step goes in as the plain Python function, inlined where called: numba keys a
+    # closure's cache on its pickled contents, which for a plain function is its name (the
+    # same in every process); a compiled step would pickle with a per-process id (a cache miss
+    # and one more cache entry in every process).
+    step = register_jitable(model.step_into)
+    return numba.njit(_signatures().rollout, cache=True)(_rollout_with(step))
 
 
 def _backward(A, B, dX, dU, Q, R, Qf, mu, fxx, fxu, fuu, ddp, U, limits, k_ff, K_fb, gradient):
@@ -250,9 +313,8 @@ _clamp_step = _clamp_step_py
 
 
 def _rollout_with(step):
-    """The closed-loop rollout kernel of one model, its compiled `step` built in (numba keys its
-    cache on the closure's contents; a step passed as an argument would be re-typed on every
-    call, ~10 us)."""
+    """The closed-loop rollout kernel of one model, its `step` built in (a step passed as an
+    argument would be re-typed on every call, ~10 us, and could not be cached)."""
 
     def rollout(x0, X, U, k_ff, K_fb, alpha, dt, limits, X_new, U_new):
         """Closed-loop rollout `u = clip(U + alpha k + K (x - X), -limits, limits)`; False if it
