@@ -1,0 +1,73 @@
+"""The compiled kernels load from numba's cache in a fresh process, and the cache stops growing.
+
+Three fresh processes solve both models through the CLI (300 waypoints: the numba backend and
+the compiled closed loop) with one numba cache folder; the first compiles, the next two load
+every kernel from the cache, compile nothing, add no file and give the same numbers."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from solvers import fast
+
+if not fast.AVAILABLE:
+    pytest.skip("numba is not installed", allow_module_level=True)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+CHILD = """
+import json, sys
+from app.cli import main
+from solvers import fast, get_model
+
+costs = {}
+for model, extra in (("diffdrive7", []), ("unicycle3", ["--set", "plant.limits.enabled=true"])):
+    out = f"{sys.argv[1]}/{model}.json"
+    settings = ["--set", "path.waypoints=300", "--set", f"model={model}", *extra]
+    assert main(["solve", "--quiet", *settings, "--json", out]) == 0
+    with open(out) as f:
+        costs[model] = json.load(f)["controllers"]["ilqr"]["cost"]
+kernels = {"backward": fast.kernels().backward, "cost_change": fast.kernels().cost_change}
+kernels.update({f"rollout {name}": fast.compiled_rollout(get_model(name)) for name in ("diffdrive7", "unicycle3")})
+stats = {
+    name: {"hits": sum(k.stats.cache_hits.values()), "misses": sum(k.stats.cache_misses.values()),
+           "signatures": len(k.signatures)}
+    for name, k in kernels.items()
+}
+print(json.dumps({"stats": stats, "costs": costs, "setup_time_s": fast.setup_time_s()}))
+"""
+
+
+def fresh_process(cache: Path, out: Path) -> dict:
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
+    done = subprocess.run(
+        [sys.executable, "-c", CHILD, str(out)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900
+    )
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def cache_files(cache: Path) -> list[str]:
+    return sorted(p.name for p in cache.rglob("*") if p.is_file())
+
+
+def test_a_fresh_process_loads_every_kernel_from_the_cache(tmp_path):
+    cache = tmp_path / "numba-cache"
+    runs, files = [], []
+    for _ in range(3):
+        runs.append(fresh_process(cache, tmp_path))
+        files.append(cache_files(cache))
+    first, later = runs[0], runs[1:]
+    assert set(first["stats"]) == {"backward", "cost_change", "rollout diffdrive7", "rollout unicycle3"}
+    assert all(s["misses"] == 1 and s["hits"] == 0 for s in first["stats"].values()), first["stats"]
+    assert files[0] and any(name.endswith(".nbc") for name in files[0])
+    for run, names in zip(later, files[1:], strict=True):
+        # one signature per kernel, loaded, none compiled
+        assert all(s == {"hits": 1, "misses": 0, "signatures": 1} for s in run["stats"].values()), run["stats"]
+        assert names == files[0]  # no cache growth
+        assert run["costs"] == first["costs"]  # the cached code computes what the compiled one did
+        assert run["setup_time_s"] > 0.0
