@@ -46,8 +46,8 @@ def wanted(knots: int) -> bool:
 
 
 def _signatures() -> SimpleNamespace:
-    """The kernels' argument types, one signature each: inputs read-only or not (C-ordered; the
-    rollout's may be views of any layout, e.g. a broadcast start), outputs writable C arrays."""
+    """The kernels' argument types, one signature each: inputs C-ordered, read-only or not (the
+    rollout's plan `X` of any layout: `rollout` passes a broadcast start), outputs writable."""
     from numba import types
 
     f8, flag = types.float64, types.boolean
@@ -68,7 +68,7 @@ def _signatures() -> SimpleNamespace:
         # X, U, X_new, U_new, r, ur, Q, R, Qf
         cost_change=(In(2),) * 9,
         # x0, X, U, k_ff, K_fb, alpha, dt, limits -> X_new, U_new
-        rollout=(View(1), View(2), View(2), View(2), View(3), f8, f8, View(1), Out(2), Out(2)),
+        rollout=(In(1), View(2), In(2), In(2), In(3), f8, f8, In(1), Out(2), Out(2)),
     )
 
 
