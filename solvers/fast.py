@@ -46,20 +46,17 @@ def wanted(knots: int) -> bool:
 
 
 def _signatures() -> SimpleNamespace:
-    """The kernels' argument types, one signature each: inputs C-ordered, read-only or not (the
-    rollout's plan `X` of any layout: `rollout` passes a broadcast start), outputs writable."""
+    """The kernels' argument types, one signature each: inputs float64 arrays of any layout,
+    read-only or not (callers pass views, e.g. a broadcast start), outputs writable C arrays."""
     from numba import types
 
     f8, flag = types.float64, types.boolean
 
-    def In(ndim, layout="C"):  # noqa: N802  (a type)
-        return types.Array(f8, ndim, layout, readonly=True)
+    def In(ndim):  # noqa: N802  (a type)
+        return types.Array(f8, ndim, "A", readonly=True)
 
     def Out(ndim):  # noqa: N802
         return types.Array(f8, ndim, "C")
-
-    def View(ndim):  # noqa: N802
-        return In(ndim, "A")
 
     return SimpleNamespace(
         # A, B, dX, dU, Q, R, Qf, mu, fxx, fxu, fuu, ddp, U, limits -> k_ff, K_fb, gradient
@@ -68,7 +65,7 @@ def _signatures() -> SimpleNamespace:
         # X, U, X_new, U_new, r, ur, Q, R, Qf
         cost_change=(In(2),) * 9,
         # x0, X, U, k_ff, K_fb, alpha, dt, limits -> X_new, U_new
-        rollout=(In(1), View(2), In(2), In(2), In(3), f8, f8, In(1), Out(2), Out(2)),
+        rollout=(In(1), In(2), In(2), In(2), In(3), f8, f8, In(1), Out(2), Out(2)),
     )
 
 
@@ -167,7 +164,7 @@ def _backward(A, B, dX, dU, Q, R, Qf, mu, fxx, fxu, fuu, ddp, U, limits, k_ff, K
     `riccati._box_qp_2` does, and the clamped controls get no feedback."""
     T, n, m = B.shape
     nz = n + m
-    Vx = Qf @ dX[T]
+    Vx = np.ascontiguousarray(Qf) @ np.ascontiguousarray(dX[T])  # inputs may be any layout: BLAS wants C
     Vxx = Qf.copy()
     lam = Vx.copy()
     lam_new = np.empty(n)
