@@ -85,3 +85,11 @@ def test_auto_uses_numba_for_control_limits_on_long_horizons():
 
     assert get_backend("auto", 500, limits=np.array([1.0, 1.0])).name == "numba"
     assert get_backend("numba", 50, limits=np.array([1.0, 1.0])).name == "numba"
+
+
+def test_loading_the_kernels_is_timed_once():
+    model = get_model("unicycle3")
+    fast.load(model)
+    before = fast.setup_time_s()
+    assert before > 0.0  # this process loaded (or compiled) them
+    assert fast.load(model) == 0.0 and fast.setup_time_s() == before  # loaded once per process
