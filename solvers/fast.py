@@ -9,8 +9,7 @@ Every kernel is compiled for one explicit signature (`_signatures`: read-only in
 layout, fresh C-ordered outputs), eagerly, when it is first asked for: numba then keeps one
 cache entry per kernel and a fresh process loads them all from its cache (`solvers/__pycache__`,
 or `NUMBA_CACHE_DIR`) instead of compiling. The time that takes is `setup_time_s`, apart from
-any solve. numba does not see an edit to a model's `step_into` inside the cached rollout:
-delete the cache after changing one.
+any solve.
 """
 
 from __future__ import annotations
@@ -18,7 +17,7 @@ from __future__ import annotations
 import importlib.util
 import time
 from collections.abc import Callable
-from types import SimpleNamespace
+from types import FunctionType, SimpleNamespace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -148,11 +147,12 @@ def _build_rollout(model: Model) -> Callable:
     import numba
     from numba.extending import register_jitable
 
-    # The step goes in as the plain Python function, inlined where called: numba keys a
-    # closure's cache on its pickled contents, which for a plain function is its name (the
-    # same in every process); a compiled step would pickle with a per-process id (a cache miss
-    # and one more cache entry in every process).
-    step = register_jitable(model.step_into)
+    # numba keys a closure's cache on its pickled contents. A compiled step would pickle with a
+    # per-process id (a miss, and one more cache entry, in every process); the plain function
+    # pickles by name; this copy of it, which no module holds, pickles by its code: the same in
+    # every process, and an edit of `step_into` recompiles. It is inlined where called.
+    code = model.step_into.__code__
+    step = register_jitable(FunctionType(code, model.step_into.__globals__, f"{model.name}_step_into"))
     return numba.njit(_signatures().rollout, cache=True)(_rollout_with(step))
 
 
