@@ -71,3 +71,44 @@ def test_a_fresh_process_loads_every_kernel_from_the_cache(tmp_path):
         assert names == files[0]  # no cache growth
         assert run["costs"] == first["costs"]  # the cached code computes what the compiled one did
         assert run["setup_time_s"] > 0.0
+
+
+ROLLOUT = """
+import numpy as np
+from solvers import fast, get_model
+
+model = get_model("unicycle3")
+kernel = fast.compiled_rollout(model)
+X, U, X_new, U_new = np.zeros((3, 3)), np.ones((2, 2)), np.empty((3, 3)), np.empty((2, 2))
+kernel(np.zeros(3), X, U, np.zeros((2, 2)), np.zeros((2, 2, 3)), 0.0, 0.1, np.full(2, np.inf), X_new, U_new)
+expected = np.zeros(3)
+for u in U:
+    out = np.empty(3)
+    model.step_into(expected, u, 0.1, out)
+    expected = out
+print(sum(kernel.stats.cache_misses.values()), bool(np.array_equal(X_new[-1], expected)))
+"""
+
+
+def test_an_edit_of_a_models_step_recompiles_the_cached_rollout(tmp_path):
+    """numba's cache of the rollout follows the model's `step_into` (its own file is fast.py)."""
+    import shutil
+
+    shutil.copytree(ROOT / "solvers", tmp_path / "solvers", ignore=shutil.ignore_patterns("__pycache__"))
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": str(tmp_path)}
+
+    def run() -> str:
+        done = subprocess.run(
+            [sys.executable, "-c", ROLLOUT], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600
+        )
+        assert done.returncode == 0, done.stderr
+        return done.stdout.split()
+
+    assert run() == ["1", "True"]  # compiled
+    assert run() == ["0", "True"]  # loaded
+    models = tmp_path / "solvers" / "models.py"
+    source = models.read_text()
+    assert source.count("out[2] = x[2] + u[1] * dt") == 1
+    models.write_text(source.replace("out[2] = x[2] + u[1] * dt", "out[2] = x[2] + 2.0 * u[1] * dt"))
+    assert run() == ["1", "True"]  # the edited step, compiled: not the stale cached rollout
+    assert run() == ["0", "True"]
