@@ -73,6 +73,8 @@ def format_table(solution: Solution) -> str:
     lines = [solution.scenario.describe()]
     if solution.lqr_error:
         lines.append(f"LQR: {solution.lqr_error}")
+    if solution.setup_time_s > 0:
+        lines.append(f"kernels loaded in {1e3 * solution.setup_time_s:.0f} ms (not in the solve times)")
     for i, row in enumerate(rows):
         lines.append(
             "  ".join(
@@ -150,6 +152,8 @@ def solution_json(solution: Solution) -> dict[str, Any]:
         "config": solution.scenario.config.nested(),
         "model": {"name": model.name, "state": list(model.state_names), "control": list(model.control_names)},
         "dt": float(problem.dt),
+        "setup_time_s": float(solution.setup_time_s),
+        "solve_time_s": float(solution.solve_time_s),
         "x0": problem.x0.tolist(),
         "reference": {"states": problem.r.tolist(), "controls": problem.ur.tolist()},
         "cost": {"Q": problem.Q.tolist(), "R": problem.R.tolist(), "Qf": problem.Qf.tolist()},

@@ -20,6 +20,7 @@ from solvers import (
     ILQROptions,
     LQRUndefinedError,
     TrackingProblem,
+    fast,
     get_model,
     ilqr,
     per_waypoint_lqr,
@@ -265,6 +266,7 @@ class Solution:
     mpc: ControllerResult | None = None  # when mpc.enabled
     solve_time_s: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
+    setup_time_s: float = 0.0  # loading (or, the first time on a machine, compiling) the numba kernels
 
     def __post_init__(self) -> None:
         # the track-bound metrics of each closed loop, where the path file has half-widths
@@ -307,6 +309,8 @@ def solve(
     when it fits the problem (else from the config's `ilqr.init`). `mpc_progress(k, N-1)` is
     MPC's per-window callback (returning "stop" cancels it: its status is then "stopped")."""
     config, problem = scenario.config, scenario.problem
+    # kernels load before the clock starts: solve times are the solvers' own
+    setup_s = fast.load(problem.model) if fast.wanted(problem.N) else 0.0
     start = time.perf_counter()
     lqr, lqr_error = None, None
     try:
@@ -343,4 +347,4 @@ def solve(
         )
     total = time.perf_counter() - start
     timings = {"lqr_s": lqr_time, "ilqr_s": ilqr_done - start - lqr_time, "mpc_s": total - (ilqr_done - start)}
-    return Solution(scenario, lqr, result, lqr_error, closed_mpc, total, timings)
+    return Solution(scenario, lqr, result, lqr_error, closed_mpc, total, timings, setup_s)

@@ -33,6 +33,8 @@ def test_solve_json_satisfies_its_contract(tmp_path):
     doc = json.loads(out.read_text())
     assert doc["schema"] == "tracktune.solve/1"
     assert doc["config"]["cost"]["Q"]["theta"] == 2
+    # kernel loading is reported apart from the solve (100 knots: no numba in a one-shot process)
+    assert doc["setup_time_s"] == 0.0 and doc["solve_time_s"] >= doc["controllers"]["ilqr"]["solve_time_s"] > 0
     assert doc["model"] == {
         "name": "diffdrive7",
         "state": list(get_model("diffdrive7").state_names),

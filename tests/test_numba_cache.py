@@ -112,3 +112,18 @@ def test_an_edit_of_a_models_step_recompiles_the_cached_rollout(tmp_path):
     models.write_text(source.replace("out[2] = x[2] + u[1] * dt", "out[2] = x[2] + 2.0 * u[1] * dt"))
     assert run() == ["1", "True"]  # the edited step, compiled: not the stale cached rollout
     assert run() == ["0", "True"]
+
+
+def test_solve_reports_the_kernel_setup_apart_from_the_solve(tmp_path):
+    """A solve long enough for numba: `setup_time_s` (kernel loading) is its own field, and
+    iLQR's `solve_time_s` does not contain it."""
+    from app.config import Config
+    from app.report import solution_json
+    from app.session import build_scenario, solve
+    from solvers import fast
+
+    solution = solve(build_scenario(Config({"path.waypoints": 300})))
+    doc = solution_json(solution)
+    assert "setup_time_s" in doc and doc["setup_time_s"] >= 0.0
+    assert fast.setup_time_s() >= doc["setup_time_s"]
+    assert solve(build_scenario(Config({"path.waypoints": 300}))).setup_time_s == 0.0, "loaded once per process"
