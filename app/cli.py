@@ -186,21 +186,18 @@ def _progress_bar(label: str, done: int, total: int, note: str = "") -> None:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from solvers.montecarlo import RecedingHorizon, monte_carlo, summarize
+    from solvers.montecarlo import monte_carlo, summarize
 
     from .executors import check_jobs, open_pool
     from .report import LABELS
-    from .session import build_scenario, ilqr_options, plant_spec, solve
+    from .session import build_scenario, closed_loop_laws, plant_spec, solve
 
     config, base_dir = resolve_config(args.config, args.set)
     runs = config["montecarlo.runs"] if args.runs is None else _count("montecarlo.runs", args.runs, "--runs")
     if args.scheduler is None:
         check_jobs(args.jobs)
     solution = solve(build_scenario(config, base_dir))
-    controllers: dict = {"lqr": solution.lqr} if solution.lqr else {}
-    controllers["ilqr"] = solution.ilqr
-    if solution.mpc is not None:  # MPC re-plans on every run's plant
-        controllers["mpc"] = RecedingHorizon(config["mpc.horizon"], ilqr_options(config), solution.ilqr.plan_controls)
+    controllers = closed_loop_laws(solution)  # MPC re-plans on every run's plant
 
     def progress(done: int, total: int) -> None:
         if not args.quiet:

@@ -18,7 +18,7 @@ import numpy as np
 from solvers.montecarlo import monte_carlo, summarize
 
 from .config import Config, ConfigError
-from .session import Solution, build_scenario, plant_spec, solve
+from .session import Solution, build_scenario, closed_loop_laws, plant_spec, solve
 from .worker import LatestWinsWorker
 
 log = logging.getLogger(__name__)
@@ -192,7 +192,7 @@ class Jobs:
                 return
             self._closed.wait(0.05)
         runs, seed = config["montecarlo.runs"], config["plant.seed"]
-        controllers = {n: r for n, r in solution.controllers().items() if r is not None}
+        controllers = closed_loop_laws(solution)  # MPC re-plans on every run's plant
 
         def progress(done: int, total: int):
             self._on_mc_progress(done / total)

@@ -35,11 +35,10 @@ MAX_ITERATES = 12
 ROBOT_LENGTH = 0.32  # m, the robot body at scale 1
 ROBOT_FRACTION = 1 / 16  # the robot's drawn length as a fraction of the path's extent (at least scale 1)
 DASHES = 80  # dashes along the baseline's extent
-# the 3D canvas spans the window and the docked panels cover its sides (left: settings, right:
-# results), px; framing centres the path in the part between them
-PANELS_PX = (400, 465)
-DEFAULT_VIEW = (1440, 900)  # px, assumed before a browser reports its canvas
-FILL = 0.75  # share of the free view (width or height) the framed path's bounding box spans
+# the 3D canvas lies between the two docked panels (at 1440x900: 588 x 900 px); until a browser
+# reports its own canvas, framing assumes that one
+DEFAULT_ASPECT = 588 / 900
+FILL = 0.8  # share of the free view (width or height) the framed path's bounding box spans
 PITCH = np.deg2rad(58.0)  # camera elevation when framing the path
 
 
@@ -255,14 +254,11 @@ class TrackScene:
             self.reference_pose.wxyz = yaw_quaternion(float(self._reference[k, 2]))
         return k
 
-    def camera_pose(
-        self, aspect: float, fov: float, width_px: int = DEFAULT_VIEW[0]
-    ) -> tuple[np.ndarray, np.ndarray] | None:
+    def camera_pose(self, aspect: float, fov: float) -> tuple[np.ndarray, np.ndarray] | None:
         """Camera position and look-at point (m) framing the path (and edges) for a canvas of
-        `aspect` (width / height), `width_px` wide, with vertical field of view `fov` (rad), pitched
-        `PITCH` down from the south: the closest distance at which the path's bounding box spans at
-        most `FILL` of the canvas between the docked panels (`PANELS_PX`), centred there; None
-        before `show`."""
+        `aspect` (width / height) with vertical field of view `fov` (rad), pitched `PITCH` down
+        from the south: the closest distance at which the path's bounding box spans at most `FILL`
+        of the canvas, centred in it; None before `show`."""
         if self._bounds is None:
             return None
         lo, hi = self._bounds
@@ -272,9 +268,6 @@ class TrackScene:
         right, up = np.array([1.0, 0.0, 0.0]), np.array([0.0, np.sin(PITCH), np.cos(PITCH)])
         tan_v = np.tan(fov / 2)
         tan_h = tan_v * aspect
-        left_share, right_share = (min(px / max(width_px, 1), 0.4) for px in PANELS_PX)
-        free_lo, free_hi = -1.0 + 2 * left_share, 1.0 - 2 * right_share  # the free view, normalized screen x
-        target_x = (free_lo + free_hi) / 2
 
         def project(distance: float, look_at: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             v = corners - (look_at - distance * forward)
@@ -286,29 +279,31 @@ class TrackScene:
             look_at = center.copy()
             for _ in range(4):  # centre the box in the free view (the shifts barely change the depths)
                 x, y, depth = project(distance, look_at)
-                look_at[0] += ((x.min() + x.max()) / 2 - target_x) * depth.mean() * tan_h
+                look_at[0] += (x.min() + x.max()) / 2 * depth.mean() * tan_h
                 look_at[1] += (y.min() + y.max()) / 2 * depth.mean() * tan_v / np.sin(PITCH)
             x, y, _ = project(distance, look_at)
-            if x.max() - x.min() <= (free_hi - free_lo) * FILL and y.max() - y.min() <= 2 * FILL:
+            if x.max() - x.min() <= 2 * FILL and y.max() - y.min() <= 2 * FILL:
                 break
         return look_at - distance * forward, look_at
 
     def frame_path(self, client: viser.ClientHandle | None = None) -> None:
         """Point `client`'s camera (None: every connected client's, and the initial camera of
-        clients still to come) at the path from above and in front."""
+        clients still to come) at the path from above and in front. A client given here has just
+        connected: its first reported canvas is the whole window, before the panels dock, so it
+        is framed for the docked canvas (`DEFAULT_ASPECT`); later framings use what it reports."""
         clients = list(self.server.get_clients().values()) if client is None else [client]
         if client is None:
-            pose = self.camera_pose(DEFAULT_VIEW[0] / DEFAULT_VIEW[1], self.server.initial_camera.fov)
+            pose = self.camera_pose(DEFAULT_ASPECT, self.server.initial_camera.fov)
             if pose is not None:
                 self.server.initial_camera.position, self.server.initial_camera.look_at = pose
                 self.server.initial_camera.up = (0.0, 0.0, 1.0)
         for c in clients:
             camera = c.camera
             try:
-                aspect, fov, width = camera.aspect, camera.fov, camera.image_width
+                aspect, fov = (DEFAULT_ASPECT if client is not None else camera.aspect), camera.fov
             except (AssertionError, ZeroDivisionError):  # the browser has not reported its camera yet
-                aspect, fov, width = DEFAULT_VIEW[0] / DEFAULT_VIEW[1], self.server.initial_camera.fov, DEFAULT_VIEW[0]
-            pose = self.camera_pose(aspect, fov, width)
+                aspect, fov = DEFAULT_ASPECT, self.server.initial_camera.fov
+            pose = self.camera_pose(aspect, fov)
             if pose is None:
                 return
             with c.atomic():

@@ -29,6 +29,7 @@ from solvers import (
     wrap_angle,
 )
 from solvers.ilqr import Callback
+from solvers.montecarlo import RecedingHorizon
 from solvers.mpc import mpc
 from solvers.plants import Plant, PlantSpec
 from solvers.problem import evaluate_controller
@@ -297,6 +298,18 @@ class Solution:
             if "windows_at_max_iterations" in result.info:
                 out[name]["windows_at_max_iterations"] = int(result.info["windows_at_max_iterations"])
         return out
+
+
+def closed_loop_laws(solution: Solution) -> dict[str, ControllerResult | RecedingHorizon]:
+    """What each controller that ran does on a new plant (Monte Carlo, tuning): LQR and iLQR
+    their plan and gains; MPC re-plans on that plant (its zero-gain plan only replays one run)."""
+    laws: dict[str, ControllerResult | RecedingHorizon] = {
+        key: result for key, result in solution.controllers().items() if result is not None and key != "mpc"
+    }
+    if solution.mpc is not None:
+        config = solution.scenario.config
+        laws["mpc"] = RecedingHorizon(config["mpc.horizon"], ilqr_options(config), solution.ilqr.plan_controls)
+    return laws
 
 
 def solve(

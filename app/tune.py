@@ -223,7 +223,7 @@ def evaluate(
         raise RuntimeError(f"iLQR failed: {solution.ilqr.info.get('reason')}")
     law = (
         RecedingHorizon(config["mpc.horizon"], ilqr_options(config), solution.ilqr.plan_controls)
-        if controller == "mpc"
+        if controller == "mpc"  # MPC is not part of the solve here (mpc.enabled is off): its law alone
         else getattr(solution, controller)
     )
     spec = replace(plant_spec(config), seed=seeds.start)

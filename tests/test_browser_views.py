@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 
 from app.controllers import CONTROLLERS
-from app.scene import BASELINE_COLOR, BUNDLE_LIGHTEN, PANELS_PX, lighten
+from app.scene import BASELINE_COLOR, BUNDLE_LIGHTEN, lighten
 
 from conftest import wait_until
 from test_browser import ARTIFACTS, CHROMIUM, CHROMIUM_ARGS
 
 WIDTH, HEIGHT = 1440, 900
-LEFT, RIGHT = PANELS_PX  # px of the window under the docked panels
+LEFT, RIGHT = 388, 464  # px of the window under the docked panels at 1440x900 (the canvas is between)
 FREE = WIDTH - LEFT - RIGHT  # the 3D view between the docked panels, px
 VIEW = slice(LEFT, WIDTH - RIGHT)
 # pixel floors below: a line of ~500 px drawn in the 580 px free view between the two docked panels
@@ -144,6 +144,17 @@ def charts_ok(page, expected_elapsed: int | None = None) -> list[dict] | None:
     return charts
 
 
+def _assert_framed(image: np.ndarray) -> None:
+    """The path spans most of the canvas between the panels and runs under neither."""
+    path = np.zeros(image.shape[:2], bool)[:, VIEW]
+    for c in CONTROLLERS:
+        path |= color_pixels(image, c.color)
+    w, h = bbox(path)
+    print(f"path bounding box {w} x {h} px of the free view {FREE} x {HEIGHT}")
+    assert w > 0.6 * FREE and (w * h) / (FREE * HEIGHT) > 0.3
+    assert not path[80:, :3].any() and not path[80:, -3:].any(), "the path runs under a panel"  # below the tabs
+
+
 def test_default_view_shows_every_controller_and_frames_the_path(views_page):
     dash, page, _ = views_page
     image = screenshot(page, "views_default")
@@ -153,13 +164,11 @@ def test_default_view_shows_every_controller_and_frames_the_path(views_page):
     counts = {c.key: int(color_pixels(image, c.color).sum()) for c in CONTROLLERS if c.key in solution.controllers()}
     print("pixels per controller colour (default):", counts)
     assert all(n >= 800 for n in counts.values()), counts
-    path = np.zeros(image.shape[:2], bool)[:, VIEW]
-    for c in CONTROLLERS:
-        path |= color_pixels(image, c.color)
-    w, h = bbox(path)
-    print(f"path bounding box {w} x {h} px of the free view {FREE} x {HEIGHT}")
-    assert w > 0.6 * FREE and (w * h) / (FREE * HEIGHT) > 0.3
-    assert not path[80:, :3].any() and not path[80:, -3:].any(), "the path runs under a panel"  # below the tabs
+    _assert_framed(image)
+    # the Frame path button frames with the canvas the browser reports (after the panels docked)
+    page.get_by_role("button", name="Frame path").click()
+    time.sleep(1.0)
+    _assert_framed(screenshot(page, "views_framed"))
 
 
 def test_robots_are_large_at_the_default_zoom(views_page):

@@ -283,8 +283,11 @@ def test_limits_bind_in_the_limited_cases(case):
     """The saturation is part of what the replays check."""
     if not case.limited:
         return
-    commanded = np.abs(np.array(case.doc["controllers"]["lqr"]["controls"]))
+    lqr = case.doc["controllers"]["lqr"]
+    commanded = np.abs(np.array(lqr["commands"]))  # on a limited plant: the commands before saturation
     assert commanded[:, 0].max() > LIMITS[0] and commanded[:, 1].max() > LIMITS[1], "LQR saturates both"
+    applied = np.abs(np.array(lqr["controls"]))  # ... and what the robot ran
+    assert applied[:, 0].max() == pytest.approx(LIMITS[0]) and applied[:, 1].max() == pytest.approx(LIMITS[1])
     ilqr = np.abs(np.array(case.doc["controllers"]["ilqr"]["controls"]))
     assert ilqr[:, 1].max() == pytest.approx(LIMITS[1], abs=1e-9), "iLQR plans on the omega limit"
 
