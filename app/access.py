@@ -73,7 +73,7 @@ class FileAccess:
         if self.save_dir is None:
             raise AccessError("saving on the server is off for a dashboard reachable from other machines; use Export")
         name = name.strip()
-        allowed = f"a plain file name ending in .yaml or .yml, saved in {self.save_dir}"
+        allowed = f"a plain file name ending in .yaml or .yml (Save writes into {self.save_dir} only)"
         if not name or any(c in name for c in "/\\\0") or name.startswith(".") or Path(name).name != name:
             raise AccessError(f"{name!r} is not {allowed}")
         if not name.lower().endswith(SAVE_SUFFIXES):

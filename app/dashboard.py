@@ -331,6 +331,9 @@ class Dashboard:
         if solution is None:
             return
         problem = solution.scenario.problem
+        other_path = baseline is not None and not np.array_equal(baseline.scenario.problem.r, problem.r)
+        if other_path:  # a pin of another reference is not a baseline: nothing to compare knot by knot
+            baseline = None
         duration = round((problem.N - 1) * problem.dt, 6)
         moved = self._framed is None or not np.array_equal(self._framed, problem.r[:, :2])
         self._framed = problem.r[:, :2]
@@ -341,7 +344,8 @@ class Dashboard:
                 self.time.value = 0.0
             k = self.scene.set_time(self.time.value)
             self.plots.show(solution, baseline, k)
-            self.results.content = results_markdown(solution, baseline)
+            pin_note = "\n\n*The pinned baseline tracks another reference (path, dt or N): not compared.*"
+            self.results.content = results_markdown(solution, baseline) + (pin_note if other_path else "")
             self.derived.content = f"*{solution.scenario.describe()}*"
             self.progress.visible = False
             self._render_status()

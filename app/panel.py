@@ -33,7 +33,9 @@ LOG_STEP = 0.01  # log10 units per log-slider step
 TABS: dict[str, tuple[str, ...]] = {
     "Tune": ("Q: state error weights (each step)", "Qf: terminal state weights", "R: control weights", "iLQR", "LQR"),
     "Path": ("Path", "Start offset", "Timing", "Model"),
-    "Plant": ("Plant", "Process noise", "Actuator noise", "Mismatch", "Control limits", "MPC", "Monte Carlo"),
+    "Plant": (
+        "Plant", "Process noise", "Actuator noise", "Sensor noise", "Mismatch", "Control limits", "MPC", "Monte Carlo"
+    ),
 }
 _COST_FOLDERS = {"Q": TABS["Tune"][0], "Qf": TABS["Tune"][1], "R": TABS["Tune"][2]}
 
@@ -51,7 +53,18 @@ _LABELS = {
     "path.shape": "path shape",
     "path.waypoints": "waypoints N",
     "path.spacing": "waypoint spacing",
-    "path.file": "path file (server)",
+    "path.file": "path file name",
+    "path.speed": "nominal speed [m/s] (0: from N)",
+    "path.speed_profile": "speed profile",
+    "path.max_lateral_accel": "max lateral accel. [m/s²]",
+    "path.max_accel": "max accel. [m/s²]",
+    "path.speed_scale": "file speed × (profile 'file')",
+    "path.scale": "coordinate scale ×",
+    "path.closed": "closed track",
+    "path.laps": "laps (closed track)",
+    "path.smoothing": "smoothing tolerance [m]",
+    "plant.delay_steps": "command delay [periods]",
+    "plant.actuator_lag": "actuator lag τ [s]",
     "initial_offset.dx": "start offset x [m]",
     "initial_offset.dy": "start offset y [m]",
     "initial_offset.dtheta": "start heading offset [rad]",
@@ -87,12 +100,15 @@ def display(p: Param) -> Display:
         return Display(f"σ {parts[2]} [{p.unit} per step]" if p.unit else f"σ {parts[2]}", "Process noise")
     if parts[:2] == ["plant", "actuator_noise"]:
         return Display(f"σ {parts[2]} [{p.unit}]" if p.unit else f"σ {parts[2]}", "Actuator noise")
+    if parts[:2] == ["plant", "sensor_noise"]:
+        return Display(f"σ {parts[2]} [{p.unit}]" if p.unit else f"σ {parts[2]}", "Sensor noise")
     if parts[:2] == ["plant", "mismatch"]:
         return Display(_LABELS.get(p.key, p.label), "Mismatch")
     if parts[:2] == ["plant", "limits"]:
         return Display(_LABELS.get(p.key, p.label), "Control limits")
-    if parts[0] == "path" and len(parts) == 3:  # a shape's parameter
-        return Display(f"{parts[1]} {p.label}", "Path")
+    if parts[0] == "path" and len(parts) == 3:  # a shape's parameter: "bell incline [deg]"
+        name = parts[2].removesuffix("_deg").replace("_", " ")
+        return Display(f"{parts[1].replace('_', ' ')} {name}" + (f" [{p.unit}]" if p.unit else ""), "Path")
     return Display(_LABELS.get(p.key, p.label), p.group)
 
 

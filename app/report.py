@@ -22,6 +22,8 @@ TABLE_ROWS = (
     ("final position error [m]", "final_position_error", "{:.4f}", True),
     ("RMS heading error [rad]", "rms_heading_error", "{:.4f}", True),
     ("control effort [m²/s, rad²/s]", "control_effort", "{:.3f}", False),
+    ("max lateral error / half-width", "max_track_fraction", "{:.3f}", True),  # with track bounds only
+    ("knots outside the track", "knots_outside_track", "{:.0f}", True),
     ("cost J", "cost", "{:.6g}", True),
     ("iterations", "iterations", "{:d}", False),
     ("solve time [ms]", "solve_time_s", "{:.1f}", False),
@@ -38,6 +40,8 @@ def comparison_rows(solution: Solution) -> list[tuple[str, ...]]:
     results = solution.results()
     rows = []
     for label, key, fmt, lower_is_better in TABLE_ROWS:
+        if all(key not in res for res in results.values()):
+            continue  # e.g. the track-bound rows of a path without half-widths
         scale = 1e3 if key == "solve_time_s" else 1.0
 
         def cell(res: dict, key=key, fmt=fmt, scale=scale) -> str:
