@@ -77,7 +77,9 @@ class Dashboard:
         self.latencies: list[float] = []  # change -> views updated, s
         self.published = 0
         self.mc_summary: dict | None = None  # the last finished Monte Carlo (tests)
-        self._view_lock = threading.Lock()  # one render at a time
+        # one render at a time; reentrant: moving the time slider inside a render runs its callback
+        # (`_on_time`) in the same thread
+        self._view_lock = threading.RLock()
         self._play_lock = threading.Lock()
         self._playback = Playback()
         self._last_mark = 0.0

@@ -248,3 +248,18 @@ def test_monte_carlo_waits_until_the_inputs_are_still(dashboard, monkeypatch):
     wait_until(entered.is_set, timeout=60, message="the Monte Carlo once the inputs are still")
     wait_until(lambda: d.mc_summary is not None, timeout=60, message="the Monte Carlo result")
     assert d.solution.scenario.config["cost.Q.x"] == 25.0
+
+
+def test_a_shorter_path_while_the_playback_is_past_its_end_does_not_hang(dashboard):
+    """Hazard: rewinding the time slider inside the render ran its callback in the same thread,
+    which took the (non-reentrant) view lock again: the solver thread hung inside
+    `server.atomic()`, and no browser got another message."""
+    d = dashboard
+    d.time.value = 9.0  # 100 waypoints at 0.1 s: 9.9 s
+    published = d.published
+    d.controls["path.waypoints"].commit("20")  # 1.9 s
+    assert d.wait_idle(60), "the solver thread hung"
+    wait_until(lambda: d.published > published, timeout=30, message="the shorter path on screen")
+    assert d.time.value == 0.0 and d.time.max == pytest.approx(1.9)
+    d.controls["cost.Q.x"].commit("20")  # and the dashboard goes on
+    assert d.wait_idle(60) and d.solution.scenario.config["cost.Q.x"] == 20.0
