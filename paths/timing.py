@@ -17,8 +17,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import splev, splprep
-from scipy.spatial import cKDTree
 
 from .files import Track, frozen
 from .shapes import DUPLICATE_TOLERANCE, MAX_WAYPOINTS, PathError, merge_duplicates, resample, sample
@@ -161,6 +159,8 @@ def _nodes(track: Track, closed: bool, smoothing: float) -> tuple[np.ndarray, np
     if smoothing > 0.0:
         if len(points) < 4 + closed:
             raise PathError("path.smoothing: a spline fit needs at least 4 distinct points")
+        from scipy.interpolate import splev, splprep  # only here: scipy costs ~0.4 s at start-up
+
         # the smoothing condition bounds the sum of squared distances: RMS deviation <= smoothing
         try:
             tck, u = splprep(points.T, s=len(points) * smoothing**2, per=int(closed), k=3, quiet=2)
@@ -267,6 +267,8 @@ def track_excursion(xy: np.ndarray, centre: np.ndarray, half_widths: np.ndarray)
     fraction of the half-width on that side (1 = on the edge), and the number of positions
     outside (fraction > 1). Distance: to the nearest of the two segments at the nearest centre
     point (a self-crossing track may match the other branch there)."""
+    from scipy.spatial import cKDTree  # only here: scipy costs ~0.4 s at start-up
+
     j = cKDTree(centre).query(xy)[1]
     best_d = np.full(len(xy), np.inf)
     best_frac = np.zeros(len(xy))

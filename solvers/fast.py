@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .riccati import box_corner
+from .boxqp import box_corner
 
 if TYPE_CHECKING:
     from .models import Model

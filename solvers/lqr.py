@@ -5,7 +5,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import scipy.linalg
 
 from .problem import ControllerResult, Plant, ProblemError, Status, TrackingProblem, evaluate_controller
 from .riccati import backward_pass
@@ -30,6 +29,8 @@ def dare_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.
     where scipy returns a finite solution whose closed loop `A - B K` is not stable.
     """
     try:
+        import scipy.linalg  # here: the batched doubling needs no scipy, and it costs 0.3 s at start-up
+
         S = scipy.linalg.solve_discrete_are(A, B, Q, R)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise np.linalg.LinAlgError(f"DARE has no solution ({exc})") from None
