@@ -159,12 +159,14 @@ class TrackScene:
         self._states: dict[str, np.ndarray] = {}
         self._reference: np.ndarray | None = None
         self._bounds: tuple[np.ndarray, np.ndarray] | None = None  # (lo, hi) xy of what is framed, m
+        self._lift = 1.0  # scale of the drawing heights, from the path's extent over the bell's (~12 m)
         self.dt = 0.1
 
-    @staticmethod
-    def height(index: int) -> float:
-        """z (m) of the rollout of the controller at `index` in `CONTROLLERS`: later ones on top."""
-        return 0.02 + 0.01 * index
+    def height(self, index: int) -> float:
+        """z (m) of the rollout of the controller at `index` in `CONTROLLERS`: later ones on top,
+        the gaps growing with the path's size (`_lift`) so that the depth buffer still tells the
+        lines apart when a long track is seen from afar."""
+        return (0.02 + 0.01 * index) * self._lift
 
     def show(
         self,
@@ -185,16 +187,20 @@ class TrackScene:
         hi = np.max([p.max(axis=0) for p in shown], axis=0)
         self._bounds = (lo, hi)
         extent = float(max(hi - lo))
+        # the depth buffer's resolution falls with the square of the camera distance (~ the extent):
+        # lifting by extent^1.5 keeps the layers apart from afar while moving them < 2 px on screen
+        self._lift = max(1.0, extent / 12.0) ** 1.5
+        lift = self._lift
         results = solution.controllers()
         with self.server.atomic():
-            self.reference.points = polyline_segments(xy, 0.005)
-            self.waypoints.points = np.column_stack([xy, np.full(len(xy), 0.01)])[draw_indices(len(xy))].astype(
+            self.reference.points = polyline_segments(xy, 0.005 * lift)
+            self.waypoints.points = np.column_stack([xy, np.full(len(xy), 0.01 * lift)])[draw_indices(len(xy))].astype(
                 np.float32
             )
             for handle, edge in zip(self.edges, edges or (None, None), strict=True):
                 handle.visible = edge is not None
                 if edge is not None:
-                    handle.points = polyline_segments(np.asarray(edge, dtype=float), 0.004)
+                    handle.points = polyline_segments(np.asarray(edge, dtype=float), 0.004 * lift)
             self._states = {}
             for i, c in enumerate(CONTROLLERS):
                 result = results.get(c.key)
@@ -208,12 +214,12 @@ class TrackScene:
                 dash = extent / DASHES
                 cap = MAX_DRAWN // len(ghosts)
                 self.baseline.points = np.concatenate(
-                    [dashed_segments(r.states[:, :2], 0.012, dash, cap) for r in ghosts]
+                    [dashed_segments(r.states[:, :2], 0.012 * lift, dash, cap) for r in ghosts]
                 )
             if iterates:
                 chosen = iterates[:: max(1, len(iterates) // MAX_ITERATES)][:MAX_ITERATES]
                 cap = max(100, MAX_DRAWN // len(chosen))
-                self.iterates.points = np.concatenate([polyline_segments(X[:, :2], 0.015, cap) for X in chosen])
+                self.iterates.points = np.concatenate([polyline_segments(X[:, :2], 0.015 * lift, cap) for X in chosen])
             self._has_iterates = bool(iterates)
             self.iterates.visible = self._iterates_wanted and self._has_iterates
             scale = max(1.0, extent * ROBOT_FRACTION / ROBOT_LENGTH)
@@ -237,7 +243,8 @@ class TrackScene:
                 handle.visible = xy is not None and len(xy) > 0
                 if handle.visible:
                     cap = max(100, MAX_DRAWN // len(xy))
-                    z = self.height(len(CONTROLLERS)) + 0.005 * list(self.bundles).index(key)  # above the rollouts
+                    # above the rollouts
+                    z = self.height(len(CONTROLLERS)) + 0.005 * self._lift * list(self.bundles).index(key)
                     handle.points = np.concatenate([polyline_segments(p, z, cap) for p in xy])
 
     def set_time(self, t: float) -> int:
