@@ -456,5 +456,6 @@ def test_auto_tune_tab_runs_and_applies_in_the_browser(browser_page):
     tuned = dash.tune.result.best[0]
     page.get_by_role("button", name="Apply tuned weights").click()
     wait_until(lambda: all(dash.config[k] == v for k, v in tuned.params.items()), message="the tuned weights")
-    page.get_by_role("button", name="Undo").click()
-    wait_until(lambda: dash.config == before, message="undo of the applied tuning")
+    if dash.config != before:  # the best trial may be the starting weights (trial 0): then nothing to undo
+        page.get_by_role("button", name="Undo").click()
+        wait_until(lambda: dash.config == before, message="undo of the applied tuning")
