@@ -110,6 +110,7 @@ class Dashboard:
                 self.show_iterates = gui.add_checkbox("show iLQR iterates", False)
                 self.frame = gui.add_button("Frame path", icon=viser.Icon.FOCUS_CENTERED)
         with self.results_panel.add_tab("Plots", viser.Icon.CHART_LINE):
+            self.play_plots = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)  # play and watch the charts
             self.plots = Plots(gui)
         self.results_panel.dock_right()
         self.results_panel.set_width(RESULTS_WIDTH)
@@ -162,6 +163,7 @@ class Dashboard:
         self.mc_cancel.on_click(lambda _: self.jobs.cancel_monte_carlo())
         self.history.on_click(lambda event: self._on_history(event.target.value))
         self.play.on_click(lambda _: self.set_playing(None))
+        self.play_plots.on_click(lambda _: self.set_playing(None))
         self.time.on_update(lambda _: self._on_time())
         self.show_iterates.on_update(lambda _: self.scene.set_iterates_visible(self.show_iterates.value))
         self.frame.on_click(lambda _: self.scene.frame_path())
@@ -377,8 +379,9 @@ class Dashboard:
         with self._play_lock:
             playing = not self._playback.playing if flag is None else flag
             self._playback.playing = playing
-            self.play.label = "Pause" if playing else "Play"
-            self.play.icon = viser.Icon.PLAYER_PAUSE if playing else viser.Icon.PLAYER_PLAY
+            for button in (self.play, self.play_plots):
+                button.label = "Pause" if playing else "Play"
+                button.icon = viser.Icon.PLAYER_PAUSE if playing else viser.Icon.PLAYER_PLAY
             if playing and self.time.value >= self.time.max:
                 self.time.value = 0.0
 

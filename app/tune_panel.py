@@ -64,8 +64,8 @@ class TunePanel:
         self.cancel = gui.add_button("Cancel auto-tune", icon=viser.Icon.X, visible=False)
         self.progress = gui.add_progress_bar(0.0, visible=False)
         self.status = gui.add_markdown("")
-        self.chart = gui.add_uplot(
-            (np.array([0.0, 1.0]), np.full(2, np.nan), np.full(2, np.nan)),
+        self.chart = gui.add_uplot(  # finite placeholder data: uPlot draws nothing for a NaN scale
+            (np.array([0.0, 1.0]), np.zeros(2), np.zeros(2)),
             (
                 {"label": "trial"},
                 {"label": "objective", "stroke": "#999999", "width": 0, "points": {"show": True, "size": 6}},
@@ -139,12 +139,10 @@ class TunePanel:
 
     def _on_progress(self, done: int, total: int, best, trials) -> None:
         self.progress.value = 100.0 * done / max(total, 1)
-        numbers = np.array([t.number for t in trials], dtype=float)
-        values = np.array([t.values[0] if t.values and t.feasible else math.nan for t in trials], dtype=float)
-        running = np.fmin.accumulate(np.where(np.isnan(values), np.inf, values)) if len(values) else values
-        running = np.where(np.isinf(running), np.nan, running)
-        if len(numbers) >= 1:
-            self.chart.data = (numbers, values, running)
+        shown = [t for t in trials if t.values and t.feasible]  # failed or infeasible trials: not plotted
+        if shown:
+            values = np.array([t.values[0] for t in shown], dtype=float)
+            self.chart.data = (np.array([t.number for t in shown], dtype=float), values, np.minimum.accumulate(values))
         note = f", best {best.values[0]:.5g} (trial {best.number})" if best is not None and best.values else ""
         self.status.content = f"*trial {done} of {total}{note}*"
 

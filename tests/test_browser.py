@@ -459,3 +459,22 @@ def test_auto_tune_tab_runs_and_applies_in_the_browser(browser_page):
     if dash.config != before:  # the best trial may be the starting weights (trial 0): then nothing to undo
         page.get_by_role("button", name="Undo").click()
         wait_until(lambda: dash.config == before, message="undo of the applied tuning")
+
+
+CHARTS_FINITE_JS = """() => Object.values(window.__viserTestpoints?.uplots || {}).map(t => t.chart).map(c =>
+  c.data.every(a => Array.from(a).every(Number.isFinite)) &&
+  Object.values(c.scales).every(s => Number.isFinite(s.min) && Number.isFinite(s.max)))"""
+
+
+def test_play_from_the_plots_tab_moves_the_time_and_the_charts_stay_drawn(browser_page):
+    dash, page = browser_page
+    page.get_by_role("tab", name="Plots", exact=True).click()
+    dash.time.value = 0.0
+    page.get_by_role("button", name="Play", exact=True).click()
+    wait_until(lambda: dash.playing and dash.time.value > 1.0, timeout=60, message="the playback to advance")
+    flags = page.evaluate(CHARTS_FINITE_JS)
+    assert len(flags) >= 6 and all(flags), flags  # every chart has finite data and scales mid-playback
+    page.get_by_role("button", name="Pause", exact=True).click()
+    wait_until(lambda: not dash.playing, message="pause")
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / "plots-playing.png"))

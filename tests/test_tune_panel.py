@@ -38,8 +38,9 @@ def test_auto_tune_runs_reports_train_and_held_out_and_applies_undoably(noisy_da
     result = tune.result
     assert len(result.trials) == 6 and "Auto-tune done" in tune.status.content
     numbers, values, best = tune.chart.data
-    np.testing.assert_array_equal(numbers, [t.number for t in result.trials])
-    np.testing.assert_allclose(best, np.fmin.accumulate(values))
+    np.testing.assert_array_equal(numbers, [t.number for t in result.trials if t.feasible])
+    assert np.all(np.isfinite(values)) and np.all(np.isfinite(best))
+    np.testing.assert_allclose(best, np.minimum.accumulate(values))
     start = next(t for t in result.trials if t.number == 0)
     assert start.params == {k: before[k] for k in start.params}, "trial 0 is the current weights"
     tuned = result.best[0]
