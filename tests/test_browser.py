@@ -478,3 +478,47 @@ def test_play_from_the_plots_tab_moves_the_time_and_the_charts_stay_drawn(browse
     wait_until(lambda: not dash.playing, message="pause")
     ARTIFACTS.mkdir(exist_ok=True)
     page.screenshot(path=str(ARTIFACTS / "plots-playing.png"))
+
+
+def test_save_in_the_browser_stays_in_the_save_folder(browser_page, tmp_path):
+    """Issue 17 as a person meets it: a name that leaves the save folder is refused with where
+    saving is allowed, nothing is written; a plain name is saved there, the old file kept as .bak."""
+    from app.access import FileAccess
+
+    dash, page = browser_page
+    save, outside = tmp_path / "save", tmp_path / "outside"
+    save.mkdir()
+    outside.mkdir()
+    dash.access = FileAccess.local(save)
+    page.get_by_role("tab", name="File", exact=True).click()
+    row = page.locator(f'label[for="{dash.save_path._impl.uuid}"]').locator("xpath=ancestor::div[.//input][1]")
+    box = row.locator("input").first
+    for name in (str(outside / "x.yaml"), "../x.yaml", "a/b.yaml"):
+        box.fill("")
+        box.click()
+        page.keyboard.type(name, delay=90)
+        wait_until(lambda: dash.save_path.value == name, message="the typed name to arrive")
+        page.get_by_role("button", name="Save on the server").click()
+        wait_until(lambda: "Not saved" in dash.status.content, message="the refusal")
+        page.get_by_text("Not saved").first.wait_for()
+        assert str(save) in dash.status.content
+    assert list(outside.iterdir()) == [] and list(save.iterdir()) == [] and not (tmp_path / "x.yaml").exists()
+    box.fill("tuned.yaml")
+    wait_until(lambda: dash.save_path.value == "tuned.yaml", message="the name to arrive")
+    for _ in range(2):
+        page.get_by_role("button", name="Save on the server").click()
+        wait_until(lambda: "Saved" in dash.status.content, message="the save")
+    wait_until(lambda: (save / "tuned.yaml.bak").is_file(), message="the backup")
+    assert parse_yaml((save / "tuned.yaml").read_bytes()) == dash.config
+
+
+def test_an_uploaded_config_naming_etc_passwd_is_refused_in_the_browser(browser_page, tmp_path):
+    dash, page = browser_page
+    config, solution = dash.config, dash.solution
+    evil = tmp_path / "evil.yaml"
+    evil.write_text("path: {shape: file, file: /etc/passwd, waypoints: null}\n")
+    upload(page, "File", "Load YAML", evil)
+    wait_until(lambda: "only files inside" in dash.status.content, message="the refusal")
+    page.get_by_text("only files inside").first.wait_for()
+    shown = page.inner_text("body")  # nothing of the file reaches the page
+    assert "root:x:" not in shown and "/bin/" not in shown and dash.config == config and dash.solution is solution
