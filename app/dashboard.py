@@ -351,10 +351,26 @@ class Dashboard:
             pin_note = "\n\n*The pinned baseline tracks another reference (path, dt or N): not compared.*"
             self.results.content = results_markdown(solution, baseline) + (pin_note if other_path else "")
             self.derived.content = f"*{solution.scenario.describe()}*"
+            self._show_waypoint_count(solution)
             self.progress.visible = False
             self._render_status()
         if moved:  # a new path: frame it in every browser
             self.scene.frame_path()
+
+    def _show_waypoint_count(self, solution: Solution) -> None:
+        """Where `path.waypoints` is not in effect (a file used as given, or `path.speed` set: the
+        count follows from the speed), its box shows the count the path has; with a speed it is
+        disabled (speed 0 gives it back)."""
+        control = self.controls.get("path.waypoints")
+        if control is None:
+            return
+        config = solution.scenario.config
+        from_speed = config["path.speed"] > 0
+        control.main.disabled = from_speed
+        with self.state.lock:
+            if (from_speed or config["path.waypoints"] is None) and config == self.state.config:
+                refused = self.state.refused.get("path.waypoints")
+                control.show(solution.scenario.problem.N, DEFAULTS["path.waypoints"], refused)
 
     def _on_mc_progress(self, fraction: float) -> None:
         self.mc_progress.visible = self.mc_cancel.visible = fraction < 1.0

@@ -263,3 +263,22 @@ def test_a_shorter_path_while_the_playback_is_past_its_end_does_not_hang(dashboa
     assert d.time.value == 0.0 and d.time.max == pytest.approx(1.9)
     d.controls["cost.Q.x"].commit("20")  # and the dashboard goes on
     assert d.wait_idle(60) and d.solution.scenario.config["cost.Q.x"] == 20.0
+
+
+def test_the_waypoint_box_shows_the_count_the_path_has(dashboard):
+    """An uploaded file is used as given and `path.speed` decides the count: the box says how many
+    waypoints the path has (not its minimum or a stale N), and is disabled while a speed is set."""
+    from app.session import with_uploaded_path
+
+    d = dashboard
+    d._apply_config(
+        with_uploaded_path(d.config, "w.csv", b"x,y\n" + b"".join(b"%d,%d\n" % (i, i % 3) for i in range(40))), "upload"
+    )
+    assert d.wait_idle(60)
+    assert d.solution.scenario.problem.N == 40 and int(d.controls["path.waypoints"].main.value) == 40
+    d.controls["path.speed"].commit("0.5")
+    assert d.wait_idle(60)
+    n = d.solution.scenario.problem.N
+    assert n != 40 and int(d.controls["path.waypoints"].main.value) == n and d.controls["path.waypoints"].main.disabled
+    d.controls["path.speed"].commit("0")
+    assert d.wait_idle(60) and not d.controls["path.waypoints"].main.disabled
