@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -417,14 +418,22 @@ def _tune_summary(result, where: str) -> str:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        code = _run(args)
+        sys.stdout.flush()  # here, not at exit: a reader that left (`| head`) is handled below
+        return code
+    except BrokenPipeError:  # `tracktune solve | head`: the reader left; say nothing more
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+
+
+def _run(args: argparse.Namespace) -> int:
+    try:
         if args.command == "solve":
             return cmd_solve(args)
         if args.command == "compare":
             return cmd_compare(args)
         if args.command == "export":
             return cmd_export(args)
-
-
         if args.command == "tune":
             return cmd_tune(args)
         if args.command == "config":

@@ -188,3 +188,14 @@ def test_a_failed_ilqr_solve_exits_1(monkeypatch, capsys):
     monkeypatch.setattr(app.session, "solve", failing_after(app.session.solve))
     assert main(["solve", "--quiet"]) == 1
     assert "tracktune: iLQR failed: injected failure" in capsys.readouterr().err
+
+
+def test_solve_into_a_closed_pipe_ends_quietly():
+    """`tracktune ... | head`: no BrokenPipeError traceback when the reader leaves early."""
+    exe = shutil.which("tracktune")
+    args = [exe] if exe else [sys.executable, "-m", "app.cli"]
+    proc = subprocess.Popen([*args, "config", "--list"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # the reader is gone before anything is written (the process is still starting)
+    err = proc.stderr.read().decode()
+    proc.stderr.close()
+    assert proc.wait(timeout=120) == 0 and "Traceback" not in err, err
