@@ -120,6 +120,8 @@ def format_value(p: Param, value: Any) -> str:
         return str(int(value))
     if p.kind == "float":
         return f"{value:.6g}"
+    if p.kind == "bool":
+        return "true" if value else "false"  # as in the YAML
     return str(value)
 
 
