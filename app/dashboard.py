@@ -218,6 +218,10 @@ class Dashboard:
         slider or choice goes back to the last good value at once.
         """
         with self.state.lock:
+            if how == "leave":  # Enter already committed this text: only a refused box shows the last good value
+                if key in self.state.refused:
+                    self.panel.revert(key, format_value(PARAMS[key], self.state.config[key]))
+                return
             outcome = self.state.propose({key: value}, "")
             if outcome.verdict is Verdict.REFUSED and key == "path.shape" and value == FILE_SHAPE:
                 self.state.note(f"{self.state.notice} Use **Upload path** (Path tab) to bring one from your machine.")

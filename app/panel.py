@@ -202,7 +202,8 @@ class Control:
         self._on_value(self.param.key, float(f"{10 ** self.log_slider.value:.4g}"), "live")
 
     def commit(self, text: str, how: str = "enter") -> None:
-        """Apply typed `text`; `how` is "enter" or "blur" (leaving the box)."""
+        """Apply typed `text`; `how` is "enter", "blur" (leaving the box with new text) or "leave"
+        (leaving it after Enter committed the text: nothing is applied again)."""
         self._on_value(self.param.key, parse_text(self.param, text), how)
 
     # ---- to the browser ------------------------------------------------------------------------
@@ -261,7 +262,7 @@ COMMIT_JS = r"""
   var style = document.getElementById('tt-style') || document.head.appendChild(document.createElement('style'));
   style.id = 'tt-style'; style.textContent = css;
   if (window.__ttCommit) { window.__ttCommit.ids = new Set(IDS); window.__ttCommit.channel = CHANNEL; return; }
-  var st = window.__ttCommit = { ids: new Set(IDS), channel: CHANNEL, n: 0, orig: new WeakMap() };
+  var st = window.__ttCommit = { ids: new Set(IDS), channel: CHANNEL, n: 0, orig: new WeakMap(), sent: new WeakMap() };
   function uuidOf(el) {
     for (var e = el, i = 0; e && i < 12; e = e.parentElement, i++) {
       var l = e.querySelector && e.querySelector('label[for]');
@@ -304,13 +305,18 @@ COMMIT_JS = r"""
   window.addEventListener('keydown', function (ev) {
     var b = box(ev);
     if (!b) return;
-    if (ev.key === 'Enter') send(b, 'enter');
+    if (ev.key === 'Enter') { send(b, 'enter'); st.sent.set(b.input, b.input.value); }
     else if (ev.key === 'Escape' && st.orig.has(b.input)) { st.revert(b.id, st.orig.get(b.input)); }
     else if (ev.key === 'ArrowUp' || ev.key === 'ArrowDown') { ev.stopImmediatePropagation(); }
   }, true);
   window.addEventListener('focusout', function (ev) {
     var b = box(ev);
-    if (b && b.input.value !== st.orig.get(b.input)) send(b, 'blur');
+    if (!b) return;
+    // leaving a box whose text was committed by Enter commits nothing again (it would race a click,
+    // e.g. Undo): 'leave' only lets a refused box show the last good value
+    if (b.input.value === st.sent.get(b.input)) send(b, 'leave');
+    else if (b.input.value !== st.orig.get(b.input)) send(b, 'blur');
+    st.sent.delete(b.input);
   }, true);
   var root = document.getElementById('root');
   ['keydown', 'keyup'].forEach(function (type) {
@@ -403,7 +409,8 @@ class Panel:
             text = str(message["text"])
         except (ValueError, KeyError, TypeError):
             return
-        control.commit(text, "blur" if message.get("how") == "blur" else "enter")
+        how = message.get("how")
+        control.commit(text, how if how in ("blur", "leave") else "enter")
 
     def close(self) -> None:
         self._commits.shutdown(wait=True)

@@ -308,8 +308,11 @@ def test_pin_change_shows_the_delta_and_undo_restores(browser_page):
     now, pinned = dash.solution.ilqr.cost, dash.state.baseline.ilqr.cost
     assert now != pinned
     page.get_by_text(f"{100 * (now - pinned) / pinned:+.1f}%").first.wait_for()  # the cost's relative change
-    page.get_by_role("button", name="Undo").click()
+    page.get_by_role("button", name="Undo").click()  # leaving the box after Enter must not commit 80 again
     wait_until(lambda: dash.config["cost.Q.x"] == 10.0, message="undo")
+    assert dash.wait_idle(60) and dash.jobs.wait_idle(5)
+    page.wait_for_timeout(1000)  # a late re-commit of the box's text would land here
+    assert dash.config["cost.Q.x"] == 10.0, "the blur after Enter re-applied the typed value over the undo"
     wait_until(lambda: number_box(page, dash.controls["cost.Q.x"]).input_value() == "10", message="the box to follow")
 
 
@@ -478,6 +481,7 @@ def test_play_from_the_plots_tab_moves_the_time_and_the_charts_stay_drawn(browse
     wait_until(lambda: not dash.playing, message="pause")
     ARTIFACTS.mkdir(exist_ok=True)
     page.screenshot(path=str(ARTIFACTS / "plots-playing.png"))
+    page.get_by_role("tab", name="Results", exact=True).click()
 
 
 def test_save_in_the_browser_stays_in_the_save_folder(browser_page, tmp_path):
@@ -490,6 +494,7 @@ def test_save_in_the_browser_stays_in_the_save_folder(browser_page, tmp_path):
     save.mkdir()
     outside.mkdir()
     dash.access = FileAccess.local(save)
+    page.get_by_role("tab", name="Results", exact=True).click()  # the status line's tab
     page.get_by_role("tab", name="File", exact=True).click()
     row = page.locator(f'label[for="{dash.save_path._impl.uuid}"]').locator("xpath=ancestor::div[.//input][1]")
     box = row.locator("input").first
@@ -517,6 +522,7 @@ def test_an_uploaded_config_naming_etc_passwd_is_refused_in_the_browser(browser_
     config, solution = dash.config, dash.solution
     evil = tmp_path / "evil.yaml"
     evil.write_text("path: {shape: file, file: /etc/passwd, waypoints: null}\n")
+    page.get_by_role("tab", name="Results", exact=True).click()  # the status line's tab
     upload(page, "File", "Load YAML", evil)
     wait_until(lambda: "only files inside" in dash.status.content, message="the refusal")
     page.get_by_text("only files inside").first.wait_for()
