@@ -307,9 +307,15 @@ def closed_loop_laws(solution: Solution) -> dict[str, ControllerResult | Recedin
         key: result for key, result in solution.controllers().items() if result is not None and key != "mpc"
     }
     if solution.mpc is not None:
-        config = solution.scenario.config
-        laws["mpc"] = RecedingHorizon(config["mpc.horizon"], ilqr_options(config), solution.ilqr.plan_controls)
+        laws["mpc"] = mpc_law(solution)
     return laws
+
+
+def mpc_law(solution: Solution) -> RecedingHorizon:
+    """MPC as it runs on a plant: the config's horizon and iLQR options, warm-started from the
+    iLQR plan (whether or not the solve itself ran MPC)."""
+    config = solution.scenario.config
+    return RecedingHorizon(config["mpc.horizon"], ilqr_options(config), solution.ilqr.plan_controls)
 
 
 def solve(

@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from solvers.montecarlo import RecedingHorizon, run_block
+from solvers.montecarlo import run_block
 from solvers.problem import tracking_metrics
 
 from .config import Config, ConfigError
@@ -213,7 +213,7 @@ def evaluate(
     """The task of one trial: solve the config `values` (flat), close the loop of `controller`
     on the plant for every seed, and return the statistic `stat` of every metric. Raises
     `RuntimeError` with the reason where the controller cannot be computed."""
-    from .session import build_scenario, ilqr_options, plant_spec, solve
+    from .session import build_scenario, mpc_law, plant_spec, solve
 
     config = Config({**values, "mpc.enabled": False})
     solution = solve(build_scenario(config, base_dir))
@@ -221,11 +221,8 @@ def evaluate(
         raise RuntimeError(solution.lqr_error or "LQR undefined")
     if solution.ilqr.status == "failed" and controller != "lqr":
         raise RuntimeError(f"iLQR failed: {solution.ilqr.info.get('reason')}")
-    law = (
-        RecedingHorizon(config["mpc.horizon"], ilqr_options(config), solution.ilqr.plan_controls)
-        if controller == "mpc"  # MPC is not part of the solve here (mpc.enabled is off): its law alone
-        else getattr(solution, controller)
-    )
+    # MPC is not part of the solve here (mpc.enabled is off): its law alone
+    law = mpc_law(solution) if controller == "mpc" else getattr(solution, controller)
     spec = replace(plant_spec(config), seed=seeds.start)
     measured = run_block(solution.scenario.problem, {controller: law}, spec, seeds)[controller]
     out = {}

@@ -75,3 +75,22 @@ def failing_after(solve):
         return solution
 
     return failing_solve
+
+
+def tracktune_command(*args: str) -> list[str]:
+    """The command line of `tracktune ARGS` (the installed script, else `python -m app.cli`)."""
+    import shutil
+    import sys
+
+    exe = shutil.which("tracktune")
+    return [exe, *args] if exe else [sys.executable, "-m", "app.cli", *args]
+
+
+def reap(proc) -> None:
+    """Kill `proc` if a test left it running, and close its pipes."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+    for pipe in (proc.stdout, proc.stderr):
+        if pipe is not None:
+            pipe.close()

@@ -4,9 +4,7 @@ are read from one folder, and a dashboard reachable from other machines takes co
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
-import sys
 import time
 
 import pytest
@@ -14,6 +12,8 @@ import yaml
 
 from app.access import AccessError, FileAccess, is_loopback
 from app.config import Config, dump_yaml
+
+from conftest import reap, tracktune_command
 
 
 @pytest.fixture
@@ -129,14 +129,9 @@ def test_a_path_file_inside_the_data_folder_is_read_once_and_kept_inline(served)
     assert exported["path.points"] == dash.config["path.points"]
 
 
-def _tracktune(*args: str) -> list[str]:
-    exe = shutil.which("tracktune")
-    return [exe, *args] if exe else [sys.executable, "-m", "app.cli", *args]
-
-
 def test_serve_on_a_non_loopback_host_without_consent_exits_2_at_once():
     proc = subprocess.run(
-        _tracktune("serve", "--host", "0.0.0.0", "--port", "0"), capture_output=True, text=True, timeout=60
+        tracktune_command("serve", "--host", "0.0.0.0", "--port", "0"), capture_output=True, text=True, timeout=60
     )
     assert proc.returncode == 2, proc.stderr
     assert "--host" in proc.stderr and "--allow-remote" in proc.stderr and "ssh -L" in proc.stderr
@@ -145,7 +140,7 @@ def test_serve_on_a_non_loopback_host_without_consent_exits_2_at_once():
 
 def test_serve_with_a_missing_save_dir_exits_2(tmp_path):
     proc = subprocess.run(
-        _tracktune("serve", "--port", "0", "--save-dir", str(tmp_path / "nope")), capture_output=True, text=True
+        tracktune_command("serve", "--port", "0", "--save-dir", str(tmp_path / "nope")), capture_output=True, text=True
     )
     assert proc.returncode == 2 and "--save-dir" in proc.stderr
 
@@ -156,7 +151,7 @@ def test_serve_with_consent_warns_and_turns_save_off(tmp_path):
     import urllib.request
 
     proc = subprocess.Popen(
-        _tracktune("serve", "--host", "0.0.0.0", "--port", "0", "--allow-remote"),
+        tracktune_command("serve", "--host", "0.0.0.0", "--port", "0", "--allow-remote"),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -176,11 +171,7 @@ def test_serve_with_consent_warns_and_turns_save_off(tmp_path):
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=30) == 0
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        proc.stdout.close()
-        proc.stderr.close()
+        reap(proc)
     assert list(tmp_path.iterdir()) == []
 
 

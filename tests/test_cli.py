@@ -1,9 +1,7 @@
 """`tracktune solve` / `config` through the installed entry point, and the JSON contract."""
 
 import json
-import shutil
 import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -12,13 +10,11 @@ import yaml
 from app.config import Config
 from solvers import get_model
 
-from conftest import failing_after
+from conftest import failing_after, reap, tracktune_command
 
 
 def run(*args, **kwargs):
-    exe = shutil.which("tracktune") or sys.executable
-    prefix = [] if exe.endswith("tracktune") else ["-m", "app.cli"]
-    return subprocess.run([exe, *prefix, *args], capture_output=True, text=True, timeout=120, **kwargs)
+    return subprocess.run(tracktune_command(*args), capture_output=True, text=True, timeout=120, **kwargs)
 
 
 def wrap(a):
@@ -106,10 +102,11 @@ def test_serve_prints_its_url_serves_the_page_and_stops_on_sigterm(host):
     import time
     import urllib.request
 
-    exe = shutil.which("tracktune")
-    args = [exe] if exe else [sys.executable, "-m", "app.cli"]
     proc = subprocess.Popen(
-        [*args, "serve", "--host", host, "--port", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        tracktune_command("serve", "--host", host, "--port", "0"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
     try:
         lines = []
@@ -128,11 +125,7 @@ def test_serve_prints_its_url_serves_the_page_and_stops_on_sigterm(host):
         rest = proc.stdout.read()
         assert "shutting down" in rest and "no authentication" not in rest
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        proc.stdout.close()
-        proc.stderr.close()
+        reap(proc)
 
 
 def test_compare_runs_monte_carlo_with_a_summary(tmp_path):
@@ -192,9 +185,7 @@ def test_a_failed_ilqr_solve_exits_1(monkeypatch, capsys):
 
 def test_solve_into_a_closed_pipe_ends_quietly():
     """`tracktune ... | head`: no BrokenPipeError traceback when the reader leaves early."""
-    exe = shutil.which("tracktune")
-    args = [exe] if exe else [sys.executable, "-m", "app.cli"]
-    proc = subprocess.Popen([*args, "config", "--list"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(tracktune_command("config", "--list"), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     proc.stdout.close()  # the reader is gone before anything is written (the process is still starting)
     err = proc.stderr.read().decode()
     proc.stderr.close()
