@@ -156,7 +156,7 @@ def cmd_solve(args: argparse.Namespace) -> int:
         print(f"tracktune: {solution.lqr_error}", file=sys.stderr)
         return 2
     if solution.ilqr.status == "failed":
-        print(f"tracktune: iLQR failed: {solution.ilqr.info['reason']}", file=sys.stderr)
+        print(f"tracktune: iLQR failed: {solution.ilqr.reason}", file=sys.stderr)
         return 1
     return 0
 

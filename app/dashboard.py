@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import viser
 
-from solvers import fast
+from solvers import BackendChoice, fast
 
 from .access import AccessError, FileAccess, read_path_file
 from .config import Config, ConfigError, dump_yaml, load_yaml, parse_yaml, save_yaml
@@ -66,10 +66,11 @@ class Dashboard:
         base_dir: Path | None = None,
         warmup: Callable[[], None] | None = None,
         access: FileAccess | None = None,
+        backends: BackendChoice = BackendChoice(),
     ):
         """`warmup()` runs on the solver thread before the first solve (see `serve`); `access`
         is what the browser may do with this machine's files (default: save and read path files
-        in `base_dir`, else the working directory)."""
+        in `base_dir`, else the working directory); every solve runs on `backends`."""
         self.server = server
         self.base_dir = base_dir
         self.access = access or FileAccess.local(base_dir or Path.cwd())
@@ -159,6 +160,7 @@ class Dashboard:
             self._on_monte_carlo,
             self._on_mc_progress,
             warmup,
+            backends,
         )
         self.mc_cancel.on_click(lambda _: self.jobs.cancel_monte_carlo())
         self.history.on_click(lambda event: self._on_history(event.target.value))
@@ -544,9 +546,10 @@ def serve(
     # own while the first solves ran (on the parallel backend) and the browser's first edit
     # landed in the middle of the compilation, competing with it for the GIL. Now the solver
     # thread loads them before its first solve; the page opens at once and says so.
-    warmup = fast.preload if fast.AVAILABLE else None
+    # With the kernels loaded, every horizon solves on them (the short ones too).
+    warmup, backends = (fast.preload, BackendChoice.preloaded()) if fast.installed() else (None, BackendChoice())
     server = viser.ViserServer(host=host, port=port, verbose=False)
-    dashboard = Dashboard(server, config, base_dir, warmup, access)
+    dashboard = Dashboard(server, config, base_dir, warmup, access, backends)
     shown_host = f"[{host}]" if ":" in host else host
     print(f"tracktune dashboard: http://{shown_host}:{server.get_port()}  (Ctrl-C to stop)", flush=True)
     if not access.can_save:

@@ -45,7 +45,7 @@ def controller_policy(solution: Solution, controller: str) -> AffinePolicy:
         )
         raise ConfigError([("controller", reason)])
     if result.status == "failed":
-        raise ConfigError([("controller", f"{controller} failed ({result.info.get('reason', 'no plan')}): no plan")])
+        raise ConfigError([("controller", f"{controller} failed ({result.reason or 'no plan'}): no plan")])
     problem = solution.scenario.problem
     model = problem.model
     limits = plant_spec(solution.scenario.config).limits

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from solvers import BackendChoice, Signal
 from solvers.montecarlo import monte_carlo, summarize
 
 from .config import Config, ConfigError
@@ -62,7 +63,8 @@ class Jobs:
     `is_current(revision)` says whether a revision is still the newest input. `warmup()` runs
     once on the solver thread before the first solve (the server's kernel preload: every solve,
     the first edit's included, then runs on the compiled kernels instead of competing with
-    their compilation for the GIL)."""
+    their compilation for the GIL); every solve runs on `backends` (the server's:
+    `BackendChoice.preloaded()`)."""
 
     def __init__(
         self,
@@ -74,9 +76,11 @@ class Jobs:
         on_monte_carlo: Callable,
         on_mc_progress: Callable,
         warmup: Callable[[], None] | None = None,
+        backends: BackendChoice = BackendChoice(),
     ):
         self.base_dir = base_dir
         self._warmup = warmup
+        self.backends = backends
         self._is_current = is_current
         self._on_solution, self._on_failure, self._on_progress = on_solution, on_failure, on_progress
         self._on_monte_carlo, self._on_mc_progress = on_monte_carlo, on_mc_progress
@@ -143,7 +147,7 @@ class Jobs:
 
         def callback(info):
             if stale():
-                return "stop"
+                return Signal.STOP
             if info.step_size > 0:
                 iterates.append(np.array(info.X[:, :3]))
             report(f"iLQR iteration {info.iteration}, J = {info.cost:.6g}", info.iteration / max_iterations)
@@ -151,12 +155,12 @@ class Jobs:
 
         def mpc_progress(k: int, total: int):
             if stale():
-                return "stop"
+                return Signal.STOP
             report(f"MPC window {k + 1} of {total}", k / total)
             return None
 
         try:
-            solution = solve(scenario, warm_start=warm, callback=callback, mpc_progress=mpc_progress)
+            solution = solve(scenario, warm, callback, mpc_progress, self.backends)
         except Exception as exc:  # a solver bug must not take the dashboard down
             log.exception("solve failed")
             if not stale():
@@ -171,7 +175,7 @@ class Jobs:
             if r is not None
         )
         if solution.ilqr.status == "failed" or not finite:
-            reason = solution.ilqr.info.get("reason", "") if finite else "non-finite rollout"
+            reason = solution.ilqr.reason if finite else "non-finite rollout"
             self._on_failure(request, f"iLQR failed ({reason})")
             return
         self._on_solution(solution, iterates, request)
@@ -196,7 +200,7 @@ class Jobs:
 
         def progress(done: int, total: int):
             self._on_mc_progress(done / total)
-            return "stop" if stop() else None
+            return Signal.STOP if stop() else None
 
         self._on_mc_progress(0.0)
         try:

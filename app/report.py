@@ -101,14 +101,14 @@ def _controller_json(result: ControllerResult, with_iterations: bool) -> dict[st
         "metrics": {k: float(v) for k, v in result.metrics.items()},
         "status": str(result.status),
     }
-    if "reason" in result.info:
-        doc["reason"] = str(result.info["reason"])
-    if "windows_at_max_iterations" in result.info:
-        doc["windows_at_max_iterations"] = int(result.info["windows_at_max_iterations"])
+    if result.reason:
+        doc["reason"] = result.reason
+    if result.stats.mpc is not None:
+        doc["windows_at_max_iterations"] = result.stats.mpc.windows_at_max_iterations
     if result.commands is not None:  # on a plant: what was commanded (`controls` is what was applied)
         doc["commands"] = result.commands.tolist()
-    if result.info.get("undefined_knots"):
-        doc["undefined_knots"] = result.info["undefined_knots"]
+    if result.stats.lqr is not None and result.stats.lqr.undefined_knots:
+        doc["undefined_knots"] = list(result.stats.lqr.undefined_knots)
     if with_iterations:
         doc |= {
             "iterations": int(result.iterations),
@@ -149,7 +149,7 @@ def solution_json(solution: Solution) -> dict[str, Any]:
     controllers["ilqr"] = _controller_json(solution.ilqr, with_iterations=True)
     if solution.mpc is not None:
         controllers["mpc"] = _controller_json(solution.mpc, with_iterations=True) | {
-            "horizon": solution.mpc.info["horizon"]
+            "horizon": solution.mpc.stats.mpc.horizon
         }
     return {
         "schema": SCHEMA,

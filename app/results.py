@@ -200,7 +200,7 @@ def results_markdown(solution: Solution, baseline: Solution | None, threshold: f
     lines = _table(rows, controllers, pins is not None, threshold)
     status = " · ".join(f"{BY_KEY[k].label}: {r.status}" for k, r in solution.controllers().items() if r is not None)
     lines += ["", f"<small>status: {status}</small>", "", _caption(threshold)]
-    undefined = solution.lqr.info.get("undefined_knots") if solution.lqr else None
+    undefined = list(solution.lqr.stats.lqr.undefined_knots) if solution.lqr else None
     if undefined:
         lines.append(f"\nLQR undefined at knots {undefined} (held the previous gain)")
     return "\n".join(title + lines)

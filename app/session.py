@@ -8,7 +8,7 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -16,11 +16,11 @@ import numpy as np
 import paths
 from solvers import (
     POSE,
+    BackendChoice,
     ControllerResult,
     ILQROptions,
     LQRUndefinedError,
     TrackingProblem,
-    fast,
     get_model,
     ilqr,
     per_waypoint_lqr,
@@ -32,7 +32,7 @@ from solvers.ilqr import Callback
 from solvers.montecarlo import RecedingHorizon
 from solvers.mpc import mpc
 from solvers.plants import Plant, PlantSpec
-from solvers.problem import evaluate_controller
+from solvers.sim import evaluate_controller
 
 from .config import Config, ConfigError
 from .params import FILE_SHAPE, MAX_INLINE_POINTS
@@ -225,8 +225,9 @@ def make_plant(scenario: Scenario, seed_offset: int = 0) -> Plant | None:
     return None if spec.exact else Plant(scenario.problem.model, scenario.problem.dt, spec)
 
 
-def ilqr_options(config: Config) -> ILQROptions:
-    """iLQR's options; with the plant's limits on, iLQR plans within them (box-QP backward pass)."""
+def ilqr_options(config: Config, backends: BackendChoice = BackendChoice()) -> ILQROptions:
+    """iLQR's options, solving on `backends`; with the plant's limits on, iLQR plans within them
+    (box-QP backward pass)."""
     limits = (
         (config["plant.limits.v_max"], config["plant.limits.omega_max"]) if config["plant.limits.enabled"] else None
     )
@@ -237,22 +238,14 @@ def ilqr_options(config: Config) -> ILQROptions:
         ddp=config["ilqr.ddp"],
         init=config["ilqr.init"],
         control_limits=limits,
+        backend=backends,
     )
 
 
 def rerun_on_plant(scenario: Scenario, result: ControllerResult, seed_offset: int = 0) -> ControllerResult:
-    """The same controller (plan and gains) closed on a fresh plant of the scenario."""
-    closed = evaluate_controller(
-        scenario.problem,
-        result.name,
-        result.plan_states,
-        result.plan_controls,
-        result.gains,
-        make_plant(scenario, seed_offset),
-    )
-    for name in ("status", "iterations", "cost_history", "solve_time_s", "info"):
-        setattr(closed, name, getattr(result, name))
-    return closed
+    """The same controller (its law, status and stats) closed on a fresh plant of the scenario: a new result."""
+    plant = make_plant(scenario, seed_offset)
+    return evaluate_controller(scenario.problem, result.name, result.law, plant, result.status, result.stats)
 
 
 @dataclass
@@ -268,12 +261,16 @@ class Solution:
     solve_time_s: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
     setup_time_s: float = 0.0  # loading (or, the first time on a machine, compiling) the numba kernels
+    backends: BackendChoice = BackendChoice()  # what the solves ran on (MPC on a new plant runs on it too)
 
     def __post_init__(self) -> None:
         # the track-bound metrics of each closed loop, where the path file has half-widths
-        for result in self.controllers().values():
-            if result is not None:
-                result.metrics.update(self.scenario.track_metrics(result.states))
+        def with_track(result: ControllerResult | None) -> ControllerResult | None:
+            if result is None or self.scenario.half_widths is None:
+                return result
+            return replace(result, metrics={**result.metrics, **self.scenario.track_metrics(result.states)})
+
+        self.lqr, self.ilqr, self.mpc = with_track(self.lqr), with_track(self.ilqr), with_track(self.mpc)
 
     def controllers(self) -> dict[str, ControllerResult | None]:
         """The controllers that ran, in `app.controllers.CONTROLLERS` order (lqr may be None)."""
@@ -293,10 +290,10 @@ class Solution:
                 "iterations": int(result.iterations),
                 "solve_time_s": float(result.solve_time_s),
             }
-            if "reason" in result.info:
-                out[name]["reason"] = str(result.info["reason"])
-            if "windows_at_max_iterations" in result.info:
-                out[name]["windows_at_max_iterations"] = int(result.info["windows_at_max_iterations"])
+            if result.reason:
+                out[name]["reason"] = result.reason
+            if result.stats.mpc is not None:
+                out[name]["windows_at_max_iterations"] = result.stats.mpc.windows_at_max_iterations
         return out
 
 
@@ -315,7 +312,7 @@ def mpc_law(solution: Solution) -> RecedingHorizon:
     """MPC as it runs on a plant: the config's horizon and iLQR options, warm-started from the
     iLQR plan (whether or not the solve itself ran MPC)."""
     config = solution.scenario.config
-    return RecedingHorizon(config["mpc.horizon"], ilqr_options(config), solution.ilqr.plan_controls)
+    return RecedingHorizon(config["mpc.horizon"], ilqr_options(config, solution.backends), solution.ilqr.plan_controls)
 
 
 def solve(
@@ -323,17 +320,21 @@ def solve(
     warm_start: np.ndarray | None = None,
     callback: Callback | None = None,
     mpc_progress: Callable[[int, int], object] | None = None,
+    backends: BackendChoice = BackendChoice(),
 ) -> Solution:
-    """Solve LQR (the config's mode) and iLQR; iLQR warm-starts from `warm_start` `(N-1, m)`
-    when it fits the problem (else from the config's `ilqr.init`). `mpc_progress(k, N-1)` is
-    MPC's per-window callback (returning "stop" cancels it: its status is then "stopped")."""
+    """Solve LQR (the config's mode) and iLQR on `backends`; iLQR warm-starts from `warm_start`
+    `(N-1, m)` when it fits the problem (else from the config's `ilqr.init`). `mpc_progress(k, N-1)`
+    is MPC's per-window callback (returning `Signal.STOP` cancels it: its status is then "stopped")."""
     config, problem = scenario.config, scenario.problem
+    options = ilqr_options(config, backends)
+    limits = None if options.control_limits is None else np.asarray(options.control_limits)
     # kernels load before the clock starts: solve times are the solvers' own
-    setup_s = fast.load(problem.model) if fast.wanted(problem.N) else 0.0
+    setup_s = options.backend.select(problem, limits).setup(problem.model)
     start = time.perf_counter()
     lqr, lqr_error = None, None
     try:
-        lqr = per_waypoint_lqr(problem) if config["lqr.mode"] == "per_waypoint" else tvlqr(problem)
+        lqr_solver = per_waypoint_lqr if config["lqr.mode"] == "per_waypoint" else tvlqr
+        lqr = lqr_solver(problem, backend=backends)
     except LQRUndefinedError as exc:
         lqr_error = f"cost.Q: {exc}"
     lqr_time = time.perf_counter() - start
@@ -343,13 +344,14 @@ def solve(
     init_note = None
     if warm_start is not None and warm_start.shape == problem.ur.shape:
         # never start worse than the LQR closed loop: iLQR's cost then stays <= LQR's
-        if lqr is not None and lqr.cost < problem.cost(rollout(problem, warm_start), warm_start):
+        if lqr is not None and lqr.cost < problem.cost(rollout(problem, warm_start, backend=backends), warm_start):
             warm_start, init_note = lqr.controls, "lqr (better than the warm start)"
     else:
         warm_start = None
-    result = ilqr(problem, U_init=warm_start, options=ilqr_options(config), callback=callback, lqr=lqr)
-    if warm_start is not None:
-        result.info["init"] = init_note or "warm start"
+    result = ilqr(problem, U_init=warm_start, options=options, callback=callback, lqr=lqr)
+    if warm_start is not None:  # the start iLQR was given: say which
+        facts = replace(result.stats.ilqr, init=init_note or "warm start")
+        result = replace(result, stats=replace(result.stats, ilqr=facts))
     if on_plant:
         result = rerun_on_plant(scenario, result)
         lqr = rerun_on_plant(scenario, lqr) if lqr is not None else None
@@ -359,11 +361,11 @@ def solve(
         closed_mpc = mpc(
             problem,
             config["mpc.horizon"],
-            ilqr_options(config),
+            options,
             make_plant(scenario),
             U_init=result.plan_controls,
             progress=mpc_progress,
         )
     total = time.perf_counter() - start
     timings = {"lqr_s": lqr_time, "ilqr_s": ilqr_done - start - lqr_time, "mpc_s": total - (ilqr_done - start)}
-    return Solution(scenario, lqr, result, lqr_error, closed_mpc, total, timings, setup_s)
+    return Solution(scenario, lqr, result, lqr_error, closed_mpc, total, timings, setup_s, backends)

@@ -220,7 +220,7 @@ def evaluate(
     if controller == "lqr" and solution.lqr is None:
         raise RuntimeError(solution.lqr_error or "LQR undefined")
     if solution.ilqr.status == "failed" and controller != "lqr":
-        raise RuntimeError(f"iLQR failed: {solution.ilqr.info.get('reason')}")
+        raise RuntimeError(f"iLQR failed: {solution.ilqr.reason}")
     # MPC is not part of the solve here (mpc.enabled is off): its law alone
     law = mpc_law(solution) if controller == "mpc" else getattr(solution, controller)
     spec = replace(plant_spec(config), seed=seeds.start)

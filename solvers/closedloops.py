@@ -1,7 +1,7 @@
 """Many closed loops of one controller on a plant at once: one per seed, batched over a leading
 seed axis.
 
-The same periods as `plants.Plant` driven by `problem.plant_loop` (see `solvers.plants` for
+The same periods as `plants.Plant` driven by `sim.plant_loop` (see `solvers.plants` for
 the order: sensor, law, delay, lag, actuator noise, saturation, mismatch, step, process
 noise), with every seed's noise drawn up front (`plants.draw_noise`, the values `Plant` draws
 one period at a time). Two backends:
@@ -70,7 +70,7 @@ def closed_loops(
     seeds = [int(s) for s in seeds]
     T = plan_states.shape[0] - 1
     noise = draw_noise(spec, T, seeds)
-    use_numba = backend == "numba" or (backend == "auto" and fast.AVAILABLE)
+    use_numba = backend == "numba" or (backend == "auto" and fast.installed())
     run = _numba_loops if use_numba else _numpy_loops
     X, applied, commands = run(problem, plan_states, plan_controls, gains, spec, noise)
     return ClosedLoops(tuple(seeds), X, applied, commands)

@@ -1,9 +1,8 @@
 """Optional compiled kernels (numba, `pip install -e '.[fast]'`) for iLQR's sequential recursions.
 
-The same mathematics as `riccati.backward_pass` and `ilqr.forward_pass` with explicit loops;
-`ilqr` uses them when numba is installed and the horizon is long enough to pay for loading
-them (`wanted`); the tests check both backends agree to 1e-10. Models provide their scalar
-dynamics as `Model.step_into`. numba is imported only when a kernel is first needed.
+The same mathematics as `riccati.backward_pass` and `backends.forward_pass` with explicit loops,
+driven by `backends.NumbaBackend`; the tests check it agrees with the numpy backend to 1e-10.
+Models provide their scalar dynamics as `Model.step_into`. numba is imported only when a kernel is first needed.
 
 Every kernel is compiled for one explicit signature (`_signatures`: read-only inputs of any
 layout, fresh C-ordered outputs), eagerly, when it is first asked for: numba then keeps one
@@ -14,6 +13,7 @@ any solve.
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import time
 from collections.abc import Callable
@@ -27,21 +27,21 @@ from .boxqp import box_corner
 if TYPE_CHECKING:
     from .models import Model
 
-AVAILABLE = importlib.util.find_spec("numba") is not None
-MIN_KNOTS = 200  # shorter horizons stay in numpy under "auto": loading the kernels costs ~0.5 s
 
 
-_kernels: SimpleNamespace | None = None
+@functools.cache
+def installed() -> bool:
+    """Whether numba is installed (a fact of this environment, not a choice: backends are chosen
+    by `solvers.backends.BackendChoice`)."""
+    return importlib.util.find_spec("numba") is not None
+
+
+AVAILABLE = installed()  # the same fact, for `if fast.AVAILABLE:` in tests and benchmarks
+
+_kernels: SimpleNamespace | None = None  # caches of what is compiled (or loaded) in this process
 _steps: dict = {}
 _rollouts: dict = {}
-_ready = False  # set by `preload`: every kernel is compiled for the signatures the solvers use
 _setup_s = 0.0  # seconds this process spent loading (or compiling) kernels: `setup_time_s`
-
-
-def wanted(knots: int) -> bool:
-    """Whether "auto" uses the compiled kernels for a horizon of `knots`: when it pays for
-    loading them, or once `preload` has made them ready anyway."""
-    return AVAILABLE and (knots >= MIN_KNOTS or _ready)
 
 
 def _signatures() -> SimpleNamespace:
@@ -119,14 +119,13 @@ def load(model: Model) -> float:
 
 
 def preload() -> None:
-    """Load (or compile) every kernel for every model; then short horizons use them too.
-    For long-running processes (the dashboard): the first compile on a machine takes seconds."""
-    global _ready
+    """Load (or compile) every kernel for every model, for long-running processes (the
+    dashboard, which then solves every horizon on them: `BackendChoice.preloaded()`); the
+    first compile on a machine takes seconds."""
     from .models import MODELS
 
     for model in MODELS.values():
         load(model)
-    _ready = True
 
 
 def compiled_step(model: Model) -> Callable:
@@ -347,7 +346,7 @@ def _rollout_with(step):
 
 def _linear_step(A, B, k_ff, K_fb, step_X, step_U):
     """Fill `step_X (N, n)`, `step_U (N-1, m)` with the linearized closed loop of the full step,
-    `dx_{t+1} = A_t dx_t + B_t du_t`, `du_t = k_t + K_t dx_t`, `dx_0 = 0` (as `ilqr.linear_step`)."""
+    `dx_{t+1} = A_t dx_t + B_t du_t`, `du_t = k_t + K_t dx_t`, `dx_0 = 0` (as `backends.linear_step`)."""
     T, n, m = B.shape
     for i in range(n):
         step_X[0, i] = 0.0

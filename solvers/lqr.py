@@ -1,13 +1,17 @@
 """LQR controllers on the linearized reference: per-waypoint (the paper's) and TVLQR."""
 
+
 from __future__ import annotations
 
 import time
 
 import numpy as np
 
-from .problem import ControllerResult, Plant, ProblemError, Status, TrackingProblem, evaluate_controller
+from .backends import Backend, BackendChoice
+from .problem import Plant, ProblemError, Status, TrackingProblem, linearize
+from .results import AffineLaw, ControllerResult, LQRStats, SolverStats, measured_result
 from .riccati import backward_pass
+from .sim import AUTO, closed_loop, plant_loop
 
 STABLE_RADIUS = 1.0 - 1e-9  # a closed loop at or above this spectral radius is not stabilizing
 DIVERGED_SENSITIVITY = 1.0 / np.sqrt(np.finfo(float).eps)  # ~6.7e7: beyond it half the digits are round-off
@@ -15,11 +19,6 @@ DIVERGED_SENSITIVITY = 1.0 / np.sqrt(np.finfo(float).eps)  # ~6.7e7: beyond it h
 
 class LQRUndefinedError(ProblemError):
     """The per-waypoint DARE has a stabilizing solution at no knot at all."""
-
-
-def linearize(problem: TrackingProblem, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """`A: (N-1, n, n)`, `B: (N-1, n, m)` of the model at `X[:-1]: (N-1, n)`, `U: (N-1, m)`."""
-    return problem.model.jacobians(X[: U.shape[0]], U, problem.dt)
 
 
 def dare_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -155,12 +154,15 @@ def per_waypoint_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarra
     return K, undefined
 
 
-def closed_loop_sensitivity(problem: TrackingProblem, result: ControllerResult) -> float:
-    """`max_k max |d x_k / d x_0|` of the closed loop of `result` (its states and gains): the
-    product of `A_j + B_j G_j` along the trajectory, renormalized as it grows (a finite-time
-    Lyapunov measure). A perturbation of x0 (or round-off) is amplified by up to this factor."""
-    A, B = linearize(problem, result.states, result.controls)
-    M = A + B @ result.gains
+def closed_loop_sensitivity(
+    problem: TrackingProblem, states: np.ndarray, controls: np.ndarray, gains: np.ndarray
+) -> float:
+    """`max_k max |d x_k / d x_0|` of the closed loop `states: (N, n)`, `controls: (N-1, m)` of the
+    law with `gains: (N-1, m, n)`: the product of `A_j + B_j G_j` along the trajectory,
+    renormalized as it grows (a finite-time Lyapunov measure). A perturbation of x0 (or
+    round-off) is amplified by up to this factor."""
+    A, B = linearize(problem, states, controls)
+    M = A + B @ gains
     P, log_scale, worst = np.eye(problem.model.n), 0.0, 0.0
     with np.errstate(all="ignore"):
         for k in range(M.shape[0]):
@@ -174,49 +176,60 @@ def closed_loop_sensitivity(problem: TrackingProblem, result: ControllerResult) 
     return float(np.exp(min(worst, 700.0)))
 
 
-def _check_divergence(problem: TrackingProblem, result: ControllerResult) -> ControllerResult:
-    """Status `diverged` where the closed loop is not finite or amplifies round-off in x0 past
-    `DIVERGED_SENSITIVITY` (its trajectory and cost are then digits of round-off, not a result)."""
-    finite = np.all(np.isfinite(result.states)) and np.isfinite(result.cost)
-    sensitivity = closed_loop_sensitivity(problem, result) if finite else np.inf
-    result.info["sensitivity"] = sensitivity
+def _lqr_result(
+    problem: TrackingProblem,
+    name: str,
+    law: AffineLaw,
+    plant: Plant | None,
+    backend: Backend | BackendChoice,
+    solve_time_s: float,
+    mode: str,
+    undefined: dict[int, str] | None = None,
+) -> ControllerResult:
+    """The measured closed loop of an LQR law, status `diverged` where the closed loop is not
+    finite or amplifies round-off in x0 past `DIVERGED_SENSITIVITY` (its trajectory and cost
+    are then digits of round-off, not a result), else `ok`."""
+    if plant is None:
+        X, U = closed_loop(problem, law.plan_states, law.plan_controls, law.gains, backend=backend)
+        commands = None
+    else:
+        X, U, commands = plant_loop(problem, law.plan_states, law.plan_controls, law.gains, plant)
+    cost = float(problem.cost(X, U))
+    finite = np.all(np.isfinite(X)) and np.isfinite(cost)
+    sensitivity = closed_loop_sensitivity(problem, X, U, law.gains) if finite else np.inf
+    status, reason = Status.OK, ""
     if not sensitivity < DIVERGED_SENSITIVITY:
-        result.status = Status.DIVERGED
-        result.info["reason"] = (
+        status = Status.DIVERGED
+        reason = (
             f"closed loop diverged: a change of x0 is amplified {sensitivity:.1e}x "
             f"(limit {DIVERGED_SENSITIVITY:.1e}); its trajectory and cost are round-off"
         )
-    return result
+    undefined = undefined or {}
+    lqr = LQRStats(
+        mode, sensitivity, tuple(sorted(undefined)), dict(undefined),
+        "hold_previous_gain" if undefined else None,
+    )  # fmt: skip
+    stats = SolverStats(solve_time_s=solve_time_s, reason=reason, lqr=lqr)
+    return measured_result(problem, name, law, X, U, commands, status, stats)
 
 
-def per_waypoint_lqr(problem: TrackingProblem, plant: Plant | None = None) -> ControllerResult:
+def per_waypoint_lqr(
+    problem: TrackingProblem, plant: Plant | None = None, backend: Backend | BackendChoice = AUTO
+) -> ControllerResult:
     """The paper's controller: at each knot the DARE gain of the model linearized at
-    `(r_k, ur_k)`, law `u_k = ur_k - K_k (x_k - r_k)`.
+    `(r_k, ur_k)`, law `u_k = ur_k - K_k (x_k - r_k)`, closed on `plant` (default: the model,
+    by `backend`).
 
-    `info["undefined_knots"]` lists the knots where the DARE had no stabilizing solution and
-    the held gain was used instead (`info["undefined_reasons"]` says why). `status` is
-    `diverged` where the closed loop ran away (`closed_loop_sensitivity`), else `ok`.
+    `stats.lqr.undefined_knots` lists the knots where the DARE had no stabilizing solution and
+    the held gain was used instead (`undefined_reasons` says why). `status` is `diverged` where
+    the closed loop ran away (`closed_loop_sensitivity`), else `ok`.
     """
     start = time.perf_counter()
     A, B = linearize(problem, problem.r, problem.ur)
     K, undefined = per_waypoint_gains(A, B, problem.Q, problem.R)
     elapsed = time.perf_counter() - start
-    result = evaluate_controller(
-        problem,
-        "lqr",
-        problem.r,
-        problem.ur,
-        -K,
-        plant,
-        solve_time_s=elapsed,
-        info={
-            "mode": "per_waypoint",
-            "undefined_knots": sorted(undefined),
-            "undefined_reasons": undefined,
-            "fallback": "hold_previous_gain" if undefined else None,
-        },
-    )
-    return _check_divergence(problem, result)
+    law = AffineLaw(problem.r, problem.ur, -K)
+    return _lqr_result(problem, "lqr", law, plant, backend, elapsed, "per_waypoint", undefined)
 
 
 def tvlqr_gains(problem: TrackingProblem) -> np.ndarray:
@@ -229,13 +242,12 @@ def tvlqr_gains(problem: TrackingProblem) -> np.ndarray:
     return bp.K
 
 
-def tvlqr(problem: TrackingProblem, plant: Plant | None = None) -> ControllerResult:
+def tvlqr(
+    problem: TrackingProblem, plant: Plant | None = None, backend: Backend | BackendChoice = AUTO
+) -> ControllerResult:
     """Finite-horizon LQR on the linearized reference (the Riccati recursion backwards with
     the problem's Q, R and Qf), law `u_k = ur_k + G_k (x_k - r_k)`."""
     start = time.perf_counter()
     G = tvlqr_gains(problem)
     elapsed = time.perf_counter() - start
-    result = evaluate_controller(
-        problem, "tvlqr", problem.r, problem.ur, G, plant, solve_time_s=elapsed, info={"mode": "tvlqr"}
-    )
-    return _check_divergence(problem, result)
+    return _lqr_result(problem, "tvlqr", AffineLaw(problem.r, problem.ur, G), plant, backend, elapsed, "tvlqr")

@@ -22,7 +22,8 @@ from .closedloops import closed_loops
 from .ilqr import ILQROptions
 from .mpc import mpc
 from .plants import Plant, PlantSpec
-from .problem import ControllerResult, TrackingProblem, tracking_metrics
+from .problem import TrackingProblem, tracking_metrics
+from .results import ControllerResult, Signal
 
 MAX_BLOCK = 50  # seeds per task at most
 
@@ -93,7 +94,7 @@ def monte_carlo(
 
     The blocks run on `executor` when given (`workers`: how many it has, for the block size),
     else on `jobs` worker processes (default: the machine's cores; 1 runs here).
-    `progress(done, runs)` is called as blocks finish; returning "stop" cancels what has not
+    `progress(done, runs)` is called as blocks finish; returning `Signal.STOP` cancels what has not
     started (the result then holds the runs done so far).
     """
     if executor is None:
@@ -109,7 +110,7 @@ def monte_carlo(
         nonlocal done
         parts.append(part)
         done += len(next(iter(part.values()))["cost"])
-        return progress is not None and progress(done, runs) == "stop"
+        return progress is not None and progress(done, runs) is Signal.STOP
 
     if executor is None:
         for block in blocks:

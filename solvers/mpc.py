@@ -16,7 +16,8 @@ from dataclasses import replace
 import numpy as np
 
 from .ilqr import ILQROptions, ilqr
-from .problem import ControllerResult, Plant, ProblemError, Status, TrackingProblem, tracking_metrics, worst_status
+from .problem import Plant, ProblemError, Status, TrackingProblem, worst_status
+from .results import AffineLaw, ControllerResult, MPCStats, Signal, SolverStats, measured_result
 
 
 def mpc(
@@ -31,11 +32,11 @@ def mpc(
 
     `U_init: (N-1, m)` seeds the first window (default: the reference controls). The result's
     plan is the closed loop itself with zero gains (MPC's law is the re-solve), `iterations`
-    the total over all windows, `info["window_iterations"]` and `info["window_statuses"]` per
-    knot, `info["windows_at_max_iterations"]` how many windows the iteration limit cut.
+    the total over all windows, `stats.mpc` (`MPCStats`) the iterations and status per window and
+    how many windows the iteration limit cut.
     `status` is the worst window's (`worst_status`): `max_iterations` when any window was cut.
     A horizon shorter than the model's `pose_delay` cannot see the pose: `ProblemError`.
-    `progress(k, N-1)` is called before each window; returning "stop" ends the loop: the
+    `progress(k, N-1)` is called before each window; returning `Signal.STOP` ends the loop: the
     result's status is then "stopped" (states after knot k are NaN).
     """
     delay = problem.model.pose_delay()
@@ -56,7 +57,7 @@ def mpc(
     window_options = replace(options, init="nominal")
     stopped = False
     for k in range(N - 1):
-        if progress is not None and progress(k, N - 1) == "stop":
+        if progress is not None and progress(k, N - 1) is Signal.STOP:
             X[k + 1 :], U[k:], stopped = np.nan, np.nan, True
             break
         end = min(k + horizon, N - 1)
@@ -78,23 +79,11 @@ def mpc(
         shifted = result.plan_controls[1:]
         guess = np.concatenate([shifted, problem.ur[end : min(k + 1 + horizon, N - 1)]])  # extend with the reference
     applied = U if plant is None or stopped else np.array(plant.history[-(N - 1) :])  # what the robot ran
-    return ControllerResult(
-        name="mpc",
-        plan_states=X,
-        plan_controls=U,
-        gains=np.zeros((N - 1, m, n)),
-        states=X,
-        controls=applied,
-        cost=float(problem.cost(X, applied)),
-        metrics=tracking_metrics(problem, X, applied),
-        status=Status.STOPPED if stopped else worst_status(statuses),
+    stats = SolverStats(
         iterations=int(sum(per_window)),
         solve_time_s=time.perf_counter() - start,
-        info={
-            "horizon": horizon,
-            "window_iterations": per_window,
-            "window_statuses": statuses,
-            "windows_at_max_iterations": sum(s == Status.MAX_ITERATIONS for s in statuses),
-        },
-        commands=None if plant is None else U,
+        mpc=MPCStats(horizon, tuple(per_window), tuple(statuses)),
     )
+    status = Status.STOPPED if stopped else worst_status(statuses)
+    law = AffineLaw(X, U, np.zeros((N - 1, m, n)))
+    return measured_result(problem, "mpc", law, X, applied, None if plant is None else U, status, stats)

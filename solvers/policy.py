@@ -8,7 +8,7 @@ JSON, CSV, NumPy `.npz` or a C header, schema `tracktune.policy/1`). The law at 
 with the heading entry of `x_k - plan_states[k]` wrapped to [-pi, pi) (`wrap_heading_error`:
 the robot may report its heading wrapped while the plan's is unwrapped), and `k` past the end
 holding the last knot (k = N-2). Inside [-pi, pi) the wrap is the identity to the last bit, so
-the law equals the solvers' closed loop (`solvers.problem.closed_loop`, plain differences)
+the law equals the solvers' closed loop (`solvers.sim.closed_loop`, plain differences)
 whenever the robot stays within pi of the plan's heading.
 
 The knot is picked by time (`control_at_time`: knot k holds for t in [k dt, (k+1) dt)) or by

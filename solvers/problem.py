@@ -1,24 +1,24 @@
-"""The tracking problem that feeds every solver, its cost, and the closed-loop rollout.
+"""The tracking problem that feeds every solver: its data, its cost and the cost's derivatives.
 
     J = sum_{k=0}^{N-2} [ 1/2 (x_k - r_k)' Q (x_k - r_k) + 1/2 (u_k - ur_k)' R (u_k - ur_k) ]
         + 1/2 (x_{N-1} - r_{N-1})' Qf (x_{N-1} - r_{N-1})
 
 Knots `x_0..x_{N-1}`, controls `u_0..u_{N-2}`. Angles are plain differences: references are
 unwrapped and so are rolled-out states.
+
+A leaf of the solvers: rollouts and closed loops live in `solvers.sim`, the recursions in
+`solvers.backends`, the results in `solvers.results`.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
 
-from . import fast
 from .models import Model
-from .plants import feedback
-from .scan import closed_loop_scan, costates
 
 Plant = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """A plant maps the state `(n,)` and the command `(m,)` to the next state `(n,)`; the closed
@@ -55,6 +55,19 @@ def _weight(name: str, value, size: int, positive_definite: bool) -> np.ndarray:
     if lowest < -1e-12 * max(1.0, np.abs(W).max()):
         raise ProblemError(name, f"must be positive semidefinite (smallest eigenvalue {lowest:.3g})")
     return W
+
+
+@dataclass(frozen=True)
+class CostTerms:
+    """J's terms at a trajectory: the errors `dX = X - r: (N, n)`, `dU = U - ur: (N-1, m)` and the
+    gradients of the stage costs `lx = Q dx_k: (N-1, n)`, `lu = R du_k: (N-1, m)` and of the
+    terminal cost `lf = Qf dx_{N-1}: (n,)`. Every pass builds its LQ data from these."""
+
+    dX: np.ndarray
+    dU: np.ndarray
+    lx: np.ndarray
+    lu: np.ndarray
+    lf: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -127,108 +140,19 @@ class TrackingProblem:
         terminal = np.einsum("...i,ij,...j->...", dX[..., -1, :], self.Qf, sX[..., -1, :])
         return 0.5 * (stage + terminal)
 
+    def cost_terms(self, X: np.ndarray, U: np.ndarray) -> CostTerms:
+        """The errors and first derivatives of J's terms at `X: (N, n)`, `U: (N-1, m)`."""
+        dX, dU = X - self.r, U - self.ur
+        return CostTerms(dX, dU, dX[:-1] @ self.Q, dU @ self.R, self.Qf @ dX[-1])  # Q, R, Qf symmetric
+
     def with_x0(self, x0: np.ndarray) -> TrackingProblem:
         """The same problem from another initial state."""
         return TrackingProblem(self.model, self.dt, self.r, self.ur, self.Q, self.R, self.Qf, x0)
 
 
-PARALLEL_MIN_KNOTS = 50  # without numba, horizons from here on use the parallel-in-time passes (`solvers.scan`)
-
-
-def parallel_wanted(knots: int) -> bool:
-    """Whether rollouts of `knots` use `solvers.scan` (when the compiled kernels are not used)."""
-    return knots >= PARALLEL_MIN_KNOTS and not fast.wanted(knots)
-
-
-def _model_closed_loop(
-    problem: TrackingProblem, x0: np.ndarray, plan_states: np.ndarray, plan_controls: np.ndarray, gains: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """`closed_loop` on the model itself from `x0`: the compiled kernel where numba is wanted,
-    else Newton on the trajectory (`scan.closed_loop_scan`, started from `plan_states`) from
-    `PARALLEL_MIN_KNOTS` on, else (or where Newton diverges) the plain loop."""
-    N, m = plan_states.shape[0], problem.model.m
-    if fast.wanted(N):
-        X, U = np.empty((N, problem.model.n)), np.empty((N - 1, m))
-        no_feedforward, no_limits = np.zeros_like(plan_controls), np.full(m, np.inf)
-        kernel = fast.compiled_rollout(problem.model)
-        kernel(x0, plan_states, plan_controls, no_feedforward, gains, 0.0, problem.dt, no_limits, X, U)
-        return X, U
-    if parallel_wanted(N):
-        rolled = closed_loop_scan(problem.model, problem.dt, x0, plan_states, plan_controls, gains)
-        if rolled is not None:
-            return rolled
-    return _loop(problem.step, x0, plan_states, plan_controls, gains)
-
-
-def _loop(step: Plant, x0, plan_states, plan_controls, gains) -> tuple[np.ndarray, np.ndarray]:
-    """The closed loop one step at a time through `step(x, u) -> x+`."""
-    N = plan_states.shape[0]
-    X, U = np.empty((N, len(x0))), np.empty(plan_controls.shape)
-    X[0] = x0
-    for k in range(N - 1):
-        U[k] = plan_controls[k] + gains[k] @ (X[k] - plan_states[k])
-        X[k + 1] = step(X[k], U[k])
-    return X, U
-
-
-def rollout(problem: TrackingProblem, U: np.ndarray, x0: np.ndarray | None = None) -> np.ndarray:
-    """Open-loop states `(N, n)` of the model driven by `U: (N-1, m)` from `x0` (default the
-    problem's): the closed loop with zero gains."""
-    T, n, m = U.shape[0], problem.model.n, problem.model.m
-    start = problem.x0 if x0 is None else np.asarray(x0, dtype=float)
-    guess = np.broadcast_to(start, (T + 1, n))  # a constant start converges on these models (tests)
-    return _model_closed_loop(problem, start, guess, U, np.zeros((T, m, n)))[0]
-
-
-def adjoint_gradient(
-    problem: TrackingProblem, X: np.ndarray, U: np.ndarray, A: np.ndarray, B: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """The costates `lam: (N, n)` of the rollout `X` of `U` (Jacobians `A`, `B` along it) and
-    `dJ/dU = R du_k + B_k' lam_{k+1}`: `(N-1, m)`."""
-    dX, dU = X - problem.r, U - problem.ur
-    lam = costates(A, dX[:-1] @ problem.Q, problem.Qf @ dX[-1])
-    return lam, dU @ problem.R + np.einsum("kji,kj->ki", B, lam[1:])
-
-
-def cost_gradient(problem: TrackingProblem, U: np.ndarray) -> np.ndarray:
-    """dJ/dU `(N-1, m)` of the single-shooting cost `J(rollout(x0, U), U)`, by an adjoint pass."""
-    X = rollout(problem, U)
-    A, B = problem.model.jacobians(X[:-1], U, problem.dt)
-    return adjoint_gradient(problem, X, U, A, B)[1]
-
-
-def plant_loop(
-    problem: TrackingProblem, plan_states: np.ndarray, plan_controls: np.ndarray, gains: np.ndarray, plant: Plant
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The closed loop on a stateful `plants.Plant`, one period at a time from the problem's x0:
-    the law acts on what the plant lets the controller see (`plant.observe`). Returns the true
-    states `(N, n)`, the applied controls `(N-1, m)` (what the robot ran) and the commands `(N-1, m)`."""
-    N = plan_states.shape[0]
-    X, commands = np.empty((N, problem.model.n)), np.empty(plan_controls.shape)
-    X[0] = problem.x0
-    start = len(plant.history)
-    for k in range(N - 1):
-        commands[k] = feedback(plan_controls[k], gains[k], plant.observe(X[k]) - plan_states[k])
-        X[k + 1] = plant(X[k], commands[k])
-    return X, np.array(plant.history[start:]).reshape(commands.shape), commands
-
-
-def closed_loop(
-    problem: TrackingProblem,
-    plan_states: np.ndarray,
-    plan_controls: np.ndarray,
-    gains: np.ndarray,
-    plant: Plant | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Run `u_k = plan_controls[k] + gains[k] @ (x_k - plan_states[k])` from the problem's x0.
-
-    `plan_states: (N, n)`, `plan_controls: (N-1, m)`, `gains: (N-1, m, n)`; `plant` (a
-    `plants.Plant`) defaults to the model itself. Returns the true states `(N, n)` and the
-    applied controls `(N-1, m)` (on a plant: what the robot ran, see `plant_loop`).
-    """
-    if plant is None:
-        return _model_closed_loop(problem, problem.x0, plan_states, plan_controls, gains)
-    return plant_loop(problem, plan_states, plan_controls, gains, plant)[:2]
+def linearize(problem: TrackingProblem, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`A: (N-1, n, n)`, `B: (N-1, n, m)` of the model at `X[:-1]: (N-1, n)`, `U: (N-1, m)`."""
+    return problem.model.jacobians(X[: U.shape[0]], U, problem.dt)
 
 
 def wrap_angle(angle: np.ndarray) -> np.ndarray:
@@ -308,76 +232,3 @@ STATUS_ORDER = (
 def worst_status(statuses: list[Status]) -> Status:
     """The worst of `statuses` in `STATUS_ORDER`."""
     return max(statuses, key=STATUS_ORDER.index)
-
-
-@dataclass
-class ControllerResult:
-    """What every controller returns.
-
-    The plan (`plan_states: (N, n)`, `plan_controls: (N-1, m)`) and gains `(N-1, m, n)` define
-    the law `u_k = plan_controls[k] + gains[k] @ (x_k - plan_states[k])`; `states: (N, n)` and
-    `controls: (N-1, m)` are its closed-loop rollout on the plant (the true states and the
-    applied controls: what the robot ran), `cost` its J.
-    `status` is a `Status` (`ok` or `diverged` for the LQR controllers, which test stopped
-    iLQR, MPC's worst window); `info` holds solver-specific facts (e.g. LQR fallback knots).
-    """
-
-    name: str
-    plan_states: np.ndarray
-    plan_controls: np.ndarray
-    gains: np.ndarray
-    states: np.ndarray
-    controls: np.ndarray
-    cost: float
-    metrics: dict[str, float]
-    status: Status = Status.OK
-    iterations: int = 0
-    cost_history: list[float] = field(default_factory=list)
-    solve_time_s: float = 0.0
-    info: dict = field(default_factory=dict)
-    commands: np.ndarray | None = None  # on a plant: what the controller commanded `(N-1, m)` (controls: applied)
-
-
-def measured_result(
-    problem: TrackingProblem,
-    name: str,
-    plan: tuple[np.ndarray, np.ndarray, np.ndarray],
-    states: np.ndarray,
-    controls: np.ndarray,
-    commands: np.ndarray | None = None,
-    **extra,
-) -> ControllerResult:
-    """A `ControllerResult` of a closed loop: `plan` is (plan_states, plan_controls, gains);
-    cost and metrics are measured on the true `states` and the applied `controls`."""
-    return ControllerResult(
-        name=name,
-        plan_states=plan[0],
-        plan_controls=plan[1],
-        gains=plan[2],
-        states=states,
-        controls=controls,
-        cost=float(problem.cost(states, controls)),
-        metrics=tracking_metrics(problem, states, controls),
-        commands=commands,
-        **extra,
-    )
-
-
-def evaluate_controller(
-    problem: TrackingProblem,
-    name: str,
-    plan_states: np.ndarray,
-    plan_controls: np.ndarray,
-    gains: np.ndarray,
-    plant: Plant | None = None,
-    **extra,
-) -> ControllerResult:
-    """Close the loop of a plan and its gains on the plant (default: the model) and measure
-    it: cost and metrics of the true states and the applied controls; on a plant the
-    commands are kept in `commands`."""
-    plan = (plan_states, plan_controls, gains)
-    if plant is None:
-        X, U = closed_loop(problem, *plan)
-        return measured_result(problem, name, plan, X, U, **extra)
-    X, applied, commands = plant_loop(problem, *plan, plant)
-    return measured_result(problem, name, plan, X, applied, commands, **extra)

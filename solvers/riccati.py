@@ -11,14 +11,12 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .boxqp import box_corner
-
-if TYPE_CHECKING:
-    from .problem import TrackingProblem
+from .problem import CostTerms, TrackingProblem
+from .scan import _inverse_spd
 
 
 @dataclass
@@ -31,19 +29,10 @@ class BackwardPass:
 
 
 def _inverse_if_positive_definite(M: np.ndarray) -> np.ndarray | None:
-    """`M^{-1}` for a symmetric positive definite `M`, else None (closed form for 2x2)."""
-    if M.shape == (2, 2):
-        a, b, d = M[0, 0], M[0, 1], M[1, 1]
-        det = a * d - b * b
-        if a <= 0.0 or det <= 0.0:
-            return None
-        return np.array([[d, -b], [-b, a]]) / det
-    try:
-        L = np.linalg.cholesky(M)
-    except np.linalg.LinAlgError:
-        return None
-    Linv = np.linalg.inv(L)
-    return Linv.T @ Linv
+    """`M^{-1}` for a symmetric positive definite `M: (m, m)`, else None (`scan._inverse_spd`: closed form for 2x2)."""
+    with np.errstate(all="ignore"):
+        inverse, ok = _inverse_spd(M)
+    return inverse if ok else None
 
 
 _ASSIGNMENTS: dict[int, np.ndarray] = {}
@@ -103,6 +92,7 @@ def backward_pass(
     mu: float = 0.0,
     hessians: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     limits: np.ndarray | None = None,
+    terms: CostTerms | None = None,
 ) -> BackwardPass | None:
     """One backward pass at `X: (N, n)`, `U: (N-1, m)`; None where `Quu + mu I` is not
     positive definite.
@@ -112,14 +102,14 @@ def backward_pass(
     (`lam_{k+1} . f_xx` etc.: the exact Newton step of `J(U)`, Pantoja 1988, as `scan`'s pass);
     without them this is the Gauss-Newton (iLQR) pass. `limits: (m,)` bounds the controls,
     `|u_k| <= limits`: each step's `k` solves the box QP (control-limited DDP, Tassa, Mansard &
-    Todorov 2014) and the clamped controls get no feedback.
+    Todorov 2014) and the clamped controls get no feedback. `terms`: `problem.cost_terms(X, U)`
+    where the caller has them.
     """
     Q, R, Qf = problem.Q, problem.R, problem.Qf
     n, m = Q.shape[0], R.shape[0]
-    dX, dU = X - problem.r, U - problem.ur
-    lx_all = dX[:-1] @ Q  # Q symmetric
-    lu_all = dU @ R
-    Vx = Qf @ dX[-1]
+    terms = problem.cost_terms(X, U) if terms is None else terms
+    lx_all, lu_all = terms.lx, terms.lu
+    Vx = terms.lf.copy()
     Vxx = Qf.copy()
     lam = Vx.copy()
     eye_m = mu * np.eye(m)

@@ -4,12 +4,13 @@ optimal costs computed independently with CasADi + IPOPT)."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from solvers import TrackingProblem, get_model
+from solvers import Status, TrackingProblem, get_model
 
 DATA = Path(__file__).parent / "data"
 REFERENCE_NAMES = sorted(p.stem for p in DATA.glob("bell_*.json"))
@@ -70,9 +71,8 @@ def failing_after(solve):
 
     def failing_solve(*args, **kwargs):
         solution = solve(*args, **kwargs)
-        solution.ilqr.status = "failed"
-        solution.ilqr.info["reason"] = "injected failure"
-        return solution
+        stats = replace(solution.ilqr.stats, reason="injected failure")
+        return replace(solution, ilqr=replace(solution.ilqr, status=Status.FAILED, stats=stats))
 
     return failing_solve
 

@@ -142,7 +142,7 @@ def test_uploading_a_tuned_yaml_moves_the_sliders(browser_page, tmp_path):
     upload(page, "File", "Load YAML", tuned)
     wait_until(lambda: dash.config["cost.Q.x"] == 42.0, message="the upload to apply")
     wait_until(lambda: dash.published > published and dash.worker.idle(), message="the re-solve")
-    assert dash.solution.scenario.config["cost.R.omega"] == 0.5 and dash.solution.ilqr.info["ddp"]
+    assert dash.solution.scenario.config["cost.R.omega"] == 0.5 and dash.solution.ilqr.stats.ilqr.ddp
     assert dash.config["cost.Q.y"] == 10.0, "a loaded file replaces the whole config"
     page.get_by_role("tab", name="Tune", exact=True).click()
     wait_until(

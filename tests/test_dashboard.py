@@ -62,7 +62,7 @@ def test_warm_start_after_a_weight_change(dashboard):
     d = dashboard
     d.controls["ilqr.tolerance"].main.value = 1e-9
     assert d.wait_idle(60)
-    assert d.solution.ilqr.info["init"] in ("warm start", "lqr (better than the warm start)")
+    assert d.solution.ilqr.stats.ilqr.init in ("warm start", "lqr (better than the warm start)")
     assert d.solution.ilqr.cost <= d.solution.lqr.cost
 
 
@@ -201,7 +201,7 @@ def test_mpc_option_adds_its_rollout_to_the_scene_and_table(dashboard):
     d.controls["mpc.horizon"].main.value = 10
     d.controls["mpc.enabled"].main.value = True
     assert d.wait_idle(60)
-    assert d.solution.mpc is not None and d.solution.mpc.info["horizon"] == 10
+    assert d.solution.mpc is not None and d.solution.mpc.stats.mpc.horizon == 10
     assert d.scene.rollouts["mpc"].visible and "| MPC |" in d.results.content
     np.testing.assert_allclose(d.scene.rollouts["mpc"].points[:, 0, :2], d.solution.mpc.states[:-1, :2], atol=1e-5)
     d.controls["mpc.enabled"].main.value = False
@@ -209,25 +209,24 @@ def test_mpc_option_adds_its_rollout_to_the_scene_and_table(dashboard):
     assert not d.scene.rollouts["mpc"].visible
 
 
-def test_core_install_dashboard_solves_with_the_parallel_passes(monkeypatch):
+def test_core_install_dashboard_solves_with_the_parallel_passes():
     """Without numba (the core install) a 300-waypoint dashboard re-solves through the parallel
     backend and shows the optimum the sequential numpy backend finds from the same start."""
     import viser
 
-    import solvers.fast
     from app.dashboard import Dashboard
-    from solvers import ILQROptions, cost_gradient, ilqr
+    from solvers import BackendChoice, ILQROptions, cost_gradient, ilqr
 
-    monkeypatch.setattr(solvers.fast, "AVAILABLE", False)
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    dash = Dashboard(server, Config({"path.waypoints": 300, "ilqr.tolerance": 1e-12}))
+    core = BackendChoice().without("numba")  # what "auto" picks without numba
+    dash = Dashboard(server, Config({"path.waypoints": 300, "ilqr.tolerance": 1e-12}), backends=core)
     try:
         assert dash.wait_idle(120) and dash.published == 1
         warm = dash.solution.ilqr.plan_controls
         dash.controls["cost.Q.theta"].main.value = 3.0
         assert dash.wait_idle(120) and dash.published == 2
         shown = dash.solution.ilqr
-        assert shown.info["backend"] == "parallel" and shown.status.converged
+        assert shown.stats.ilqr.backend == "parallel" and shown.status.converged
         problem = dash.solution.scenario.problem
         sequential = ilqr(problem, U_init=warm, options=ILQROptions(ddp=True, backend="numpy", tolerance=1e-12))
         assert shown.cost == pytest.approx(sequential.cost, rel=1e-9)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from solvers import MODELS, ILQROptions, backward_pass, fast, get_model, ilqr, linearize, rollout
-from solvers.ilqr import NumbaBackend, NumpyBackend, linear_step
+from solvers.backends import BackendChoice, Expansion, NumbaBackend, NumpyBackend, linear_step
 
 from conftest import REFERENCE_NAMES, load_reference
 
@@ -37,8 +37,8 @@ def test_backward_kernel_matches_numpy(ddp, mu):
     U = np.array(data["optimum"]["controls"]) + 0.01 * np.random.default_rng(1).normal(size=problem.ur.shape)
     X = rollout(problem, U)
     A, B = linearize(problem, X, U)
-    expected = NumpyBackend().backward(problem, X, U, A, B, mu, ddp)
-    got = NumbaBackend().backward(problem, X, U, A, B, mu, ddp)
+    expected = NumpyBackend().backward(Expansion(problem, X, U, A, B), mu, ddp)
+    got = NumbaBackend().backward(Expansion(problem, X, U, A, B), mu, ddp)
     assert expected is not None and got is not None
     for field in ("k", "K", "gradient"):
         np.testing.assert_allclose(getattr(got, field), getattr(expected, field), rtol=1e-10, atol=1e-12)
@@ -52,7 +52,7 @@ def solve_on_both_backends(problem, options):
     """Solve with the numpy and the numba backend; assert the same iterates (to 1e-10)."""
     a = ilqr(problem, options=replace(options, backend="numpy"))
     b = ilqr(problem, options=replace(options, backend="numba"))
-    assert (a.info["backend"], b.info["backend"]) == ("numpy", "numba")
+    assert (a.stats.ilqr.backend, b.stats.ilqr.backend) == ("numpy", "numba")
     assert a.iterations == b.iterations and a.status == b.status and a.status.converged
     np.testing.assert_allclose(b.cost_history, a.cost_history, rtol=1e-10)
     np.testing.assert_allclose(b.plan_controls, a.plan_controls, rtol=0, atol=1e-10)
@@ -83,10 +83,12 @@ def test_both_backends_give_the_same_control_limited_solve(name, ddp):
 
 
 def test_auto_uses_numba_for_control_limits_on_long_horizons():
-    from solvers.ilqr import get_backend
-
-    assert get_backend("auto", 500, limits=np.array([1.0, 1.0])).name == "numba"
-    assert get_backend("numba", 50, limits=np.array([1.0, 1.0])).name == "numba"
+    long, short = (load_reference(name)[0] for name in ("bell_diffdrive7_N300", "bell_diffdrive7_N100"))
+    limits = np.array([1.0, 1.0])
+    assert BackendChoice().select(long, limits).name == "numba"
+    assert BackendChoice("numba").select(short, limits).name == "numba"
+    assert BackendChoice().select(short).name == "parallel"  # below numba's threshold
+    assert BackendChoice.preloaded().select(short).name == "numba"  # the dashboard's: kernels loaded
 
 
 def test_loading_the_kernels_is_timed_once():

@@ -184,7 +184,7 @@ def test_any_values_within_the_bounds_solve_to_finite_results_or_a_named_error(v
         assert np.isfinite(result.cost)
     assert solution.ilqr.status.converged or solution.ilqr.status in ("max_iterations", "stalled", "failed")
     if solution.ilqr.status == "failed":
-        assert solution.ilqr.info["reason"]
+        assert solution.ilqr.reason
 
 
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])

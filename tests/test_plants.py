@@ -130,8 +130,8 @@ def test_mpc_without_noise_reproduces_the_full_horizon_plan():
     closed = mpc(problem, horizon=problem.N - 1, options=tight)
     np.testing.assert_allclose(closed.states, full.plan_states, atol=1e-7)
     np.testing.assert_allclose(closed.controls, full.plan_controls, atol=1e-6)
-    assert closed.info["window_iterations"][0] == full.iterations
-    assert max(closed.info["window_iterations"][1:]) <= 2, "the shifted plan is already optimal"
+    assert closed.stats.mpc.window_iterations[0] == full.iterations
+    assert max(closed.stats.mpc.window_iterations[1:]) <= 2, "the shifted plan is already optimal"
     short = mpc(problem, horizon=10, options=tight)
     assert short.cost > full.cost, "a short horizon sees less of the path"
 
@@ -242,7 +242,7 @@ def test_batched_closed_loops_have_the_bits_of_the_one_at_a_time_loop(kind):
 
     from solvers import fast
     from solvers.closedloops import closed_loops
-    from solvers.problem import plant_loop
+    from solvers.sim import plant_loop
 
     config = Config({**ROBOT, "plant.kind": kind})
     solution = solve(build_scenario(config))

@@ -9,9 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import solvers.fast
 from solvers import ILQROptions, closed_loop, cost_gradient, ilqr, linearize, per_waypoint_gains, rollout
-from solvers.ilqr import NumpyBackend, ParallelBackend, get_backend
+from solvers.backends import BackendChoice, Expansion, NumpyBackend, ParallelBackend
 from solvers.riccati import backward_pass
 from solvers.scan import affine_scan, closed_loop_scan, costates, riccati_scan
 
@@ -110,8 +109,8 @@ def test_parallel_backward_pass_matches_the_sequential_one(reference):
     U = problem.ur + 0.05 * np.random.default_rng(1).normal(size=problem.ur.shape)
     X = rollout(problem, U)
     A, B = linearize(problem, X, U)
-    sequential = NumpyBackend().backward(problem, X, U, A, B, 0.0, False)
-    parallel = ParallelBackend().backward(problem, X, U, A, B, 0.0, False)
+    sequential = NumpyBackend().backward(Expansion(problem, X, U, A, B), 0.0, False)
+    parallel = ParallelBackend().backward(Expansion(problem, X, U, A, B), 0.0, False)
     np.testing.assert_allclose(parallel.K, sequential.K, rtol=0, atol=1e-10 * np.abs(sequential.K).max())
     np.testing.assert_allclose(parallel.k, sequential.k, rtol=0, atol=1e-10 * np.abs(sequential.k).max())
     np.testing.assert_allclose(parallel.gradient, sequential.gradient, rtol=0, atol=1e-10)
@@ -127,7 +126,7 @@ def test_parallel_ddp_step_is_the_newton_step(name):
     U = problem.ur + 0.05 * np.random.default_rng(2).normal(size=problem.ur.shape)
     X = rollout(problem, U)
     A, B = linearize(problem, X, U)
-    bp = ParallelBackend().backward(problem, X, U, A, B, 0.0, True)
+    bp = ParallelBackend().backward(Expansion(problem, X, U, A, B), 0.0, True)
     step = bp.step[1].ravel()
     g = cost_gradient(problem, U).ravel()
     h = 1e-6
@@ -183,7 +182,7 @@ def test_parallel_backend_falls_back_to_the_plain_loop_and_takes_the_sequential_
     options = ILQROptions(backend="parallel", ddp=True, tolerance=0.0, gradient_tolerance=1e-9, init="nominal")
     result = ilqr(problem, options=options)
     sequential = ilqr(problem, options=replace(options, backend="numpy"))
-    assert result.status.converged and result.info["sequential_rollouts"] >= 1
+    assert result.status.converged and result.stats.ilqr.sequential_rollouts >= 1
     # the same steps until J has converged to round-off (the tail to |dJ/dU| < 1e-9 is round-off's business)
     settled = int(np.argmax(np.abs(np.array(sequential.cost_history) - sequential.cost) <= 1e-10 * sequential.cost))
     assert settled > 5
@@ -193,19 +192,21 @@ def test_parallel_backend_falls_back_to_the_plain_loop_and_takes_the_sequential_
     assert np.all(np.diff(result.cost_history) <= 0.0)
 
 
-def test_core_install_uses_the_parallel_passes_on_long_horizons(monkeypatch):
-    monkeypatch.setattr(solvers.fast, "AVAILABLE", False)
-    assert get_backend("auto", 49).name == "numpy"
-    assert get_backend("auto", 50).name == "parallel"
-    assert get_backend("auto", 2000, limits=np.ones(2)).name == "numpy"  # box constraints: sequential only
+def test_core_install_uses_the_parallel_passes_on_long_horizons():
+    core = BackendChoice().without("numba")  # what "auto" picks without numba
     problem, _ = load_reference("bell_unicycle3_N500")
+    assert core.select(_small_problem(np.random.default_rng(0), "unicycle3", 49)).name == "numpy"
+    assert core.select(_small_problem(np.random.default_rng(0), "unicycle3", 50)).name == "parallel"
+    assert core.select(problem, limits=np.ones(2)).name == "numpy"  # box constraints: sequential only
+    with pytest.raises(ValueError, match="ilqr.backend: 'parallel' has no control-limited"):
+        BackendChoice("parallel").select(problem, limits=np.ones(2))
     U = problem.ur + 0.01
-    X = rollout(problem, U)  # through closed_loop_scan
+    X = rollout(problem, U, backend=core)  # through closed_loop_scan
     expected = [problem.x0]
     for k in range(U.shape[0]):
         expected.append(problem.step(expected[-1], U[k]))
     np.testing.assert_allclose(X, np.array(expected), rtol=0, atol=1e-11)
     gains = np.full((U.shape[0], 2, 3), 0.1)
-    Xc, Uc = closed_loop(problem, X, U, -gains)  # the plan itself: feedback never acts
+    Xc, Uc = closed_loop(problem, X, U, -gains, backend=core)  # the plan itself: feedback never acts
     np.testing.assert_allclose(Xc, X, rtol=0, atol=1e-11)
     np.testing.assert_allclose(Uc, U, rtol=0, atol=1e-11)

@@ -13,6 +13,7 @@ from solvers import (
     ILQROptions,
     LQRUndefinedError,
     ProblemError,
+    Signal,
     TrackingProblem,
     backward_pass,
     cost_gradient,
@@ -66,7 +67,7 @@ def test_ilqr_reaches_the_ipopt_optimum_from_the_nominal_start(reference, ddp, b
     problem, data = reference
     result = ilqr(problem, options=replace(TIGHT[ddp], backend=backend))
     J_star = data["optimum"]["J"]
-    assert result.status.converged, result.info["reason"]
+    assert result.status.converged, result.reason
     assert abs(result.cost - J_star) <= 1e-8 * J_star
     gradient = cost_gradient(problem, result.plan_controls)
     assert np.abs(gradient).max() < GRADIENT_BOUND[ddp]
@@ -83,7 +84,7 @@ def test_per_waypoint_lqr_matches_scipy_dare_and_reference_cost(reference):
     problem, data = reference
     result = per_waypoint_lqr(problem)
     assert_gains_match_scipy_dare(problem, result.gains, every=7)
-    assert result.info["undefined_knots"] == data["lqr"]["undefined_knots"] == []
+    assert list(result.stats.lqr.undefined_knots) == data["lqr"]["undefined_knots"] == []
     assert result.cost == pytest.approx(data["lqr"]["cost"], rel=1e-10)
     np.testing.assert_array_equal(result.plan_states, problem.r)
     assert_closed_loop_consistent(problem, result)
@@ -145,7 +146,7 @@ def test_callback_stop_ends_with_best_iterate():
 
     def callback(info):
         seen.append(info.cost)
-        return "stop" if info.iteration == 2 else None
+        return Signal.STOP if info.iteration == 2 else None
 
     result = ilqr(problem, options=ILQROptions(init="nominal"), callback=callback)
     assert result.status == "stopped" and result.iterations == 2
@@ -158,7 +159,7 @@ def test_warm_start_from_the_optimum_needs_no_iterations():
     problem, data = _reference_unicycle()
     first = ilqr(problem, options=TIGHT[True])
     again = ilqr(problem, U_init=first.plan_controls, options=ILQROptions(gradient_tolerance=1e-6))
-    assert again.info["init"] == "given" and again.iterations == 0
+    assert again.stats.ilqr.init == "given" and again.iterations == 0
     assert again.cost == pytest.approx(first.cost, rel=1e-11)  # the same controls rolled out by the loop and by Newton
 
 
@@ -177,7 +178,7 @@ def test_ddp_takes_gauss_newton_steps_where_its_hessian_is_indefinite():
     options = replace(TIGHT[True], backend="numpy")
     retried = ilqr(problem, options=options)
     plain = ilqr(problem, options=replace(options, gauss_newton_retry=False))
-    assert retried.info["gauss_newton_steps"] >= 1 and plain.info["gauss_newton_retries"] == 0
+    assert retried.stats.ilqr.gauss_newton_steps >= 1 and plain.stats.ilqr.gauss_newton_retries == 0
     assert retried.status.converged and plain.status.converged
     assert retried.cost == pytest.approx(plain.cost, rel=1e-12)
     assert np.all(np.diff(retried.cost_history) <= 0.0)
@@ -199,7 +200,7 @@ def test_failed_status_when_regularization_runs_out():
     problem, _ = _reference_unicycle()
     options = ILQROptions(tolerance=0, gradient_tolerance=0, init="nominal", armijo=2.0, mu_max=1e3)
     result = ilqr(problem, options=options)
-    assert result.status == "failed" and "mu_max" in result.info["reason"]
+    assert result.status == "failed" and "mu_max" in result.reason
     assert np.isfinite(result.cost) and result.cost == pytest.approx(result.cost_history[-1], rel=1e-12)
 
 
@@ -214,9 +215,10 @@ def test_stop_in_the_reference_uses_documented_fallback():
         model, dt, r, ur, np.diag([10, 10, 1.0]), np.diag([0.1, 0.1]), np.diag([100, 100, 10.0]), r[0] + [0, 0.1, 0]
     )
     result = per_waypoint_lqr(problem)
-    assert result.info["undefined_knots"] == [14, 15]
-    assert result.info["fallback"] == "hold_previous_gain"
-    assert "spectral radius" in result.info["undefined_reasons"][14] or "DARE" in result.info["undefined_reasons"][14]
+    facts = result.stats.lqr
+    assert facts.undefined_knots == (14, 15)
+    assert facts.fallback == "hold_previous_gain"
+    assert "spectral radius" in facts.undefined_reasons[14] or "DARE" in facts.undefined_reasons[14]
     np.testing.assert_array_equal(result.gains[14], result.gains[13])
     np.testing.assert_array_equal(result.gains[15], result.gains[13])
     assert np.all(np.isfinite(result.states)) and result.metrics["final_position_error"] < 0.05

@@ -364,7 +364,7 @@ def test_solutions_on_a_real_track_pass_the_reference_checks():
     assert_gains_match_scipy_dare(problem, solution.lqr.gains, every=97, rtol=1e-8)
     for result in (solution.lqr, solution.ilqr):
         assert_closed_loop_consistent(problem, result)
-    assert solution.ilqr.status.converged, solution.ilqr.info
+    assert solution.ilqr.status.converged, solution.ilqr.stats
     assert np.abs(cost_gradient(problem, solution.ilqr.plan_controls)).max() < 1e-5
     assert solution.ilqr.cost <= solution.lqr.cost
     assert solution.results()["ilqr"]["knots_outside_track"] == 0

@@ -65,7 +65,7 @@ def test_limited_ilqr_feeds_back_on_clamped_controls_and_does_better_on_a_noisy_
     # the box-QP pass's law (no feedback on clamped rows) against the shipped one, same plan, same noise
     box = backward_pass(problem, result.plan_states, result.plan_controls, A, B, limits=np.array([1.2, 2.0])).K
     assert np.all(box[at_bound, 0] == 0.0)
-    clamped = replace(result, gains=box)
+    clamped = replace(result, law=replace(result.law, gains=box))
     runs = range(30)
     shipped = np.mean([rerun_on_plant(sc, result, i).cost for i in runs])
     zeroed = np.mean([rerun_on_plant(sc, clamped, i).cost for i in runs])
@@ -80,7 +80,7 @@ def test_ddp_reaches_the_lbfgs_optimum_on_the_long_coarse_unicycle_path():
     )
     problem = sc.problem
     result = ilqr(problem, options=ilqr_options(sc.config))
-    assert result.status.converged, result.info["reason"]
+    assert result.status.converged, result.reason
     assert result.iterations < 100
     assert result.cost < 190.0, "it stalled at J = 14156.8 before; L-BFGS-B from the nominal start: 187.862"
     assert (
@@ -111,8 +111,8 @@ def test_every_backend_gives_the_same_answer_within_1_percent_of_lbfgs(model, dt
     best_lbfgs = min(lbfgs(problem, U) for _, U in initial_guesses(problem, "best"))
     assert costs.max() <= 1.01 * best_lbfgs
     # init best keeps the lower final cost of its starts
-    starts = results["numpy"].info["starts"]
-    assert results["numpy"].cost == pytest.approx(min(s["cost"] for s in starts.values()))
+    starts = results["numpy"].stats.ilqr.starts
+    assert results["numpy"].cost == pytest.approx(min(s.cost for s in starts))
 
 
 def test_init_best_keeps_the_lower_final_cost_not_the_lower_start():
@@ -124,8 +124,8 @@ def test_init_best_keeps_the_lower_final_cost_not_the_lower_start():
     from_nominal = ilqr(problem, options=replace(options, init="nominal"))
     best = ilqr(problem, options=options)
     assert from_nominal.cost < 0.9 * from_lqr.cost, "the cheaper start ends in the worse optimum"
-    assert best.cost == pytest.approx(from_nominal.cost, rel=1e-12) and best.info["init"] == "nominal"
-    assert set(best.info["starts"]) == {"lqr", "nominal"}
+    assert best.cost == pytest.approx(from_nominal.cost, rel=1e-12) and best.stats.ilqr.init == "nominal"
+    assert {s.start for s in best.stats.ilqr.starts} == {"lqr", "nominal"}
     assert best.cost <= 1.01 * lbfgs(problem, np.array(problem.ur))
 
 
@@ -142,7 +142,7 @@ def test_a_loose_cost_tolerance_is_not_converged_with_a_large_gradient():
     assert gradient <= GRADIENT_SLACK * sc.config["ilqr.gradient_tolerance"]
     assert result.cost == pytest.approx(lbfgs(problem, np.array(problem.ur)), rel=1e-6)
     tight = ilqr(problem, options=replace(ilqr_options(sc.config), tolerance=1e-15, gradient_tolerance=1e-8))
-    assert tight.status == Status.CONVERGED_GRADIENT and tight.info["reason"].startswith("gradient")
+    assert tight.status == Status.CONVERGED_GRADIENT and tight.reason.startswith("gradient")
     assert json.loads(json.dumps({"s": tight.status})) == {"s": "converged_gradient"}
 
 
@@ -156,11 +156,11 @@ def test_the_iteration_limit_is_reported_as_such():
 def test_mpc_reports_windows_cut_by_the_iteration_limit_and_refuses_blind_horizons():
     sc = scenario(**{"path.waypoints": 30, "ilqr.max_iterations": 1, "initial_offset.dy": 0.5})
     result = mpc(sc.problem, 10, ilqr_options(sc.config))
-    cut = sum(s == Status.MAX_ITERATIONS for s in result.info["window_statuses"])
-    assert cut > 0 and result.info["windows_at_max_iterations"] == cut
+    cut = sum(s == Status.MAX_ITERATIONS for s in result.stats.mpc.window_statuses)
+    assert cut > 0 and result.stats.mpc.windows_at_max_iterations == cut
     assert result.status == Status.MAX_ITERATIONS
     relaxed = mpc(sc.problem, 10, replace(ilqr_options(sc.config), max_iterations=100))
-    assert relaxed.status.converged and relaxed.info["windows_at_max_iterations"] == 0
+    assert relaxed.status.converged and relaxed.stats.mpc.windows_at_max_iterations == 0
     with pytest.raises(ProblemError, match="mpc.horizon"):
         mpc(sc.problem, 1, ilqr_options(sc.config))  # diffdrive7: the pose moves 2 steps after a control
     with pytest.raises(ConfigError, match="mpc.horizon"):
@@ -200,16 +200,16 @@ def test_a_chaotic_lqr_closed_loop_is_reported_as_diverged():
         **{"path.waypoints": 199, "initial_offset.dx": -5, "initial_offset.dy": -5, "initial_offset.dtheta": 3}
     )
     lqr = solve(sc).lqr
-    assert lqr.status == Status.DIVERGED and lqr.info["sensitivity"] > DIVERGED_SENSITIVITY
+    assert lqr.status == Status.DIVERGED and lqr.stats.lqr.sensitivity > DIVERGED_SENSITIVITY
     # independently: a 1e-12 m change of x0 moves the trajectory by far more than 1e-12
     problem = sc.problem
     moved = per_waypoint_lqr(problem.with_x0(problem.x0 + np.r_[1e-12, np.zeros(problem.model.n - 1)]))
     assert np.abs(moved.states - lqr.states).max() > 1e-12 * np.sqrt(DIVERGED_SENSITIVITY)
     calm = solve(scenario()).lqr
-    assert calm.status == Status.OK and calm.info["sensitivity"] < 1e3
+    assert calm.status == Status.OK and calm.stats.lqr.sensitivity < 1e3
     problem = scenario().problem
     nudged = per_waypoint_lqr(problem.with_x0(problem.x0 + np.r_[1e-9, np.zeros(problem.model.n - 1)]))
-    assert np.abs(nudged.states - calm.states).max() <= 1.01e-9 * calm.info["sensitivity"]
+    assert np.abs(nudged.states - calm.states).max() <= 1.01e-9 * calm.stats.lqr.sensitivity
 
 
 # item 12: the small ones

@@ -18,7 +18,8 @@ from app.config import Config, load_yaml
 from app.session import build_scenario, plant_spec, solve
 from app.tune import Constraint, TuneSpec, run_tuning, tuned_yaml
 from solvers.plants import Plant
-from solvers.problem import plant_loop, tracking_metrics
+from solvers.problem import tracking_metrics
+from solvers.sim import plant_loop
 
 pytest.importorskip("optuna")
 

@@ -1,0 +1,77 @@
+"""The sequential recursions as compiled loops (`solvers.fast`, the optional `fast` extra): the
+same iterates as `NumpyBackend` to 1e-10, control limits too (two controls)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import fast
+from ..models import Model
+from ..problem import TrackingProblem
+from ..riccati import BackwardPass
+from .base import Expansion, LineSearch, acceptable, choose, faithful
+
+
+class NumbaBackend:
+    """`fast.kernels().backward` (the 2x2 box QP in the kernel), and one compiled rollout per
+    step size, backtracking stopping at the first accepted one."""
+
+    name = "numba"
+
+    def __init__(self, limits: np.ndarray | None = None):
+        self.limits = limits
+        self.sequential_rollouts = 0
+        self.fallback: str | None = None
+
+    @classmethod
+    def refusal(cls, problem: TrackingProblem, limits: np.ndarray | None) -> str | None:
+        if not fast.installed():
+            return "needs the optional extra: pip install -e '.[fast]'"
+        if limits is not None and len(limits) != 2:
+            return f"plans within control limits for two controls only, got {len(limits)}"
+        return None
+
+    def setup(self, model: Model) -> float:
+        return fast.load(model)
+
+    def _box(self, m: int) -> np.ndarray:
+        """The kernels' control bounds `(m,)`: infinite without limits."""
+        return np.full(m, np.inf) if self.limits is None else np.asarray(self.limits, dtype=float)
+
+    def backward(self, expansion: Expansion, mu: float, ddp: bool) -> BackwardPass | None:
+        problem, A, B, U, terms = expansion.problem, expansion.A, expansion.B, expansion.U, expansion.terms
+        T, m, n = U.shape[0], problem.model.m, problem.model.n
+        none = np.zeros((1, 1, 1, 1))
+        fxx, fxu, fuu = expansion.hessians if ddp else (none, none, none)
+        k, K, gradient = np.empty((T, m)), np.empty((T, m, n)), np.empty((T, m))
+        ok, dV1, dV2 = fast.kernels().backward(
+            A, B, terms.dX, terms.dU, problem.Q, problem.R, problem.Qf, float(mu), fxx, fxu, fuu, ddp, U,
+            self._box(m), k, K, gradient,
+        )  # fmt: skip
+        if not ok:
+            return None
+        step_X, step_U = np.empty((T + 1, n)), np.empty((T, m))
+        fast.kernels().linear_step(A, B, k, K, step_X, step_U)
+        return BackwardPass(k, K, (dV1, dV2), gradient, step=(step_X, step_U))
+
+    def line_search(self, problem, X, U, bp, alphas, armijo, best) -> LineSearch:
+        rollout_kernel, kernels, box = fast.compiled_rollout(problem.model), fast.kernels(), self._box(U.shape[1])
+        Xs, Us = np.empty((len(alphas), *X.shape)), np.empty((len(alphas), *U.shape))
+        reduction = np.full(len(alphas), -np.inf)
+        for i, alpha in enumerate(alphas):
+            rolled = rollout_kernel(problem.x0, X, U, bp.k, bp.K, float(alpha), problem.dt, box, Xs[i], Us[i])
+            if rolled and faithful(Xs[i : i + 1], X, alphas[i : i + 1], bp.step[0])[0]:
+                reduction[i] = -kernels.cost_change(
+                    X, U, Xs[i], Us[i], problem.r, problem.ur, problem.Q, problem.R, problem.Qf
+                )
+                if not best and acceptable(reduction[i : i + 1], alphas[i : i + 1], bp.dV, armijo)[0]:
+                    break
+        return choose(reduction, alphas, bp.dV, armijo, best, Xs, Us, X, U)
+
+    def closed_loop(self, problem, x0, plan_states, plan_controls, gains) -> tuple[np.ndarray, np.ndarray]:
+        N, n, m = plan_states.shape[0], problem.model.n, problem.model.m
+        X, U = np.full((N, n), np.nan), np.full((N - 1, m), np.nan)  # NaN past a non-finite step
+        no_feedforward, no_limits = np.zeros_like(plan_controls), np.full(m, np.inf)
+        kernel = fast.compiled_rollout(problem.model)
+        kernel(x0, plan_states, plan_controls, no_feedforward, gains, 0.0, problem.dt, no_limits, X, U)
+        return X, U

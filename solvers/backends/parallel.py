@@ -1,0 +1,115 @@
+"""Every pass vectorized over the horizon (`solvers.scan`), for long horizons in plain numpy."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import scan
+from ..models import Model
+from ..problem import TrackingProblem
+from ..riccati import BackwardPass
+from .base import Expansion, LineSearch, acceptable, choose, faithful, forward_pass, linear_step, plain_loop
+
+CLOSED_LOOP_TOLERANCE = 1e-15  # of the state scale: a few round-offs (the line search's rollouts stop at 1e-13)
+
+
+class ParallelBackend:
+    """The backward pass is the same Riccati recursion, by blocks (`scan.riccati_scan`), with the
+    adjoint gradient from `scan.costates`. The forward pass is iLQR's closed loop
+    `u = U + alpha k + K (x - X)`, rolled out by Newton's method on the whole trajectory
+    (`scan.closed_loop_scan`, started from the linearized prediction); where that does not
+    converge (large steps, far from the optimum) by the plain loop (counted in
+    `sequential_rollouts`): the same rollout either way. With `ddp` the second-order dynamics
+    terms are weighted by the costates, as in the sequential passes (Pantoja's exact Newton
+    step of `J(U)`). `mu` adds `mu |du|^2 / 2` to the subproblem (the same as theirs while
+    `mu = 0`, which it is unless no step size was accepted). No box-QP form: refuses limits.
+    """
+
+    name = "parallel"
+
+    def __init__(self, limits: np.ndarray | None = None):
+        if limits is not None:
+            raise ValueError(f"ilqr.backend: 'parallel' {self.refusal(None, limits)}")
+        self.limits = None
+        self.sequential_rollouts = 0
+        self.fallback: str | None = None
+        self._expansion: tuple = (None, None)  # ((expansion, ddp), LQ data): reused while mu is raised
+
+    @classmethod
+    def refusal(cls, problem: TrackingProblem | None, limits: np.ndarray | None) -> str | None:
+        return None if limits is None else "has no control-limited (box-QP) form: use 'numpy' or 'numba'"
+
+    def setup(self, model: Model) -> float:
+        return 0.0
+
+    def _lq_data(self, expansion: Expansion, ddp: bool):
+        """The subproblem's data at the expansion: costs `lx, lu`, Hessians `lxx, lux, luu`, the adjoint gradient."""
+        cached_key, cached = self._expansion
+        if cached_key is not None and cached_key[0] is expansion and cached_key[1] == ddp:
+            return cached
+        problem, B, terms = expansion.problem, expansion.B, expansion.terms
+        T, n, m = B.shape
+        lam, gradient = expansion.adjoint
+        lxx = np.broadcast_to(problem.Q, (T, n, n))
+        lux = np.zeros((T, m, n))
+        luu = np.broadcast_to(problem.R, (T, m, m))
+        if ddp:  # second-order terms of the Lagrangian, lam_{k+1} . f_k''
+            fxx, fxu, fuu = expansion.hessians
+            lxx = lxx + np.einsum("ki,kijl->kjl", lam[1:], fxx)
+            lux = np.einsum("ki,kijl->klj", lam[1:], fxu)
+            luu = luu + np.einsum("ki,kijl->kjl", lam[1:], fuu)
+        data = (terms.lx, terms.lu, lxx, lux, luu, gradient, terms.lf)
+        self._expansion = ((expansion, ddp), data)
+        return data
+
+    def backward(self, expansion: Expansion, mu: float, ddp: bool) -> BackwardPass | None:
+        problem, A, B = expansion.problem, expansion.A, expansion.B
+        n, m = B.shape[1:]
+        lx, lu, lxx, lux, luu, gradient, pf = self._lq_data(expansion, ddp)
+        lq = scan.riccati_scan(A, B, lxx, lux, luu + mu * np.eye(m), lx, lu, problem.Qf, pf)
+        if lq is None:
+            return None
+        step_X, step_U = linear_step(A, B, lq.k, lq.K)
+        curvature = (
+            np.einsum("ki,kij,kj->", step_X[:-1], lxx, step_X[:-1])
+            + 2.0 * np.einsum("ki,kij,kj->", step_U, lux, step_X[:-1])
+            + np.einsum("ki,kij,kj->", step_U, luu, step_U)
+            + step_X[-1] @ problem.Qf @ step_X[-1]
+        )
+        dV = (float(np.sum(gradient * step_U)), 0.5 * float(curvature))
+        return BackwardPass(lq.k, lq.K, dV, gradient, step=(step_X, step_U))
+
+    def line_search(self, problem, X, U, bp, alphas, armijo, best) -> LineSearch:
+        """Closed-loop rollouts by Newton (the plain loop where that diverges), largest step size
+        first (all of them with `best`)."""
+        step_X = bp.step[0]
+        Xs, Us = np.empty((len(alphas), *X.shape)), np.empty((len(alphas), *U.shape))
+        reduction = np.full(len(alphas), -np.inf)
+        for i, alpha in enumerate(alphas):
+            guess = X + alpha * step_X  # the linearized prediction
+            rolled = scan.closed_loop_scan(
+                problem.model, problem.dt, problem.x0, X, U, bp.K, alpha * bp.k, guess=guess, max_iterations=8
+            )
+            if rolled is not None:
+                Xs[i], Us[i] = rolled
+            else:  # Newton did not converge (a large step far from the optimum): the plain loop, same rollout
+                self.sequential_rollouts += 1
+                Xs[i : i + 1], Us[i : i + 1], _ = forward_pass(problem, X, U, bp.k, bp.K, alphas[i : i + 1])
+            with np.errstate(all="ignore"):
+                change = problem.cost_change(X, U, Xs[i], Us[i])
+            if np.isfinite(change) and faithful(Xs[i : i + 1], X, alphas[i : i + 1], step_X)[0]:
+                reduction[i] = -change
+            if not best and acceptable(reduction[i : i + 1], alphas[i : i + 1], bp.dV, armijo)[0]:
+                break
+        return choose(reduction, alphas, bp.dV, armijo, best, Xs, Us, X, U)
+
+    def closed_loop(self, problem, x0, plan_states, plan_controls, gains) -> tuple[np.ndarray, np.ndarray]:
+        """Newton on the trajectory (`scan.closed_loop_scan`, started from `plan_states`) until every
+        step's defect is within `CLOSED_LOOP_TOLERANCE` of the state scale (the states then follow
+        the model to round-off, as the plain loop's do), or where it does not get there the plain loop."""
+        rolled = scan.closed_loop_scan(
+            problem.model, problem.dt, x0, plan_states, plan_controls, gains, tolerance=CLOSED_LOOP_TOLERANCE
+        )
+        if rolled is not None:
+            return rolled
+        return plain_loop(problem.step, x0, plan_states, plan_controls, gains)
