@@ -21,7 +21,6 @@ are ratios to the baseline measured in the same run (below 1 is faster).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import statistics
 import sys
 import time
@@ -78,24 +77,11 @@ def timed(run, repeat: int):
     return statistics.median(times), out
 
 
-@contextlib.contextmanager
-def without_numba():
-    """As in the core install: no compiled kernels anywhere (rollouts included)."""
-    available, fast.AVAILABLE = fast.AVAILABLE, False
-    try:
-        yield
-    finally:
-        fast.AVAILABLE = available
-
-
 def timed_ilqr(problem: TrackingProblem, repeat: int, **options):
-    """Median time and result of iLQR from the nominal controls to max |dJ/dU| <= 1e-6; the
-    numpy backends run without numba (core install)."""
+    """Median time and result of iLQR from the nominal controls to max |dJ/dU| <= 1e-6, every
+    rollout on the backend named in `options` (the numpy ones: as in the core install)."""
     o = ILQROptions(tolerance=0.0, gradient_tolerance=1e-6, max_iterations=3000, init="nominal", **options)
-    if o.backend == "numba":
-        return timed(lambda: ilqr(problem, options=o), repeat)
-    with without_numba():
-        return timed(lambda: ilqr(problem, options=o), repeat)
+    return timed(lambda: ilqr(problem, options=o), repeat)
 
 
 def optimum(J: float, J_baseline: float) -> str:
@@ -205,7 +191,7 @@ def main() -> None:
         have_crocoddyl = False
     backends = (["numba"] if fast.AVAILABLE else []) + ["parallel", "numpy"]
     if fast.AVAILABLE:
-        fast.preload()  # the numba rows use the kernels at every horizon, as in `tracktune serve`
+        fast.preload()  # kernels loaded before any timing, as in `tracktune serve`
     print(
         f"numba backend: {'yes' if fast.AVAILABLE else 'no (pip install -e .[fast])'}; "
         f"crocoddyl: {'yes' if have_crocoddyl else 'no'}\n"
@@ -247,7 +233,7 @@ def main() -> None:
                     problem,
                     args.repeat if backend == "numba" else 1,  # numpy: seconds per run
                     t_ipopt,
-                    lambda r, J=J_ipopt: f"projected gradient {r.info['gradient_norm']:.1e}, {optimum(r.cost, J)}",
+                    lambda r, J=J_ipopt: f"projected gradient {r.stats.ilqr.gradient_norm:.1e}, {optimum(r.cost, J)}",
                     ddp=ddp,
                     backend=backend,
                     control_limits=tuple(limits),

@@ -40,16 +40,15 @@ def measure(
     settings: dict | None = None,
 ) -> dict[str, float]:
     """Latencies of `changes` slider changes at `waypoints` (from the defaults with `settings`);
-    `core`: without the numba kernels."""
-    import solvers.fast
+    `core`: without the numba kernels (the core install's choice of backends)."""
+    from solvers import BackendChoice
 
-    available = solvers.fast.AVAILABLE
-    solvers.fast.AVAILABLE = available and not core
+    backends = BackendChoice().without("numba") if core else BackendChoice.preloaded()
     with contextlib.redirect_stdout(sys.stderr):  # viser's banner: keep stdout for the table
         server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
         start = time.perf_counter()
-        dash = Dashboard(server, Config({**(settings or {}), "path.waypoints": waypoints}))
+        dash = Dashboard(server, Config({**(settings or {}), "path.waypoints": waypoints}), backends=backends)
         assert dash.wait_idle(600), "first solve did not finish"
         cold = time.perf_counter() - start
         iterations = []
@@ -74,7 +73,6 @@ def measure(
     finally:
         with contextlib.redirect_stdout(sys.stderr):
             server.stop()
-        solvers.fast.AVAILABLE = available
 
 
 def machine_reference_ms() -> float:

@@ -4,7 +4,7 @@ For each problem: J reached, J* (CasADi + IPOPT, from the files), relative gap, 
 max |dJ/dU| (adjoint) and solve time (median of --repeat runs, after a warm-up) for iLQR and
 iLQR+DDP started from the nominal controls (the start J* was computed from), for iLQR from
 the default start, and for per-waypoint LQR and TVLQR (J of their closed loop). The iLQR rows
-name the backend "auto" picked (`solvers.ilqr.get_backend`).
+name the backend "auto" picked (`solvers.BackendChoice`).
 
     python benchmarks/reference_problems.py [--repeat 5]
 """
@@ -77,7 +77,7 @@ def main() -> None:
             is_plan = name.startswith(("iLQR", "DDP"))
             grad = np.abs(cost_gradient(problem, result.plan_controls if is_plan else result.controls)).max()
             iters = str(result.iterations) if is_plan else "-"
-            method = f"{name} [{result.info['backend']}]" if is_plan else name
+            method = f"{name} [{result.stats.ilqr.backend}]" if is_plan else name
             print(
                 f"| {path.stem} | {method} | {J:.10f} | {J_star:.10f} | {(J - J_star) / J_star:+.1e} | {iters} | "
                 f"{grad:.1e} | {1e3 * statistics.median(times):.1f} |"

@@ -27,12 +27,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.append(str(Path(__file__).resolve().parent))  # compare_solvers.py
 
+from whole_process import HIDE_NUMBA, TRACKTUNE_SCRIPT  # noqa: E402  (benchmarks/whole_process.py)
+
 from app.config import Config  # noqa: E402
 from app.session import build_scenario, config_path  # noqa: E402
 
 TRACK = ROOT.parent / "shared" / "tracks" / "f1tenth_Silverstone_centerline.csv"
 DT = 0.1
-CLI = "import sys, solvers.fast as f; f.AVAILABLE = f.AVAILABLE and {numba}; from app.cli import main; sys.exit(main())"
 
 
 def track_config(track: Path, count: int) -> dict:
@@ -48,7 +49,8 @@ def cli_row(settings: dict, numba: bool) -> tuple[float, dict]:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "out.json"
         sets = [a for key, value in settings.items() for a in ("--set", f"{key}={value}")]
-        command = [sys.executable, "-c", CLI.format(numba=numba), "solve", *sets, "--quiet", "--json", str(out)]
+        script = TRACKTUNE_SCRIPT.format(hide="" if numba else HIDE_NUMBA)  # core install: numba hidden
+        command = [sys.executable, "-c", script, "solve", *sets, "--quiet", "--json", str(out)]
         start = time.perf_counter()
         proc = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
         seconds = time.perf_counter() - start

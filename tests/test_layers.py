@@ -15,17 +15,30 @@ PACKAGES = ("paths", "solvers", "app")
 FORBIDDEN = {"paths": ("app", "solvers", "viser"), "solvers": ("app", "paths", "viser", "yaml")}
 
 
+# inside solvers/: what each module may import from the package (its layer below), so that the
+# problem stays a leaf and the backends stay below the rollouts and the controllers
+SOLVER_LAYERS = {
+    "solvers.models": set(),
+    "solvers.policy": set(),  # the robot's runtime: numpy only
+    "solvers.problem": {"solvers.models"},  # data, cost, derivatives: no backend, sim, fast or scan
+    "solvers.boxqp": set(),
+    "solvers.results": {"solvers.policy", "solvers.problem"},
+}
+BELOW_CONTROLLERS = ("solvers.ilqr", "solvers.lqr", "solvers.mpc", "solvers.sim", "solvers.montecarlo")
+
+
 def _modules() -> dict[str, Path]:
     mods = {}
     for pkg in PACKAGES:
-        for file in sorted((ROOT / pkg).glob("*.py")):
-            mods[pkg if file.stem == "__init__" else f"{pkg}.{file.stem}"] = file
+        for file in sorted((ROOT / pkg).rglob("*.py")):
+            parts = file.relative_to(ROOT).with_suffix("").parts
+            mods[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = file
     return mods
 
 
 def _imports(name: str, file: Path, mods: dict[str, Path]) -> set[str]:
     """Every module `name` imports anywhere in its source (absolute names)."""
-    package = name if file.stem == "__init__" else name.rsplit(".", 1)[0]
+    package = name if file.stem == "__init__" else name.rsplit(".", 1)[0]  # what a relative import starts from
     found: set[str] = set()
     for node in ast.walk(ast.parse(file.read_text())):
         if isinstance(node, ast.Import):
@@ -82,3 +95,16 @@ def test_no_import_cycle_between_modules():
         if name not in state:
             visit(name, [name])
     assert not cycles, "import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
+
+
+@pytest.mark.parametrize("module", sorted(SOLVER_LAYERS))
+def test_the_bottom_solver_modules_import_only_their_layer(module):
+    internal = {m for m in GRAPH[module] if m.startswith("solvers")}
+    assert internal <= SOLVER_LAYERS[module], f"{module} imports {sorted(internal - SOLVER_LAYERS[module])}"
+
+
+def test_the_backends_import_no_rollout_or_controller_module():
+    backends = [name for name in GRAPH if name.startswith("solvers.backends")]
+    assert len(backends) >= 4, backends  # the registry, the interface and the backends are seen
+    bad = {(name, m) for name in backends for m in GRAPH[name] if m.startswith(BELOW_CONTROLLERS)}
+    assert not bad, f"backends import what is above them: {sorted(bad)}"
