@@ -35,6 +35,13 @@ def serves(name: str, problem, limits=None) -> bool:
     return backend_class(name).refusal(problem, limits) is None
 
 
+def backend_for(name: str, problem):
+    """The backend `name` for `problem` (the test skips where it cannot serve it, e.g. numba not installed)."""
+    if not serves(name, problem):
+        pytest.skip(f"{name} {backend_class(name).refusal(problem, None)}")
+    return BackendChoice(name).select(problem)
+
+
 def test_the_suite_sees_every_backend():
     assert {"numpy", "parallel", "numba"} <= set(BACKENDS)
 
@@ -44,8 +51,7 @@ def test_the_suite_sees_every_backend():
 @pytest.mark.parametrize("ddp", [False, True])
 def test_a_backend_reaches_the_reference_optimum_with_numpys_status(name, reference_name, ddp):
     problem, data = load_reference(reference_name)
-    if not serves(name, problem):
-        pytest.skip(f"{name} {backend_class(name).refusal(problem, None)}")
+    backend_for(name, problem)
     options = replace(OPTIONS, ddp=ddp)
     result = ilqr(problem, options=replace(options, backend=name))
     numpy = ilqr(problem, options=replace(options, backend="numpy"))
@@ -94,9 +100,7 @@ def _plain_loop(problem, x0, plan_states, plan_controls, gains):
 @pytest.mark.parametrize("model", ["unicycle3", "diffdrive7"])
 def test_a_backends_closed_loops_and_rollouts_are_the_plain_loop(name, model):
     problem = _small_problem(np.random.default_rng(3), model, 60)
-    if not serves(name, problem):
-        pytest.skip(f"{name} {backend_class(name).refusal(problem, None)}")
-    backend = BackendChoice(name).select(problem)
+    backend = backend_for(name, problem)
     rng = np.random.default_rng(4)
     lqr_like = tvlqr_gains(problem)  # a stabilizing law: the loops stay near the reference
     U = problem.ur + 0.05 * rng.normal(size=problem.ur.shape)
@@ -115,9 +119,7 @@ def test_a_backends_closed_loops_and_rollouts_are_the_plain_loop(name, model):
 @pytest.mark.parametrize("model", ["unicycle3", "diffdrive7"])
 def test_a_backends_gradient_is_the_finite_difference_gradient(name, model):
     problem = _small_problem(np.random.default_rng(5), model, 12)
-    if not serves(name, problem):
-        pytest.skip(f"{name} {backend_class(name).refusal(problem, None)}")
-    backend = BackendChoice(name).select(problem)
+    backend = backend_for(name, problem)
     U = problem.ur + 0.05 * np.random.default_rng(6).normal(size=problem.ur.shape)
     X = rollout(problem, U, backend=backend)
     bp = backend.backward(Expansion.at(problem, X, U), 0.0, False)
@@ -141,9 +143,7 @@ def test_a_backends_gradient_is_the_finite_difference_gradient(name, model):
 def test_a_rejected_step_reuses_the_expansion(name):
     """A larger mu at the same iterate builds on the same LQ data (DDP's Hessians are not recomputed)."""
     problem = _small_problem(np.random.default_rng(8), "diffdrive7", 30)
-    if not serves(name, problem):
-        pytest.skip(f"{name} {backend_class(name).refusal(problem, None)}")
-    backend = BackendChoice(name).select(problem)
+    backend = backend_for(name, problem)
     U = problem.ur + 0.05 * np.random.default_rng(9).normal(size=problem.ur.shape)
     expansion = Expansion.at(problem, rollout(problem, U), U)
     first = backend.backward(expansion, 0.0, True)

@@ -109,6 +109,24 @@ class Backend(Protocol):
         ...
 
 
+class BackendBase:
+    """What the backends share: the control limits, the counters, no setup, no refusal."""
+
+    name = ""
+
+    def __init__(self, limits: np.ndarray | None = None):
+        self.limits = limits
+        self.sequential_rollouts = 0
+        self.fallback: str | None = None
+
+    @classmethod
+    def refusal(cls, problem: TrackingProblem, limits: np.ndarray | None) -> str | None:
+        return None
+
+    def setup(self, model: Model) -> float:
+        return 0.0
+
+
 def plain_loop(step, x0, plan_states, plan_controls, gains) -> tuple[np.ndarray, np.ndarray]:
     """The closed loop one step at a time through `step(x, u) -> x+`: states `(N, n)`, controls `(N-1, m)`."""
     N = plan_states.shape[0]

@@ -9,19 +9,14 @@ from .. import fast
 from ..models import Model
 from ..problem import TrackingProblem
 from ..riccati import BackwardPass
-from .base import Expansion, LineSearch, acceptable, choose, faithful
+from .base import BackendBase, Expansion, LineSearch, acceptable, choose, faithful
 
 
-class NumbaBackend:
+class NumbaBackend(BackendBase):
     """`fast.kernels().backward` (the 2x2 box QP in the kernel), and one compiled rollout per
     step size, backtracking stopping at the first accepted one."""
 
     name = "numba"
-
-    def __init__(self, limits: np.ndarray | None = None):
-        self.limits = limits
-        self.sequential_rollouts = 0
-        self.fallback: str | None = None
 
     @classmethod
     def refusal(cls, problem: TrackingProblem, limits: np.ndarray | None) -> str | None:

@@ -5,15 +5,24 @@ from __future__ import annotations
 import numpy as np
 
 from .. import scan
-from ..models import Model
 from ..problem import TrackingProblem
 from ..riccati import BackwardPass
-from .base import Expansion, LineSearch, acceptable, choose, faithful, forward_pass, linear_step, plain_loop
+from .base import (
+    BackendBase,
+    Expansion,
+    LineSearch,
+    acceptable,
+    choose,
+    faithful,
+    forward_pass,
+    linear_step,
+    plain_loop,
+)
 
 CLOSED_LOOP_TOLERANCE = 1e-15  # of the state scale: a few round-offs (the line search's rollouts stop at 1e-13)
 
 
-class ParallelBackend:
+class ParallelBackend(BackendBase):
     """The backward pass is the same Riccati recursion, by blocks (`scan.riccati_scan`), with the
     adjoint gradient from `scan.costates`. The forward pass is iLQR's closed loop
     `u = U + alpha k + K (x - X)`, rolled out by Newton's method on the whole trajectory
@@ -30,17 +39,12 @@ class ParallelBackend:
     def __init__(self, limits: np.ndarray | None = None):
         if limits is not None:
             raise ValueError(f"ilqr.backend: 'parallel' {self.refusal(None, limits)}")
-        self.limits = None
-        self.sequential_rollouts = 0
-        self.fallback: str | None = None
+        super().__init__()
         self._expansion: tuple = (None, None)  # ((expansion, ddp), LQ data): reused while mu is raised
 
     @classmethod
     def refusal(cls, problem: TrackingProblem | None, limits: np.ndarray | None) -> str | None:
         return None if limits is None else "has no control-limited (box-QP) form: use 'numpy' or 'numba'"
-
-    def setup(self, model: Model) -> float:
-        return 0.0
 
     def _lq_data(self, expansion: Expansion, ddp: bool):
         """The subproblem's data at the expansion: costs `lx, lu`, Hessians `lxx, lux, luu`, the adjoint gradient."""

@@ -5,29 +5,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..models import Model
-from ..problem import TrackingProblem
 from ..riccati import BackwardPass, backward_pass
-from .base import Expansion, LineSearch, choose, faithful, forward_pass, linear_step, plain_loop
+from .base import BackendBase, Expansion, LineSearch, choose, faithful, forward_pass, linear_step, plain_loop
 
 
-class NumpyBackend:
+class NumpyBackend(BackendBase):
     """`riccati.backward_pass` (box-QP with limits, any number of controls) and the batched
     `forward_pass`."""
 
     name = "numpy"
-
-    def __init__(self, limits: np.ndarray | None = None):
-        self.limits = limits
-        self.sequential_rollouts = 0
-        self.fallback: str | None = None
-
-    @classmethod
-    def refusal(cls, problem: TrackingProblem, limits: np.ndarray | None) -> str | None:
-        return None
-
-    def setup(self, model: Model) -> float:
-        return 0.0
 
     def backward(self, expansion: Expansion, mu: float, ddp: bool) -> BackwardPass | None:
         e = expansion
