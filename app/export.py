@@ -49,10 +49,7 @@ def controller_policy(solution: Solution, controller: str) -> AffinePolicy:
     problem = solution.scenario.problem
     model = problem.model
     limits = plant_spec(solution.scenario.config).limits
-    return AffinePolicy(
-        plan_states=result.plan_states,
-        plan_controls=result.plan_controls,
-        gains=result.gains,
+    return result.law.policy(
         dt=problem.dt,
         state_names=model.state_names,
         control_names=model.control_names,
