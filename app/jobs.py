@@ -160,7 +160,9 @@ class Jobs:
             return None
 
         try:
-            solution = solve(scenario, warm, callback, mpc_progress, self.backends)
+            solution = solve(
+                scenario, warm_start=warm, callback=callback, mpc_progress=mpc_progress, backends=self.backends
+            )
         except Exception as exc:  # a solver bug must not take the dashboard down
             log.exception("solve failed")
             if not stale():

@@ -29,7 +29,7 @@ from .backends import Backend, BackendChoice, Expansion
 from .lqr import LQRUndefinedError, per_waypoint_lqr, tvlqr
 from .problem import GRADIENT_SLACK, Plant, Status, TrackingProblem
 from .results import AffineLaw, ControllerResult, ILQRStats, Signal, SolverStats, StartOutcome
-from .sim import AUTO, evaluate_controller, rollout
+from .sim import DEFAULT_CHOICE, evaluate_controller, rollout
 
 LINE_SEARCHES = ("backtracking", "best")
 
@@ -103,7 +103,7 @@ def initial_guesses(
     problem: TrackingProblem,
     init: str,
     lqr: ControllerResult | None = None,
-    backend: Backend | BackendChoice = AUTO,
+    backend: Backend | BackendChoice = DEFAULT_CHOICE,
 ) -> list[tuple[str, np.ndarray]]:
     """The starts `(name, controls (N-1, m))` for `init`: `"nominal"` (`U = ur`), `"lqr"` (the
     closed-loop controls of `lqr`, computed with the per-waypoint LQR, or TVLQR where that is

@@ -11,7 +11,7 @@ from .backends import Backend, BackendChoice
 from .problem import Plant, ProblemError, Status, TrackingProblem, linearize
 from .results import AffineLaw, ControllerResult, LQRStats, SolverStats, measured_result
 from .riccati import backward_pass
-from .sim import AUTO, closed_loop, plant_loop
+from .sim import DEFAULT_CHOICE, closed_loop, plant_loop
 
 STABLE_RADIUS = 1.0 - 1e-9  # a closed loop at or above this spectral radius is not stabilizing
 DIVERGED_SENSITIVITY = 1.0 / np.sqrt(np.finfo(float).eps)  # ~6.7e7: beyond it half the digits are round-off
@@ -214,7 +214,7 @@ def _lqr_result(
 
 
 def per_waypoint_lqr(
-    problem: TrackingProblem, plant: Plant | None = None, backend: Backend | BackendChoice = AUTO
+    problem: TrackingProblem, plant: Plant | None = None, backend: Backend | BackendChoice = DEFAULT_CHOICE
 ) -> ControllerResult:
     """The paper's controller: at each knot the DARE gain of the model linearized at
     `(r_k, ur_k)`, law `u_k = ur_k - K_k (x_k - r_k)`, closed on `plant` (default: the model,
@@ -243,7 +243,7 @@ def tvlqr_gains(problem: TrackingProblem) -> np.ndarray:
 
 
 def tvlqr(
-    problem: TrackingProblem, plant: Plant | None = None, backend: Backend | BackendChoice = AUTO
+    problem: TrackingProblem, plant: Plant | None = None, backend: Backend | BackendChoice = DEFAULT_CHOICE
 ) -> ControllerResult:
     """Finite-horizon LQR on the linearized reference (the Riccati recursion backwards with
     the problem's Q, R and Qf), law `u_k = ur_k + G_k (x_k - r_k)`."""

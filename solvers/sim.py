@@ -14,7 +14,7 @@ from .plants import feedback
 from .problem import Plant, Status, TrackingProblem
 from .results import AffineLaw, ControllerResult, SolverStats, measured_result
 
-AUTO = BackendChoice()
+DEFAULT_CHOICE = BackendChoice()  # "auto" with the default thresholds
 
 
 def resolve(backend: Backend | BackendChoice, problem: TrackingProblem) -> Backend:
@@ -23,7 +23,10 @@ def resolve(backend: Backend | BackendChoice, problem: TrackingProblem) -> Backe
 
 
 def rollout(
-    problem: TrackingProblem, U: np.ndarray, x0: np.ndarray | None = None, backend: Backend | BackendChoice = AUTO
+    problem: TrackingProblem,
+    U: np.ndarray,
+    x0: np.ndarray | None = None,
+    backend: Backend | BackendChoice = DEFAULT_CHOICE,
 ) -> np.ndarray:
     """Open-loop states `(N, n)` of the model driven by `U: (N-1, m)` from `x0` (default the
     problem's): the closed loop with zero gains."""
@@ -33,7 +36,9 @@ def rollout(
     return resolve(backend, problem).closed_loop(problem, start, guess, U, np.zeros((T, m, n)))[0]
 
 
-def cost_gradient(problem: TrackingProblem, U: np.ndarray, backend: Backend | BackendChoice = AUTO) -> np.ndarray:
+def cost_gradient(
+    problem: TrackingProblem, U: np.ndarray, backend: Backend | BackendChoice = DEFAULT_CHOICE
+) -> np.ndarray:
     """dJ/dU `(N-1, m)` of the single-shooting cost `J(rollout(x0, U), U)`, by an adjoint pass."""
     return Expansion.at(problem, rollout(problem, U, backend=backend), U).adjoint[1]
 
@@ -60,7 +65,7 @@ def closed_loop(
     plan_controls: np.ndarray,
     gains: np.ndarray,
     plant: Plant | None = None,
-    backend: Backend | BackendChoice = AUTO,
+    backend: Backend | BackendChoice = DEFAULT_CHOICE,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Run `u_k = plan_controls[k] + gains[k] @ (x_k - plan_states[k])` from the problem's x0.
 
@@ -80,7 +85,7 @@ def evaluate_controller(
     plant: Plant | None = None,
     status: Status = Status.OK,
     stats: SolverStats = SolverStats(),
-    backend: Backend | BackendChoice = AUTO,
+    backend: Backend | BackendChoice = DEFAULT_CHOICE,
 ) -> ControllerResult:
     """Close the loop of `law` on the plant (default: the model, by `backend`) and measure it:
     cost and metrics of the true states and the applied controls; on a plant the commands are

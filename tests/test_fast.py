@@ -97,3 +97,21 @@ def test_loading_the_kernels_is_timed_once():
     before = fast.setup_time_s()
     assert before > 0.0  # this process loaded (or compiled) them
     assert fast.load(model) == 0.0 and fast.setup_time_s() == before  # loaded once per process
+
+
+def test_a_preloaded_process_solves_every_horizon_on_the_kernels():
+    """The dashboard's choice (`BackendChoice.preloaded()`, after `fast.preload`): a 100-waypoint
+    config, below numba's threshold for "auto", solves and closes its loops on numba, with the
+    same answer as "auto" (the parallel passes there)."""
+    from app.config import Config
+    from app.session import build_scenario, solve
+
+    fast.preload()
+    scenario = build_scenario(Config())
+    preloaded = solve(scenario, backends=BackendChoice.preloaded())
+    default = solve(scenario)
+    assert preloaded.ilqr.stats.ilqr.backend == "numba" and default.ilqr.stats.ilqr.backend == "parallel"
+    assert preloaded.setup_time_s == 0.0  # loaded by preload, before the solve
+    assert preloaded.ilqr.status == default.ilqr.status and preloaded.ilqr.status.converged
+    assert preloaded.ilqr.cost == pytest.approx(default.ilqr.cost, rel=1e-9)
+    np.testing.assert_allclose(preloaded.ilqr.states, default.ilqr.states, rtol=0, atol=1e-9)
