@@ -179,3 +179,22 @@ def test_the_callback_stops_only_with_the_signal():
 
     result = ilqr(problem, options=OPTIONS, callback=lambda info: Signal.STOP)
     assert result.status == Status.STOPPED and result.iterations == 1
+
+
+def test_a_registered_backend_is_choosable_by_its_name():
+    import solvers.backends as backends
+
+    class Copy(backends.NumpyBackend):
+        name = "numpy-copy"
+
+    backends.register(Copy)
+    try:
+        problem, data = load_reference("bell_unicycle3_N100")
+        assert "numpy-copy" in registered()
+        result = ilqr(problem, options=replace(OPTIONS, backend="numpy-copy"))
+        assert result.stats.ilqr.backend == "numpy-copy" and result.status.converged
+        assert result.cost == pytest.approx(data["optimum"]["J"], rel=1e-6)
+    finally:
+        backends._REGISTRY.pop("numpy-copy")  # the suite's own backends only, for the other tests
+    with pytest.raises(ValueError, match="a backend needs a name other than 'auto'"):
+        backends.register(type("Auto", (backends.NumpyBackend,), {"name": "auto"}))

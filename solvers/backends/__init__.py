@@ -30,6 +30,8 @@ FALLBACK = "numpy"  # serves every request: where "auto" ends
 
 def register(cls: type) -> type:
     """Make the backend class `cls` (with the `Backend` methods and a `name`) choosable by its name."""
+    if not cls.name or cls.name == AUTO:
+        raise ValueError(f"a backend needs a name other than {AUTO!r}, got {cls.name!r}")
     _REGISTRY[cls.name] = cls
     return cls
 

@@ -8,6 +8,7 @@ gains). `refusal` says why it cannot serve a request (None when it can).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Protocol
@@ -127,7 +128,13 @@ class BackendBase:
         return 0.0
 
 
-def plain_loop(step, x0, plan_states, plan_controls, gains) -> tuple[np.ndarray, np.ndarray]:
+def plain_loop(
+    step: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    x0: np.ndarray,
+    plan_states: np.ndarray,
+    plan_controls: np.ndarray,
+    gains: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
     """The closed loop one step at a time through `step(x, u) -> x+`: states `(N, n)`, controls `(N-1, m)`."""
     N = plan_states.shape[0]
     X, U = np.empty((N, len(x0))), np.empty(plan_controls.shape)
@@ -200,7 +207,17 @@ def acceptable(reduction: np.ndarray, alphas: np.ndarray, dV: tuple[float, float
     return (reduction > 0.0) & (reduction >= armijo * np.maximum(expected, 0.0))
 
 
-def choose(reduction, alphas, dV, armijo, best, Xs, Us, X, U) -> LineSearch:
+def choose(
+    reduction: np.ndarray,
+    alphas: np.ndarray,
+    dV: tuple[float, float],
+    armijo: float,
+    best: bool,
+    Xs: np.ndarray,
+    Us: np.ndarray,
+    X: np.ndarray,
+    U: np.ndarray,
+) -> LineSearch:
     """The accepted step among the rollouts `Xs: (L, N, n)`, `Us: (L, N-1, m)` with the cost
     reductions `reduction: (L,)` (-inf where rejected): the largest accepted step size, or with
     `best` the one that reduces J most."""

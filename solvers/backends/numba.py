@@ -49,7 +49,10 @@ class NumbaBackend(BackendBase):
         fast.kernels().linear_step(A, B, k, K, step_X, step_U)
         return BackwardPass(k, K, (dV1, dV2), gradient, step=(step_X, step_U))
 
-    def line_search(self, problem, X, U, bp, alphas, armijo, best) -> LineSearch:
+    def line_search(
+        self, problem: TrackingProblem, X: np.ndarray, U: np.ndarray, bp: BackwardPass, alphas: np.ndarray,
+        armijo: float, best: bool,
+    ) -> LineSearch:  # fmt: skip
         rollout_kernel, kernels, box = fast.compiled_rollout(problem.model), fast.kernels(), self._box(U.shape[1])
         Xs, Us = np.empty((len(alphas), *X.shape)), np.empty((len(alphas), *U.shape))
         reduction = np.full(len(alphas), -np.inf)
@@ -63,7 +66,10 @@ class NumbaBackend(BackendBase):
                     break
         return choose(reduction, alphas, bp.dV, armijo, best, Xs, Us, X, U)
 
-    def closed_loop(self, problem, x0, plan_states, plan_controls, gains) -> tuple[np.ndarray, np.ndarray]:
+    def closed_loop(
+        self, problem: TrackingProblem, x0: np.ndarray, plan_states: np.ndarray, plan_controls: np.ndarray,
+        gains: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         N, n, m = plan_states.shape[0], problem.model.n, problem.model.m
         X, U = np.full((N, n), np.nan), np.full((N - 1, m), np.nan)  # NaN past a non-finite step
         no_feedforward, no_limits = np.zeros_like(plan_controls), np.full(m, np.inf)

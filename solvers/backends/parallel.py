@@ -83,7 +83,10 @@ class ParallelBackend(BackendBase):
         dV = (float(np.sum(gradient * step_U)), 0.5 * float(curvature))
         return BackwardPass(lq.k, lq.K, dV, gradient, step=(step_X, step_U))
 
-    def line_search(self, problem, X, U, bp, alphas, armijo, best) -> LineSearch:
+    def line_search(
+        self, problem: TrackingProblem, X: np.ndarray, U: np.ndarray, bp: BackwardPass, alphas: np.ndarray,
+        armijo: float, best: bool,
+    ) -> LineSearch:  # fmt: skip
         """Closed-loop rollouts by Newton (the plain loop where that diverges), largest step size
         first (all of them with `best`)."""
         step_X = bp.step[0]
@@ -107,7 +110,10 @@ class ParallelBackend(BackendBase):
                 break
         return choose(reduction, alphas, bp.dV, armijo, best, Xs, Us, X, U)
 
-    def closed_loop(self, problem, x0, plan_states, plan_controls, gains) -> tuple[np.ndarray, np.ndarray]:
+    def closed_loop(
+        self, problem: TrackingProblem, x0: np.ndarray, plan_states: np.ndarray, plan_controls: np.ndarray,
+        gains: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         """Newton on the trajectory (`scan.closed_loop_scan`, started from `plan_states`) until every
         step's defect is within `CLOSED_LOOP_TOLERANCE` of the state scale (the states then follow
         the model to round-off, as the plain loop's do), or where it does not get there the plain loop."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..problem import TrackingProblem
 from ..riccati import BackwardPass, backward_pass
 from .base import BackendBase, Expansion, LineSearch, choose, faithful, forward_pass, linear_step, plain_loop
 
@@ -22,12 +23,18 @@ class NumpyBackend(BackendBase):
             bp.step = linear_step(e.A, e.B, bp.k, bp.K)
         return bp
 
-    def line_search(self, problem, X, U, bp, alphas, armijo, best) -> LineSearch:
+    def line_search(
+        self, problem: TrackingProblem, X: np.ndarray, U: np.ndarray, bp: BackwardPass, alphas: np.ndarray,
+        armijo: float, best: bool,
+    ) -> LineSearch:  # fmt: skip
         Xs, Us, costs = forward_pass(problem, X, U, bp.k, bp.K, alphas, self.limits)
         with np.errstate(all="ignore"):
             reduction = np.where(np.isfinite(costs), -problem.cost_change(X, U, Xs, Us), -np.inf)
         reduction = np.where(faithful(Xs, X, alphas, bp.step[0]), reduction, -np.inf)
         return choose(reduction, alphas, bp.dV, armijo, best, Xs, Us, X, U)
 
-    def closed_loop(self, problem, x0, plan_states, plan_controls, gains) -> tuple[np.ndarray, np.ndarray]:
+    def closed_loop(
+        self, problem: TrackingProblem, x0: np.ndarray, plan_states: np.ndarray, plan_controls: np.ndarray,
+        gains: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         return plain_loop(problem.step, x0, plan_states, plan_controls, gains)
