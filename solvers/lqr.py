@@ -1,6 +1,5 @@
 """LQR controllers on the linearized reference: per-waypoint (the paper's) and TVLQR."""
 
-
 from __future__ import annotations
 
 import time
