@@ -45,14 +45,11 @@ def controller_policy(solution: Solution, controller: str) -> AffinePolicy:
         )
         raise ConfigError([("controller", reason)])
     if result.status == "failed":
-        raise ConfigError([("controller", f"{controller} failed ({result.info.get('reason', 'no plan')}): no plan")])
+        raise ConfigError([("controller", f"{controller} failed ({result.reason or 'no plan'}): no plan")])
     problem = solution.scenario.problem
     model = problem.model
     limits = plant_spec(solution.scenario.config).limits
-    return AffinePolicy(
-        plan_states=result.plan_states,
-        plan_controls=result.plan_controls,
-        gains=result.gains,
+    return result.law.policy(
         dt=problem.dt,
         state_names=model.state_names,
         control_names=model.control_names,
