@@ -169,11 +169,13 @@ SETTABLE = [p for p in PARAMS.values() if p.kind not in ("text", "points")]
     )
 )
 def test_any_values_within_the_bounds_solve_to_finite_results_or_a_named_error(values):
-    config = Config(values)
-    try:
-        scenario = build_scenario(config)
-    except ConfigError as exc:  # a path the values make undrivable (laps of an open path, > 20,000 waypoints)
-        assert all(key.startswith("path.") and message for key, message in exc.errors), exc.errors
+    try:  # in-bounds values may still break a rule between settings: an MPC horizon that cannot see the pose,
+        # a path they make undrivable (laps of an open path, > 20,000 waypoints)
+        scenario = build_scenario(Config(values))
+    except ConfigError as exc:
+        assert all((key.startswith("path.") or key == "mpc.horizon") and message for key, message in exc.errors), (
+            exc.errors
+        )
         return
     solution = solve(scenario)
     for result in (solution.lqr, solution.ilqr):
