@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import fast, scan
-from .lqr import LQRUndefinedError, linearize, per_waypoint_lqr, tvlqr
+from .lqr import linearize
 from .problem import (
     GRADIENT_SLACK,
     PARALLEL_MIN_KNOTS,
@@ -38,6 +38,7 @@ from .problem import (
     rollout,
 )
 from .riccati import BackwardPass, backward_pass
+from .starts import INITS, initial_guesses, solve_from_starts  # noqa: F401 (INITS: the choices, for app.params)
 
 LINE_SEARCHES = ("backtracking", "best")
 
@@ -49,9 +50,9 @@ class ILQROptions:
     `tolerance`: stop when the relative cost change of an accepted step is below it and
     `max |dJ/dU|` is within `GRADIENT_SLACK` times `gradient_tolerance`.
     `gradient_tolerance`: stop when `max |dJ/dU|` is below it. `ddp`: add the second-order
-    dynamics terms. `init`: `"best"` (solve from nominal and from LQR, keep the lower final
-    cost), `"nominal"` (`U = ur`) or `"lqr"` (the LQR closed-loop controls); a given `U_init`
-    overrides it. The line search
+    dynamics terms. `init`: `"best"` (solve from nominal and from LQR, and the careful start
+    where `solvers.starts` calls for it; keep the lowest final cost), `"nominal"` (`U = ur`)
+    or `"lqr"` (the LQR closed-loop controls); a given `U_init` overrides it. The line search
     accepts a step size whose actual reduction is at least `armijo` times the expected one:
     the largest such (`"backtracking"`), or the one that reduces the cost most (`"best"`).
     `backend`: where the recursions run (`get_backend`: `"auto"` picks numba when installed,
@@ -100,36 +101,7 @@ class IterationInfo:
 Callback = Callable[[IterationInfo], object]
 """Returning the string "stop" ends the solve with the best iterate so far."""
 
-INITS = ("best", "nominal", "lqr")
 ROUNDOFF = 10 * np.finfo(float).eps  # relative cost changes below this cannot be measured
-
-
-def initial_guesses(
-    problem: TrackingProblem, init: str, lqr: ControllerResult | None = None
-) -> list[tuple[str, np.ndarray]]:
-    """The starts `(name, controls (N-1, m))` for `init`: `"nominal"` (`U = ur`), `"lqr"` (the
-    closed-loop controls of `lqr`, computed with the per-waypoint LQR, or TVLQR where that is
-    undefined, when not given) or `"best"`: both (one where they coincide, or where the LQR
-    closed loop diverged), lower cost first.
-    """
-    if init not in INITS:
-        raise ValueError(f"ilqr.init: unknown initial guess {init!r}; allowed: {', '.join(INITS)}")
-    nominal = np.array(problem.ur)
-    if init == "nominal":
-        return [("nominal", nominal)]
-    if lqr is None:
-        try:
-            lqr = per_waypoint_lqr(problem)
-        except LQRUndefinedError:
-            lqr = tvlqr(problem)
-    from_lqr = ("lqr", np.array(lqr.controls))
-    if init == "lqr":
-        return [from_lqr]
-    if lqr.status == Status.DIVERGED or np.array_equal(from_lqr[1], nominal) or not np.all(np.isfinite(from_lqr[1])):
-        return [("nominal", nominal)]  # a diverged closed loop is round-off: no start for one answer per config
-    if lqr.cost <= problem.cost(rollout(problem, nominal), nominal):
-        return [from_lqr, ("nominal", nominal)]
-    return [("nominal", nominal), from_lqr]
 
 
 def forward_pass(
@@ -523,8 +495,8 @@ def ilqr(
     plant: Plant | None = None,
 ) -> ControllerResult:
     """Optimize the controls from `U_init: (N-1, m)` (or `options.init`; `"best"` runs from both
-    starts and keeps the lower final cost), then close the loop of the optimal plan with the
-    TVLQR gains along it on the plant.
+    starts, and the careful start where `solvers.starts` calls for it, and keeps the lowest final
+    cost), then close the loop of the optimal plan with the TVLQR gains along it on the plant.
 
     The gains are those of the Gauss-Newton (TVLQR) recursion without the control limits,
     also on controls the plan holds at a bound: the plant saturates what is applied, and a
@@ -535,8 +507,9 @@ def ilqr(
     ends the solve only once the gradient is within `GRADIENT_SLACK` times `gradient_tolerance`
     (else the iterations go on); a solve that cannot decrease J any more with a larger gradient
     is `stalled`.
-    `info` holds `init` (the start kept), `starts` (each start's final cost, status and
-    iterations), `gradient_norm` (`max |dJ/dU|` at the plan), `mu`, `reason` (why it stopped)
+    `info` holds `init` (the start kept), `starts` (each start's final cost, status,
+    iterations, first step size and seconds: `starts.StartOutcome`), `careful_start` (why the
+    careful start ran, or None), `gradient_norm` (`max |dJ/dU|` at the plan), `mu`, `reason` (why it stopped)
     and, with DDP, `gauss_newton_steps` (accepted steps that were Gauss-Newton's).
     """
     begin = time.perf_counter()
@@ -549,17 +522,17 @@ def ilqr(
         starts = [("given", U)]
     limits = None if options.control_limits is None else np.asarray(options.control_limits, dtype=float)
     backend = get_backend(options.backend, problem.N, limits)
-    runs: list[_Run] = []
-    for name, U in starts:
-        if limits is not None:
-            U = np.clip(U, -limits, limits)  # start feasible
-        runs.append(_optimize(problem, name, U, options, backend, limits, callback))
-        if runs[-1].status == Status.STOPPED:
-            break
-    run = min(runs, key=lambda r: r.cost)
+
+    def optimize(name: str, U: np.ndarray, opts: ILQROptions, record: Callback | None) -> _Run:
+        U = U if limits is None else np.clip(U, -limits, limits)  # start feasible
+        return _optimize(problem, name, U, opts, backend, limits, record)
+
+    careful = U_init is None and options.init == "best"
+    tried = solve_from_starts(problem, starts, options, optimize, callback, careful)
+    run = tried.kept
     status, reason = run.status, run.reason
-    if runs[-1].status == Status.STOPPED:
-        status, reason = Status.STOPPED, runs[-1].reason
+    if tried.stopped:
+        status, reason = Status.STOPPED, "stopped by callback"
     X, U = run.X, run.U
     # Feedback for the final plan: the Gauss-Newton (TVLQR) gains along it, unclamped (see above).
     feedback = backend if limits is None else get_backend(options.backend, problem.N)
@@ -583,7 +556,8 @@ def ilqr(
         solve_time_s=elapsed,
         info={
             "init": run.start,
-            "starts": {r.start: {"cost": r.cost, "status": r.status, "iterations": r.iterations} for r in runs},
+            "starts": {o.start: o.as_dict() for o in tried.outcomes},
+            "careful_start": tried.careful,
             "gradient_norm": gradient_norm,
             "mu": run.mu,
             "reason": reason,
