@@ -33,7 +33,7 @@ from .problem import ControllerResult, Status, TrackingProblem, rollout
 
 INITS = ("best", "nominal", "lqr")
 CAREFUL_MU = 10.0  # the careful start's initial Levenberg-Marquardt term, in units of R's largest eigenvalue
-APART = 1e-6  # starts whose final costs differ by more than this (relative) ended in different optima
+SAME = 1e-6  # final costs within this (relative) of each other are one optimum; farther apart, different optima
 CAREFUL = "nominal (careful)"
 
 
@@ -125,11 +125,20 @@ def careful_reason(outcomes: list[StartOutcome]) -> str | None:
     costs = [o.cost for o in outcomes]
     if nominal is not None and nominal.first_step < 1.0:
         return f"the nominal start's first step was cut to {nominal.first_step:g}"
-    if max(costs) - min(costs) > APART * abs(min(costs)):
+    if max(costs) - min(costs) > SAME * abs(min(costs)):
         return "the starts ended in different optima"
     if not any(o.status.converged for o in outcomes):
         return "no start converged"
     return None
+
+
+def keep(runs: list[tuple[str, Run]]) -> tuple[str, Run]:
+    """The run to report: of those within `SAME` of the lowest final cost (one optimum, reached
+    from several starts), the first converged one in the order run (else the first): so the
+    round-off of a backend never decides which start's status and iterations are reported."""
+    lowest = min(run.cost for _, run in runs)
+    tied = [(name, run) for name, run in runs if run.cost <= lowest + SAME * abs(lowest)]
+    return next(((name, run) for name, run in tied if run.status.converged), tied[0])
 
 
 def solve_from_starts(
@@ -140,7 +149,7 @@ def solve_from_starts(
     callback: Callable | None = None,
     careful: bool = False,
 ) -> Starts:
-    """Optimize from each of `starts` (`(name, U: (N-1, m))`) and keep the lowest final cost; with
+    """Optimize from each of `starts` (`(name, U: (N-1, m))`) and keep the lowest final cost (`keep`); with
     `careful` (`init: best`) add the careful start where `careful_reason` says so (module doc).
     A cancelled run (`Status.STOPPED`) ends the loop."""
     runs: list[tuple[str, Run]] = []
@@ -171,5 +180,5 @@ def solve_from_starts(
     if reason is not None:
         nominal = dict(starts).get("nominal", np.array(problem.ur))
         going = run(CAREFUL, nominal, replace(options, mu_init=max(options.mu_init, careful_mu(problem))))
-    kept_start, kept = min(runs, key=lambda r: r[1].cost)
+    kept_start, kept = keep(runs)
     return Starts(kept, kept_start, tuple(outcomes), reason, not going)
