@@ -19,11 +19,11 @@ from app.config import Config, ConfigError
 from app.report import comparison_rows
 from app.session import build_scenario, ilqr_options, rerun_on_plant, solve
 from solvers import ProblemError, Status, cost_gradient, fast, ilqr, linearize, per_waypoint_lqr, rollout
-from solvers.ilqr import initial_guesses
 from solvers.lqr import DIVERGED_SENSITIVITY
 from solvers.mpc import mpc
-from solvers.problem import GRADIENT_SLACK
+from solvers.problem import GRADIENT_SLACK, adjoint_gradient
 from solvers.riccati import backward_pass
+from solvers.starts import CAREFUL, careful_mu, initial_guesses
 
 BACKENDS = ["numpy", "parallel"] + (["numba"] if fast.AVAILABLE else [])
 
@@ -32,9 +32,11 @@ def lbfgs(problem, U0: np.ndarray) -> float:
     """J at scipy's L-BFGS-B optimum of J(U) from `U0`, with the adjoint gradient."""
     T, m = U0.shape
 
-    def f(u):
+    def f(u):  # J and its adjoint gradient (`cost_gradient`) on one rollout
         U = u.reshape(T, m)
-        return float(problem.cost(rollout(problem, U), U)), cost_gradient(problem, U).ravel()
+        X = rollout(problem, U)
+        A, B = problem.model.jacobians(X[:-1], U, problem.dt)
+        return float(problem.cost(X, U)), adjoint_gradient(problem, X, U, A, B)[1].ravel()
 
     options = {"maxiter": 3000, "gtol": 1e-7, "ftol": 1e-13, "maxcor": 20}
     return float(scipy.optimize.minimize(f, U0.ravel(), jac=True, method="L-BFGS-B", options=options).fun)
@@ -88,31 +90,74 @@ def test_ddp_reaches_the_lbfgs_optimum_on_the_long_coarse_unicycle_path():
     )  # the adjoint, independently
 
 
-# items 4 and 5: one config, one answer on every backend; the better of both starts
-GRID = [
-    ("unicycle3", 0.1, (-5.0, -5.0, -3.14159)),  # the issue's CLI-vs-dashboard case
-    ("unicycle3", 0.1, (-5.0, -5.0, -3.0)),
-    ("diffdrive7", 0.1, (2.0, -2.0, 1.0)),
-]
+# items 4 and 5: one config, one answer on every backend, within 1% of the best L-BFGS-B optimum
+PI = 3.14159
+LARGE_OFFSETS = [(-5.0, -5.0, -PI), (-5.0, 5.0, 3.0), (5.0, -5.0, PI), (5.0, 5.0, -3.0), (0.3, -5.0, 2.0),
+                 (5.0, 0.0, PI), (-5.0, 3.0, -2.0), (0.0, 5.0, 1.5)]  # fmt: skip
+GRID = [(model, dt, offset) for model in ("unicycle3", "diffdrive7") for dt in (0.1, 0.05) for offset in LARGE_OFFSETS]
+
+
+def offset_scenario(model: str, dt: float, offset: tuple[float, float, float]):
+    dx, dy, dtheta = offset
+    return scenario(
+        model=model, dt=dt, **{"initial_offset.dx": dx, "initial_offset.dy": dy, "initial_offset.dtheta": dtheta}
+    )
 
 
 @pytest.mark.parametrize(("model", "dt", "offset"), GRID)
 def test_every_backend_gives_the_same_answer_within_1_percent_of_lbfgs(model, dt, offset):
-    dx, dy, dtheta = offset
-    sc = scenario(
-        model=model, dt=dt, **{"initial_offset.dx": dx, "initial_offset.dy": dy, "initial_offset.dtheta": dtheta}
-    )
+    sc = offset_scenario(model, dt, offset)
     problem, options = sc.problem, ilqr_options(sc.config)
     results = {b: ilqr(problem, options=replace(options, backend=b)) for b in BACKENDS}
     statuses = {r.status for r in results.values()}
     assert len(statuses) == 1 and statuses.pop().converged, {b: r.status for b, r in results.items()}
     costs = np.array([r.cost for r in results.values()])
     assert costs.max() - costs.min() <= 1e-6 * costs.min(), costs
+    assert len({(r.info["init"], r.info["careful_start"]) for r in results.values()}) == 1
     best_lbfgs = min(lbfgs(problem, U) for _, U in initial_guesses(problem, "best"))
-    assert costs.max() <= 1.01 * best_lbfgs
-    # init best keeps the lower final cost of its starts
+    assert costs.max() <= 1.01 * best_lbfgs, (costs.max(), best_lbfgs)
+    # init best keeps the lowest final cost of its starts
     starts = results["numpy"].info["starts"]
     assert results["numpy"].cost == pytest.approx(min(s["cost"] for s in starts.values()))
+
+
+def test_the_careful_start_reaches_the_lbfgs_optimum_where_the_nominal_newton_step_is_cut():
+    sc = offset_scenario("unicycle3", 0.1, (-5.0, 5.0, 3.0))
+    problem, options = sc.problem, ilqr_options(sc.config)
+    optimum = lbfgs(problem, np.array(problem.ur))  # 622.58
+    nominal = ilqr(problem, options=replace(options, init="nominal"))
+    assert nominal.status.converged and nominal.cost > 1.05 * optimum, "the plain start: another optimum (665.26)"
+    best = ilqr(problem, options=options)
+    assert best.info["careful_start"].startswith("the nominal start's first step was cut")
+    assert best.info["starts"]["nominal"]["first_step"] < 1.0
+    assert best.info["init"] == CAREFUL and best.status.converged
+    assert best.cost == pytest.approx(optimum, rel=1e-6)
+    assert np.abs(cost_gradient(problem, best.plan_controls)).max() <= GRADIENT_SLACK * options.gradient_tolerance
+    # scaling the whole cost scales the careful mu: the same iterates, the same optimum
+    scaled = replace(problem, Q=10 * problem.Q, R=10 * problem.R, Qf=10 * problem.Qf)
+    assert careful_mu(scaled) == pytest.approx(10 * careful_mu(problem))
+    assert ilqr(scaled, options=options).cost == pytest.approx(10 * best.cost, rel=1e-6)
+
+
+def test_the_default_case_runs_no_careful_start():
+    sc = scenario()
+    result = ilqr(sc.problem, options=ilqr_options(sc.config))
+    assert result.info["careful_start"] is None and CAREFUL not in result.info["starts"]
+    assert all(s["first_step"] == 1.0 for s in result.info["starts"].values())
+
+
+def test_a_cancelled_start_runs_no_further_start():
+    sc = offset_scenario("unicycle3", 0.1, (-5.0, 5.0, 3.0))
+    seen = []
+
+    def cancel_in_the_careful_start(info):
+        seen.append(info.iteration)
+        return "stop" if len(seen) > 1 and info.iteration == 1 else None  # the second start's first iteration
+
+    result = ilqr(sc.problem, options=ilqr_options(sc.config), callback=cancel_in_the_careful_start)
+    assert result.status == Status.STOPPED
+    assert list(result.info["starts"]) == ["nominal", CAREFUL]
+    assert result.info["starts"][CAREFUL]["status"] == Status.STOPPED
 
 
 def test_init_best_keeps_the_lower_final_cost_not_the_lower_start():
@@ -124,8 +169,10 @@ def test_init_best_keeps_the_lower_final_cost_not_the_lower_start():
     from_nominal = ilqr(problem, options=replace(options, init="nominal"))
     best = ilqr(problem, options=options)
     assert from_nominal.cost < 0.9 * from_lqr.cost, "the cheaper start ends in the worse optimum"
-    assert best.cost == pytest.approx(from_nominal.cost, rel=1e-12) and best.info["init"] == "nominal"
-    assert set(best.info["starts"]) == {"lqr", "nominal"}
+    assert best.cost <= from_nominal.cost * (1 + 1e-12)
+    assert {"lqr", "nominal"} <= set(best.info["starts"])
+    assert best.info["starts"]["nominal"]["cost"] == pytest.approx(from_nominal.cost, rel=1e-12)
+    assert best.cost == pytest.approx(min(s["cost"] for s in best.info["starts"].values()), rel=1e-6)
     assert best.cost <= 1.01 * lbfgs(problem, np.array(problem.ur))
 
 
