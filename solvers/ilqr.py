@@ -509,8 +509,8 @@ def ilqr(
     is `stalled`.
     `info` holds `init` (the start kept), `starts` (each start's final cost, status,
     iterations, first step size and seconds: `starts.StartOutcome`), `careful_start` (why the
-    careful start ran, or None), `gradient_norm` (`max |dJ/dU|` at the plan), `mu`, `reason` (why it stopped)
-    and, with DDP, `gauss_newton_steps` (accepted steps that were Gauss-Newton's).
+    careful start ran, or None), `gradient_norm` (`max |dJ/dU|` at the plan), `mu`, `reason`
+    (why it stopped) and, with DDP, `gauss_newton_steps` (accepted steps that were Gauss-Newton's).
     """
     begin = time.perf_counter()
     if U_init is None:
@@ -555,7 +555,7 @@ def ilqr(
         cost_history=run.history,
         solve_time_s=elapsed,
         info={
-            "init": run.start,
+            "init": tried.kept_start,
             "starts": {o.start: o.as_dict() for o in tried.outcomes},
             "careful_start": tried.careful,
             "gradient_norm": gradient_norm,
