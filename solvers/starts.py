@@ -144,18 +144,18 @@ def keep(runs: list[tuple[str, Run]]) -> tuple[str, Run]:
 def solve_from_starts(
     problem: TrackingProblem,
     starts: list[tuple[str, np.ndarray]],
-    options,
+    options: Any,
     optimize: Optimize,
     callback: Callable | None = None,
     careful: bool = False,
 ) -> Starts:
-    """Optimize from each of `starts` (`(name, U: (N-1, m))`) and keep the lowest final cost (`keep`); with
-    `careful` (`init: best`) add the careful start where `careful_reason` says so (module doc).
-    A cancelled run (`Status.STOPPED`) ends the loop."""
+    """Optimize from each of `starts` (`(name, U: (N-1, m))`) with `options` (ilqr's `ILQROptions`)
+    and keep the lowest final cost (`keep`); with `careful` (`init: best`) add the careful start
+    where `careful_reason` says so (module doc). A cancelled run (`Status.STOPPED`) ends the loop."""
     runs: list[tuple[str, Run]] = []
     outcomes: list[StartOutcome] = []
 
-    def run(name: str, U: np.ndarray, opts) -> bool:
+    def run(name: str, U: np.ndarray, opts: Any) -> bool:
         steps: list[float] = []
 
         def record(info):
