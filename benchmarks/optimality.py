@@ -19,11 +19,19 @@ IPOPT's in the same run; the numba kernels are compiled before the first case.
     pip install -e '.[fast,bench]' && python benchmarks/optimality.py
         [--groups shapes offsets dense dense_offsets track]
         [--track ../shared/tracks/f1tenth_Silverstone_centerline.csv] [--lbfgs-max-knots 2000]
+
+The rule's cost: `--baseline DIR` (another checkout, e.g. `git archive main | tar -x -C DIR`) times
+`ilqr()` on the default config and on the large offset in fresh processes of this checkout and
+of DIR, interleaved (`--rounds` of `--solves`; medians per process, then the median of rounds):
+
+    python benchmarks/optimality.py --baseline /tmp/main [--rounds 4] [--solves 40]
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
+import subprocess
 import sys
 import time
 from dataclasses import replace
@@ -99,12 +107,57 @@ def measure(settings: dict, lbfgs_max_knots: int) -> dict:
     return row
 
 
+TIMING = """
+import statistics, sys, time
+sys.path.insert(0, sys.argv[1])
+from app.config import Config
+from app.session import build_scenario, ilqr_options
+from solvers import fast, ilqr
+if fast.AVAILABLE:
+    fast.preload()
+for settings in ({}, {"model": "unicycle3", **LARGE}):
+    sc = build_scenario(Config().replace(settings))
+    options = ilqr_options(sc.config)
+    ilqr(sc.problem, options=options)
+    times = []
+    for _ in range(int(sys.argv[2])):
+        begin = time.perf_counter()
+        result = ilqr(sc.problem, options=options)
+        times.append(time.perf_counter() - begin)
+    print(statistics.median(times), result.cost, " + ".join(result.info["starts"]))
+"""
+
+
+def overhead(baseline: Path, rounds: int, solves: int) -> None:
+    """The default case and the large offset, this checkout against `baseline` (see the module doc)."""
+    labels = ("default (diffdrive7, bell, N=100)", "unicycle3, offset (-5, 5, 3)")
+    runs: dict[Path, list[list[str]]] = {ROOT: [], baseline: []}
+    for _ in range(rounds):
+        for root in runs:
+            script = f"LARGE = {LARGE!r}\n" + TIMING
+            out = subprocess.run([sys.executable, "-c", script, str(root), str(solves)], capture_output=True, text=True)
+            runs[root].append([line.split(maxsplit=2) for line in out.stdout.splitlines()] or sys.exit(out.stderr))
+    print("| case | checkout | median ms | x baseline | J | starts |\n|---|---|---:|---:|---:|---|")
+    for i, label in enumerate(labels):
+        base = statistics.median(float(r[i][0]) for r in runs[baseline])
+        for root, rows in runs.items():
+            ms = statistics.median(float(r[i][0]) for r in rows)
+            J, starts = rows[-1][i][1], rows[-1][i][2]
+            print(f"| {label} | {root} | {1e3 * ms:.2f} | {ms / base:.2f} | {float(J):.6f} | {starts} |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--groups", nargs="+", default=["shapes", "offsets", "dense", "dense_offsets", "track"])
     parser.add_argument("--track", type=Path, default=TRACK)
     parser.add_argument("--lbfgs-max-knots", type=int, default=2000)
+    parser.add_argument("--baseline", type=Path, help="time the rule against this checkout instead")
+    parser.add_argument("--rounds", type=int, default=4)
+    parser.add_argument("--solves", type=int, default=40)
     args = parser.parse_args()
+    if args.baseline is not None:
+        overhead(args.baseline.resolve(), args.rounds, args.solves)
+        return
     try:
         import casadi  # noqa: F401
     except ImportError:
