@@ -91,7 +91,7 @@ def test_ddp_reaches_the_lbfgs_optimum_on_the_long_coarse_unicycle_path():
 
 
 # items 4 and 5: one config, one answer on every backend, within 1% of the best L-BFGS-B optimum
-PI = 3.14159
+PI = 3.14159  # (-5, -5, -PI): the CLI-vs-dashboard case; (-5, 5, 3): the nominal start's worse optimum
 LARGE_OFFSETS = [(-5.0, -5.0, -PI), (-5.0, 5.0, 3.0), (5.0, -5.0, PI), (5.0, 5.0, -3.0), (0.3, -5.0, 2.0),
                  (5.0, 0.0, PI), (-5.0, 3.0, -2.0), (0.0, 5.0, 1.5)]  # fmt: skip
 GRID = [(model, dt, offset) for model in ("unicycle3", "diffdrive7") for dt in (0.1, 0.05) for offset in LARGE_OFFSETS]
