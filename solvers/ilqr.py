@@ -26,10 +26,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from .backends import Backend, BackendChoice, Expansion
-from .lqr import LQRUndefinedError, per_waypoint_lqr, tvlqr
 from .problem import GRADIENT_SLACK, Plant, Status, TrackingProblem
-from .results import AffineLaw, ControllerResult, ILQRStats, Signal, SolverStats, StartOutcome
-from .sim import DEFAULT_CHOICE, evaluate_controller, rollout
+from .results import AffineLaw, ControllerResult, ILQRStats, Signal, SolverStats
+from .sim import evaluate_controller, rollout
+from .starts import INITS, initial_guesses, solve_from_starts  # noqa: F401 (INITS: the choices, for app.params)
 
 LINE_SEARCHES = ("backtracking", "best")
 
@@ -41,9 +41,9 @@ class ILQROptions:
     `tolerance`: stop when the relative cost change of an accepted step is below it and
     `max |dJ/dU|` is within `GRADIENT_SLACK` times `gradient_tolerance`.
     `gradient_tolerance`: stop when `max |dJ/dU|` is below it. `ddp`: add the second-order
-    dynamics terms. `init`: `"best"` (solve from nominal and from LQR, keep the lower final
-    cost), `"nominal"` (`U = ur`) or `"lqr"` (the LQR closed-loop controls); a given `U_init`
-    overrides it. The line search
+    dynamics terms. `init`: `"best"` (solve from nominal and from LQR, and the careful start
+    where `solvers.starts` calls for it; keep the lowest final cost), `"nominal"` (`U = ur`)
+    or `"lqr"` (the LQR closed-loop controls); a given `U_init` overrides it. The line search
     accepts a step size whose actual reduction is at least `armijo` times the expected one:
     the largest such (`"backtracking"`), or the one that reduces the cost most (`"best"`).
     `backend`: where the recursions, rollouts and closed loops run, a `BackendChoice` (a name is
@@ -95,39 +95,9 @@ class IterationInfo:
 Callback = Callable[[IterationInfo], Signal | None]
 """Returning `Signal.STOP` ends the solve with the best iterate so far; None goes on."""
 
-INITS = ("best", "nominal", "lqr")
 ROUNDOFF = 10 * np.finfo(float).eps  # relative cost changes below this cannot be measured
 
 
-def initial_guesses(
-    problem: TrackingProblem,
-    init: str,
-    lqr: ControllerResult | None = None,
-    backend: Backend | BackendChoice = DEFAULT_CHOICE,
-) -> list[tuple[str, np.ndarray]]:
-    """The starts `(name, controls (N-1, m))` for `init`: `"nominal"` (`U = ur`), `"lqr"` (the
-    closed-loop controls of `lqr`, computed with the per-waypoint LQR, or TVLQR where that is
-    undefined, when not given) or `"best"`: both (one where they coincide, or where the LQR
-    closed loop diverged), lower cost first. Closed loops and rollouts run on `backend`.
-    """
-    if init not in INITS:
-        raise ValueError(f"ilqr.init: unknown initial guess {init!r}; allowed: {', '.join(INITS)}")
-    nominal = np.array(problem.ur)
-    if init == "nominal":
-        return [("nominal", nominal)]
-    if lqr is None:
-        try:
-            lqr = per_waypoint_lqr(problem, backend=backend)
-        except LQRUndefinedError:
-            lqr = tvlqr(problem, backend=backend)
-    from_lqr = ("lqr", np.array(lqr.controls))
-    if init == "lqr":
-        return [from_lqr]
-    if lqr.status == Status.DIVERGED or np.array_equal(from_lqr[1], nominal) or not np.all(np.isfinite(from_lqr[1])):
-        return [("nominal", nominal)]  # a diverged closed loop is round-off: no start for one answer per config
-    if lqr.cost <= problem.cost(rollout(problem, nominal, backend=backend), nominal):
-        return [from_lqr, ("nominal", nominal)]
-    return [("nominal", nominal), from_lqr]
 
 
 def _gradient_norm(gradient: np.ndarray, U: np.ndarray, limits: np.ndarray | None) -> float:
@@ -260,8 +230,8 @@ def ilqr(
     plant: Plant | None = None,
 ) -> ControllerResult:
     """Optimize the controls from `U_init: (N-1, m)` (or `options.init`; `"best"` runs from both
-    starts and keeps the lower final cost), then close the loop of the optimal plan with the
-    TVLQR gains along it on the plant.
+    starts, and the careful start where `solvers.starts` calls for it, and keeps the lowest final
+    cost), then close the loop of the optimal plan with the TVLQR gains along it on the plant.
 
     The gains are those of the Gauss-Newton (TVLQR) recursion without the control limits,
     also on controls the plan holds at a bound: the plant saturates what is applied, and a
@@ -272,11 +242,12 @@ def ilqr(
     cost change below `tolerance` ends the solve only once the gradient is within
     `GRADIENT_SLACK` times `gradient_tolerance` (else the iterations go on); a solve that
     cannot decrease J any more with a larger gradient is `stalled`. `stats.ilqr` (`ILQRStats`)
-    holds the start kept, every start's outcome, the gradient norm at the plan, `mu`, the
-    backend and the counters. Everything (rollouts, the closed loop on the model) runs on the
-    backend `options.backend` selects; an explicit backend that cannot serve the request is a
-    `ValueError` naming `ilqr.backend` (unless the choice is not strict: then `backend_fallback`
-    says what ran instead).
+    holds the start kept, every start's outcome (cost, status, iterations, first step size,
+    seconds), why the careful start ran (`careful_start`, None: it did not), the gradient norm
+    at the plan, `mu`, the backend and the counters. Everything (rollouts, the closed loop on the
+    model) runs on the backend `options.backend` selects; an explicit backend that cannot serve
+    the request is a `ValueError` naming `ilqr.backend` (unless the choice is not strict: then
+    `backend_fallback` says what ran instead).
     """
     begin = time.perf_counter()
     limits = None if options.control_limits is None else np.asarray(options.control_limits, dtype=float)
@@ -288,17 +259,17 @@ def ilqr(
         if U.shape != problem.ur.shape or not np.all(np.isfinite(U)):
             raise ValueError(f"U_init: expected finite values of shape {problem.ur.shape}, got {U.shape}")
         starts = [("given", U)]
-    runs: list[_Run] = []
-    for name, U in starts:
-        if limits is not None:
-            U = np.clip(U, -limits, limits)  # start feasible
-        runs.append(_optimize(problem, name, U, options, backend, limits, callback))
-        if runs[-1].status == Status.STOPPED:
-            break
-    run = min(runs, key=lambda r: r.cost)
+
+    def optimize(name: str, U: np.ndarray, opts: ILQROptions, record: Callback | None) -> _Run:
+        U = U if limits is None else np.clip(U, -limits, limits)  # start feasible
+        return _optimize(problem, name, U, opts, backend, limits, record)
+
+    careful = U_init is None and options.init == "best"
+    tried = solve_from_starts(problem, starts, options, optimize, callback, careful)
+    run = tried.kept
     status, reason = run.status, run.reason
-    if runs[-1].status == Status.STOPPED:
-        status, reason = Status.STOPPED, runs[-1].reason
+    if tried.stopped:
+        status, reason = Status.STOPPED, "stopped by callback"
     X, U = run.X, run.U
     # Feedback for the final plan: the Gauss-Newton (TVLQR) gains along it, unclamped (see above).
     feedback = backend if limits is None else type(backend)(None)  # the same backend, without the box
@@ -309,13 +280,14 @@ def ilqr(
     gains = final.K if final is not None else np.zeros((U.shape[0], U.shape[1], X.shape[1]))
     elapsed = time.perf_counter() - begin
     facts = ILQRStats(
-        init=run.start,
-        starts=tuple(StartOutcome(r.start, r.cost, r.status, r.iterations) for r in runs),
+        init=tried.kept_start,
+        starts=tried.outcomes,
         gradient_norm=gradient_norm,
         mu=run.mu,
         ddp=options.ddp,
         backend=backend.name,
         backend_fallback=backend.fallback,
+        careful_start=tried.careful,
         gauss_newton_retries=run.retries,
         gauss_newton_steps=run.gauss_newton_steps,
         sequential_rollouts=backend.sequential_rollouts,

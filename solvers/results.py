@@ -64,12 +64,16 @@ class AffineLaw:
 
 @dataclass(frozen=True)
 class StartOutcome:
-    """How the optimization from one start ended."""
+    """How the optimization from one start ended: final `cost`, `status`, `iterations`, the size
+    of its first step (`first_step`: 1 the full step, 0 rejected or none) and its time
+    (`seconds`: s)."""
 
-    start: str  # "nominal", "lqr" or "given"
+    start: str  # "nominal", "lqr", "nominal (careful)" or "given"
     cost: float
     status: Status
     iterations: int
+    first_step: float = 1.0
+    seconds: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -88,6 +92,7 @@ class ILQRStats:
     ddp: bool
     backend: str
     backend_fallback: str | None = None
+    careful_start: str | None = None  # why `init: best` ran the careful start (`solvers.starts`); None: it did not
     gauss_newton_retries: int = 0
     gauss_newton_steps: int = 0
     sequential_rollouts: int = 0
