@@ -96,9 +96,10 @@ def measure(settings: dict, lbfgs_max_knots: int) -> dict:
     for init in ("nominal", "lqr"):
         row[init] = ilqr(problem, options=replace(options, init=init)).cost
     best, row["t_best"] = timed(lambda: ilqr(problem, options=options))
-    row["best"], row["kept"], row["careful"] = best.cost, best.info["init"], best.info["careful_start"]
+    facts = best.stats.ilqr
+    row["best"], row["kept"], row["careful"] = best.cost, facts.init, facts.careful_start
     row["status"] = best.status.value
-    row["t_careful"] = best.info["starts"].get(CAREFUL, {}).get("seconds", 0.0)
+    row["t_careful"] = sum(s.seconds for s in facts.starts if s.start == CAREFUL)
     row["lbfgs"] = {}
     if problem.N <= lbfgs_max_knots:
         for name, U in initial_guesses(problem, "best"):
@@ -124,7 +125,11 @@ for settings in ({}, {"model": "unicycle3", **LARGE}):
         begin = time.perf_counter()
         result = ilqr(sc.problem, options=options)
         times.append(time.perf_counter() - begin)
-    print(statistics.median(times), result.cost, " + ".join(result.info["starts"]))
+    if hasattr(result, "stats"):  # this checkout
+        names = [s.start for s in result.stats.ilqr.starts]
+    else:  # a baseline from before the typed stats
+        names = list(result.info["starts"])
+    print(statistics.median(times), result.cost, " + ".join(names))
 """
 
 
