@@ -2,14 +2,25 @@
 
 Choose the objective (one metric, or two for a Pareto front), its statistic over the K seeds,
 the controller, an optional constraint and the budget; Run shows progress and the objective per
-trial with the best so far, Cancel keeps the best found; the table gives the training and
-held-out values of the starting and the tuned weights; Apply puts the chosen trial's weights on
-the sliders as one undoable change. Tuning runs in this process (one worker thread): the
-dashboard stays responsive, and `tracktune tune --jobs / --scheduler` is there for big budgets.
+trial with the best so far (two objectives: every trial in the objectives' plane with the
+Pareto front), Cancel keeps the best found; the table gives the training and held-out values of
+the starting and the tuned weights. Clicking a point of either chart previews that trial (its
+objectives and weights; the dropdown picks among the best ones too); Apply puts the previewed
+trial's weights on the sliders as one undoable change.
+
+Clicks on a chart: viser 1.1's uPlot charts send no events, so a page script (installed through
+an `add_html` element like the settings panel's, `PICK_JS`) finds the uPlot instance viser
+registers for the chart, hit-tests the click against the plotted trial points (nearest within
+`PICK_RADIUS_PX`) and sends the point's index and values through a hidden text handle; the
+server previews the trial only when those values are the ones it plotted at that index.
+
+Tuning runs in this process (one worker thread): the dashboard stays responsive, and
+`tracktune tune --jobs / --scheduler` is there for big budgets.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import threading
@@ -20,12 +31,41 @@ import viser
 
 from .config import Config, ConfigError
 from .controllers import BY_KEY
+from .panel import script_html
 from .results import metric
-from .tune import STATS, Constraint, TuneResult, TuneSpec, metric_names, run_tuning, tuned_config
+from .tune import STATS, Constraint, Trial, TuneResult, TuneSpec, metric_names, run_tuning, tuned_config
 
 log = logging.getLogger(__name__)
 NONE = "(none)"
 SAMPLER_FOR = {1: "cmaes", 2: "tpe"}  # CMA-ES for one objective (measured best here); TPE for a front
+PICK_RADIUS_PX = 12
+CHART_PADDING = (14, 24, 0, 0)  # [top, right, bottom, left] px: room for the top tick label (viser's default top is 0)
+
+PICK_JS = """
+(function () {
+  var CHARTS = %(charts)s, CHANNEL = %(channel)s, RADIUS = %(radius)s;
+  if (window.__ttPick) { window.__ttPick.charts = CHARTS; window.__ttPick.channel = CHANNEL; return; }
+  var st = window.__ttPick = { charts: CHARTS, channel: CHANNEL, n: 0 };
+  window.addEventListener('click', function (ev) {
+    var reg = (window.__viserTestpoints || {}).uplots || {};
+    st.charts.forEach(function (id) {
+      var u = reg[id] && reg[id].chart;
+      if (!u || !u.over || !u.over.contains(ev.target)) return;
+      var r = u.over.getBoundingClientRect(), px = ev.clientX - r.left, py = ev.clientY - r.top;
+      var xs = u.data[0], ys = u.data[1], best = -1, bestD = RADIUS * RADIUS;
+      for (var i = 0; i < xs.length; i++) {
+        var dx = u.valToPos(xs[i], 'x') - px, dy = u.valToPos(ys[i], u.series[1].scale || 'y') - py;
+        if (dx * dx + dy * dy <= bestD) { bestD = dx * dx + dy * dy; best = i; }
+      }
+      var m = window.__viserMutable;
+      if (best < 0 || !m || !m.sendMessage) return;
+      st.n += 1;
+      m.sendMessage({ type: 'GuiUpdateMessage', uuid: st.channel, updates: { value: JSON.stringify(
+        { chart: id, index: best, x: xs[best], y: ys[best], n: st.n }) } });
+    });
+  }, true);
+})();
+"""
 
 
 class TunePanel:
@@ -71,11 +111,32 @@ class TunePanel:
                 {"label": "objective", "stroke": "#999999", "width": 0, "points": {"show": True, "size": 6}},
                 {"label": "best so far", "stroke": "#e6550d", "width": 2, "points": {"show": False}},
             ),
-            title="objective per trial",
+            title="objective per trial (click a point to preview it)",
             scales={"x": {"time": False}},
             axes=({"label": "trial"}, {"label": "objective", "size": 60}),
             aspect=1.4,
+            padding=CHART_PADDING,
         )
+        self.front_chart = gui.add_uplot(
+            (np.array([0.0, 1.0]), np.zeros(2), np.zeros(2)),
+            (
+                {"label": "1st objective"},
+                {"label": "trial", "stroke": "#999999", "width": 0, "points": {"show": True, "size": 6}},
+                {"label": "Pareto front", "stroke": "#e6550d", "width": 2, "points": {"show": False}},
+            ),
+            title="trials and Pareto front (click a point to preview it)",
+            scales={"x": {"time": False}},
+            axes=({"label": "1st objective"}, {"label": "2nd objective", "size": 60}),
+            aspect=1.4,
+            padding=CHART_PADDING,
+            visible=False,
+        )
+        # the trials plotted at each index of each chart's data (what a click on a point means)
+        self._plotted: dict[str, tuple[list, tuple[np.ndarray, ...]]] = {}
+        self.pick_channel = gui.add_text("chart pick channel", "", visible=False)
+        charts = json.dumps([self.chart._impl.uuid, self.front_chart._impl.uuid])
+        js = PICK_JS % {"charts": charts, "channel": json.dumps(self.pick_channel._impl.uuid), "radius": PICK_RADIUS_PX}
+        self.pick_script = gui.add_html(script_html(js))
         self.table = gui.add_markdown("")
         self.pick = gui.add_dropdown("trial to apply", (NONE,), initial_value=NONE)
         self.preview = gui.add_markdown("")
@@ -83,6 +144,7 @@ class TunePanel:
         self.run.on_click(lambda _: self.start())
         self.cancel.on_click(lambda _: self._cancel.set())
         self.pick.on_update(lambda _: self._show_pick())
+        self.pick_channel.on_update(lambda event: self.on_chart_click(event.target.value))
         self.apply.on_click(lambda _: self._apply_pick())
 
     # ---- running -----------------------------------------------------------------------------
@@ -115,6 +177,9 @@ class TunePanel:
             self.apply.disabled = True
             self.run.disabled, self.cancel.visible, self.progress.visible = True, True, True
             self.progress.value = 0.0
+            self.chart.visible, self.front_chart.visible = len(spec.objectives) == 1, len(spec.objectives) == 2
+            self._plotted = {}
+            self.preview.content = ""
             noisy = "" if _noisy(config) else " The plant is noise-free: every seed gives the same run."
             self.status.content = f"*tuning {len(spec.objectives)} objective(s), {spec.trials} trials…*{noisy}"
             self._thread = threading.Thread(
@@ -139,12 +204,50 @@ class TunePanel:
 
     def _on_progress(self, done: int, total: int, best, trials) -> None:
         self.progress.value = 100.0 * done / max(total, 1)
-        shown = [t for t in trials if t.values and t.feasible]  # failed or infeasible trials: not plotted
-        if shown:
-            values = np.array([t.values[0] for t in shown], dtype=float)
-            self.chart.data = (np.array([t.number for t in shown], dtype=float), values, np.minimum.accumulate(values))
+        self._plot(trials, len(trials[-1].values) if trials and trials[-1].values else 1)
         note = f", best {best.values[0]:.5g} (trial {best.number})" if best is not None and best.values else ""
         self.status.content = f"*trial {done} of {total}{note}*"
+
+    def _plot(self, trials: list[Trial], objectives: int) -> None:
+        """One objective: objective (N,) per trial number with the best so far. Two: every trial
+        at (1st, 2nd objective), sorted by the 1st, with the front as the lowest 2nd objective
+        reached at a 1st objective up to x. Failed or infeasible trials are not plotted."""
+        shown = [t for t in trials if t.values and t.feasible]
+        if not shown:
+            return
+        if objectives == 1:
+            chart, values = self.chart, np.array([t.values[0] for t in shown], dtype=float)
+            data = (np.array([t.number for t in shown], dtype=float), values, np.minimum.accumulate(values))
+        else:
+            chart, shown = self.front_chart, sorted(shown, key=lambda t: (t.values[0], t.values[1]))
+            second = np.array([t.values[1] for t in shown], dtype=float)
+            data = (np.array([t.values[0] for t in shown], dtype=float), second, np.minimum.accumulate(second))
+        self._plotted[chart._impl.uuid] = (shown, data)
+        chart.data = data
+
+    def on_chart_click(self, payload: str) -> None:
+        """A click on a chart's point, from the page script: `{"chart": uuid, "index": i, "x": .., "y": ..}`.
+        Previews that trial when the run is over and (x, y) is what the chart shows at i."""
+        try:
+            message = json.loads(payload)
+            shown, data = self._plotted[message["chart"]]
+            i, x, y = int(message["index"]), float(message["x"]), float(message["y"])
+        except (ValueError, KeyError, TypeError):
+            return
+        if self.result is None or not 0 <= i < len(shown) or (data[0][i], data[1][i]) != (x, y):
+            return  # a run in progress, or a click on data the chart no longer shows
+        self.select(shown[i].number)
+
+    def select(self, number: int) -> None:
+        """Preview trial `number` of the finished run and make it the one Apply applies."""
+        result = self.result
+        if result is None or not any(t.number == number for t in result.trials if t.feasible):
+            return
+        option = f"trial {number}"
+        if option not in self.pick.options:
+            self.pick.options = (*(f"trial {t.number}" for t in result.best), option)
+        self.pick.value = option
+        self._show_pick()
 
     def _finish(self, result: TuneResult | None, error: str | None) -> None:
         with self._lock:
@@ -161,9 +264,11 @@ class TunePanel:
                 f"(held out {result.heldout_seeds.start}..{result.heldout_seeds.stop - 1})"
             )
             self.table.content = result_markdown(result)
+            self._plot(result.trials, len(result.spec.objectives))
             options = tuple(f"trial {t.number}" for t in result.best) or (NONE,)
             self.pick.options = options
             self.pick.value = options[0]
+            self._show_pick()
             self.apply.disabled = not result.best
 
     def wait(self, timeout: float = 600.0) -> bool:
@@ -179,19 +284,19 @@ class TunePanel:
 
     # ---- applying ----------------------------------------------------------------------------
 
-    def _picked(self):
+    def _picked(self) -> Trial | None:
         result = self.result
         if result is None or not self.pick.value.startswith("trial "):
             return None
         number = int(self.pick.value.split()[1])
-        return next((t for t in result.best if t.number == number), None)
+        return next((t for t in result.trials if t.number == number and t.feasible), None)
 
     def _show_pick(self) -> None:
-        trial = self._picked()
-        if trial is not None:
-            self.preview.content = f"<small>trial {trial.number}: " + ", ".join(
-                f"{k.rsplit('.', 2)[-2]}.{k.rsplit('.', 1)[-1]} = {v:.4g}" for k, v in trial.params.items()
-            ) + "</small>"
+        trial, result = self._picked(), self.result
+        if trial is None or result is None:
+            self.preview.content = ""
+            return
+        self.preview.content = preview_markdown(result, trial)
 
     def _apply_pick(self) -> None:
         trial, result = self._picked(), self.result
@@ -204,6 +309,25 @@ def _noisy(config: Config) -> bool:
     from .session import plant_spec
 
     return plant_spec(config).noisy
+
+
+def preview_markdown(result: TuneResult, trial: Trial) -> str:
+    """What Apply would apply: the trial's objectives (train, and held-out where measured) and weights."""
+    spec = result.spec
+    front = len(result.best) > 1 and trial in result.best
+    where = "the best" if result.best == [trial] else "on the Pareto front" if front else "not the best"
+    held = result.heldout.get("tuned" if result.best == [trial] else f"trial {trial.number}", {})
+    lines = [
+        f"**Preview: trial {trial.number}** ({where}; *Apply tuned weights* applies it)",
+        "",
+        "| objective | train | held-out |",
+        "|---|---:|---:|",
+    ]
+    for o, v in zip(spec.objectives, trial.values, strict=True):
+        measured = f"{held[o]:.4g}" if o in held else "not measured"
+        lines.append(f"| {metric(o).title} {spec.stat} | {v:.4g} | {measured} |")
+    weights = ", ".join(f"{k.rsplit('.', 2)[-2]}.{k.rsplit('.', 1)[-1]} = {v:.4g}" for k, v in trial.params.items())
+    return "\n".join(lines) + f"\n\n<small>{weights}</small>"
 
 
 def result_markdown(result: TuneResult) -> str:

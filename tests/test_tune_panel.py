@@ -73,3 +73,54 @@ def test_auto_tune_cancel_keeps_the_best_so_far(noisy_dashboard):
     assert tune.wait(600)
     assert tune.result is not None and tune.result.cancelled and 3 <= len(tune.result.trials) < 400
     assert "cancelled, kept the best" in tune.status.content and not tune.apply.disabled
+
+
+def two_objective_run(dash, trials=8):
+    tune = dash.tune
+    tune.runs.value, tune.trials.value = 2, trials
+    tune.objective2.value = "control_effort"
+    tune.run.value = True
+    assert tune.wait(600) and tune.result is not None, tune.status.content
+    return tune.result
+
+
+def test_two_objectives_plot_every_trial_and_the_pareto_front(noisy_dashboard):
+    tune = noisy_dashboard.tune
+    result = two_objective_run(noisy_dashboard)
+    assert tune.front_chart.visible and not tune.chart.visible and len(result.best) >= 1
+    x, y, front = tune.front_chart.data
+    feasible = [t for t in result.trials if t.feasible]
+    assert sorted(zip(x, y, strict=True)) == sorted(tuple(t.values) for t in feasible) and np.all(np.diff(x) >= 0)
+    # the front line is the lowest 2nd objective reached at a 1st objective <= x: computed here independently
+    for xi, fi in zip(x, front, strict=True):
+        assert fi == min(t.values[1] for t in feasible if t.values[0] <= xi)
+    # the trials on that line, where it steps down, are exactly the result's Pareto front
+    on_line = {
+        (a, b) for i, (a, b) in enumerate(zip(x, y, strict=True)) if b == front[i] and (i == 0 or b < front[i - 1])
+    }
+    assert on_line == {tuple(t.values) for t in result.best}
+
+
+def test_a_click_on_a_chart_point_previews_that_trial_and_stale_clicks_are_ignored(noisy_dashboard):
+    import json
+
+    tune = noisy_dashboard.tune
+    result = two_objective_run(noisy_dashboard)
+    uuid = tune.front_chart._impl.uuid
+    x, y, _ = tune.front_chart.data
+    order = sorted((t for t in result.trials if t.feasible), key=lambda t: tuple(t.values))
+    i = len(order) - 1  # the trial with the largest 1st objective: not the preselected front trial unless alone
+    target = order[i]
+
+    def click(**message):
+        tune.on_chart_click(json.dumps({"chart": uuid, "index": i, "x": x[i], "y": y[i], "n": 1} | message))
+
+    before = tune.preview.content
+    click(x=x[i] + 1.0)  # values that are not the plotted point at this index: ignored
+    click(index=len(order))
+    tune.on_chart_click("not json")
+    assert tune.preview.content == before
+    click()
+    assert tune.pick.value == f"trial {target.number}"
+    assert f"Preview: trial {target.number}" in tune.preview.content
+    assert f"{target.values[0]:.4g}" in tune.preview.content and f"{target.values[1]:.4g}" in tune.preview.content
