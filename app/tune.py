@@ -44,12 +44,14 @@ from .params import PARAMS
 
 STATS = ("mean", "p95", "worst")
 CONTROLLERS = ("ilqr", "lqr", "mpc")
-SAMPLERS = ("cmaes", "tpe", "gp", "random")
+SAMPLERS = ("coordinate", "cmaes", "tpe", "gp", "random")
 PENALTY = 1e3
 LOG_FLOOR = 1e-4  # lower bound of a log-scale search where the table allows 0
 # CMA-ES, measured best of the variants tried here (benchmarks/tune_quality.py, README "Tuning"): separable
 # covariance, a small population, steps of 0.05 of the (log) box: the good weights lie in a narrow valley
 CMA_SIGMA0, CMA_POPSIZE = 0.05, 4
+# coordinate search: first steps of half a decade on a log-scale setting, 1/16 of the range on a linear one
+COORD_DECADES, COORD_FRACTION = 0.5, 1 / 16
 SCHEMA = "tracktune.tune/1"
 
 
@@ -86,7 +88,7 @@ class TuneSpec:
     constraints: tuple[Constraint, ...] = ()
     runs: int = 10
     trials: int = 40
-    sampler: str = "cmaes"
+    sampler: str = "coordinate"
     seed: int = 0
     batch: int = 4
 
@@ -189,8 +191,8 @@ def check_spec(spec: TuneSpec, metrics: tuple[str, ...]) -> None:
         errors.append(("--controller", f"{spec.controller!r} is not one of {', '.join(CONTROLLERS)}"))
     if spec.sampler not in SAMPLERS:
         errors.append(("--sampler", f"{spec.sampler!r} is not one of {', '.join(SAMPLERS)}"))
-    if len(spec.objectives) == 2 and spec.sampler == "cmaes":
-        errors.append(("--sampler", "cmaes is single-objective; use tpe, gp or random for a Pareto front"))
+    if len(spec.objectives) == 2 and spec.sampler in ("cmaes", "coordinate"):
+        errors.append(("--sampler", f"{spec.sampler} is single-objective; use tpe, gp or random for a Pareto front"))
     if not 1 <= spec.trials <= 100_000:
         errors.append(("--trials", f"{spec.trials} is out of range; allowed: [1, 100000]"))
     runs = PARAMS["montecarlo.runs"]
@@ -257,11 +259,133 @@ def _sampler(spec: TuneSpec, free: list[FreeParam], start: dict[str, float]):
                 seed=spec.seed,
                 warn_independent_sampling=False,
             )
+    if spec.sampler == "coordinate":  # every point is enqueued by `CoordinateSearch`: this sampler draws none
+        return optuna.samplers.RandomSampler(seed=spec.seed)
     if spec.sampler == "tpe":
         return optuna.samplers.TPESampler(seed=spec.seed, multivariate=True)
     if spec.sampler == "gp":
         return optuna.samplers.GPSampler(seed=spec.seed)
     return optuna.samplers.RandomSampler(seed=spec.seed)
+
+
+class CoordinateSearch:
+    """Coordinate search with a quadratic model, for the default single-objective search.
+
+    An iteration polls the centre +- h along each free setting (log10 of it on a log scale), fits
+    the parabola through each setting's three values (a central difference for the slope, one for
+    the curvature) and then tries the step to the minimum of every parabola at once, each setting
+    moved at most 2h (downhill 2h where the curvature is not positive). The best point seen
+    becomes the centre; an iteration that found nothing better halves h. It suits this objective:
+    with the same seeds every trial the objective is deterministic (finite differences mean
+    something), and the weights act mostly one at a time (their valleys are near the axes).
+    It is a finite-difference Newton step with a diagonal Hessian in a box trust region
+    (Conn, Scheinberg and Vicente 2009, "Introduction to derivative-free optimization", ch. 9-10).
+
+    Ask/tell in batches: `propose(n)` gives up to `n` new points (params; the model step comes
+    alone, after its polls), `tell(points, values)` takes the value told for each (`inf` for a
+    failed trial); tell the start first. `seed` orders the polls; the search is otherwise
+    deterministic. 2 * (number of free settings) + 1 trials an iteration."""
+
+    def __init__(self, free: list[FreeParam], start: dict[str, float], seed: int):
+        self.free = free
+        self.center = {f.key: self._coord(f, start[f.key]) for f in free}
+        self.value, self.started = math.inf, False
+        self.scale = 1.0  # h = scale * each setting's first step
+        self.order = [int(i) for i in np.random.default_rng(seed).permutation(len(free))]
+        self.seen: dict[tuple, float] = {}  # point -> value told, this iteration
+        self.polls: list[dict[str, float]] = []  # still to propose, this iteration
+        self.stepped = False  # the model step of this iteration was proposed
+
+    @staticmethod
+    def _coord(f: FreeParam, value: float) -> float:
+        return math.log10(value) if f.log else float(value)
+
+    @staticmethod
+    def _value(f: FreeParam, coord: float) -> float:
+        value = min(max(10.0**coord if f.log else coord, f.low), f.high)
+        return int(round(value)) if f.integer else value
+
+    def _h(self, f: FreeParam) -> float:
+        size = COORD_DECADES if f.log else COORD_FRACTION * (f.high - f.low)
+        return max(size * self.scale, 1.0) if f.integer else size * self.scale
+
+    def _point(self, moves: dict[str, float]) -> dict[str, float]:
+        return {f.key: self._value(f, self.center[f.key] + moves.get(f.key, 0.0)) for f in self.free}
+
+    @staticmethod
+    def _key(point: dict[str, float]) -> tuple:
+        return tuple(sorted(point.items()))
+
+    def _begin(self) -> None:
+        """A new iteration around the centre: its polls, the centre's value known."""
+        centre = self._point({})
+        self.seen = {self._key(centre): self.value}
+        self.polls, self.stepped = [], False
+        for i in self.order:
+            f = self.free[i]
+            for sign in (1, -1):
+                point = self._point({f.key: sign * self._h(f)})
+                if self._key(point) not in self.seen and point not in self.polls:
+                    self.polls.append(point)
+
+    def _model_step(self) -> dict[str, float]:
+        """The step to the minimum of each setting's parabola through its polls, at most 2h each."""
+        centre, moves = self._point({}), {}
+        for f in self.free:
+            h, f0 = self._h(f), self.value
+            sides = []
+            for sign in (1, -1):
+                point = self._point({f.key: sign * h})
+                d = self._coord(f, point[f.key]) - self.center[f.key]
+                value = self.seen.get(self._key(point), math.inf)
+                if point != centre and math.isfinite(value):
+                    sides.append((d, value))
+            if len(sides) == 2:
+                (b, fb), (a, fa) = sides  # b > 0 > a
+                slope_b, slope_a = (fb - f0) / b, (f0 - fa) / -a
+                curvature = 2 * (slope_b - slope_a) / (b - a)
+                slope = (slope_b * -a + slope_a * b) / (b - a)
+                move = -slope / curvature if curvature > 0 else -math.copysign(2 * h, slope)
+            elif len(sides) == 1:
+                move = 2 * sides[0][0] if sides[0][1] < f0 else 0.0
+            else:
+                move = 0.0
+            moves[f.key] = min(max(move, -2 * h), 2 * h)
+        return self._point(moves)
+
+    def propose(self, n: int) -> list[dict[str, float]]:
+        """The next points, up to `n`: this iteration's polls, then its model step alone."""
+        for _ in range(60):  # each pass either proposes or halves h (a model step onto a point already seen)
+            if not self.polls and self.stepped:
+                self._begin()
+            if self.polls:
+                points, self.polls = self.polls[:n], self.polls[n:]
+                return points
+            self.stepped = True
+            step = self._model_step()
+            if self._key(step) not in self.seen:
+                return [step]
+            self._end()
+        return [self._point({})]  # h has shrunk to nothing: the centre again
+
+    def _end(self) -> None:
+        best = min(self.seen.items(), key=lambda kv: kv[1])
+        if best[1] < self.value:
+            self.value, self.center = best[1], {f.key: self._coord(f, dict(best[0])[f.key]) for f in self.free}
+        else:
+            self.scale /= 2
+        self.polls, self.stepped = [], True
+
+    def tell(self, points: list[dict[str, float]], values: list[float]) -> None:
+        """The values told for `points` (lower is better)."""
+        if not self.started:  # the start
+            self.value, self.started = values[0], True
+            self._begin()
+            return
+        for point, value in zip(points, values, strict=True):
+            self.seen[self._key(point)] = value
+        if self.stepped and not self.polls:
+            self._end()
 
 
 def _distributions(free: list[FreeParam]) -> dict:
@@ -306,6 +430,7 @@ def run_tuning(
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = optuna.create_study(directions=["minimize"] * len(spec.objectives), sampler=_sampler(spec, free, start))
     study.enqueue_trial(start)
+    coord_search = CoordinateSearch(free, start, spec.seed) if spec.sampler == "coordinate" else None
     distributions = _distributions(free)
     trials: list[Trial] = []
 
@@ -317,7 +442,13 @@ def run_tuning(
 
     while len(trials) < spec.trials and not cancel.is_set():
         size = 1 if not trials else min(spec.batch, spec.trials - len(trials))  # the start alone: it fixes the space
+        if coord_search is not None and trials:  # the coordinate search chooses the points; Optuna records them
+            polls = coord_search.propose(size)
+            for point in polls:
+                study.enqueue_trial(point)
+            size = len(polls)
         asked = [study.ask(distributions) for _ in range(size)]
+        told_values = []
         pending = [submit(dict(config) | t.params, train) for t in asked]
         for asked_trial, future in zip(asked, pending, strict=True):
             trial = Trial(asked_trial.number, dict(asked_trial.params))
@@ -329,10 +460,14 @@ def run_tuning(
                 trial.values, told, trial.feasible = _judge(spec, trial.stats)
                 study.tell(asked_trial, told)
             else:
+                told = [math.inf]
                 study.tell(asked_trial, state=optuna.trial.TrialState.FAIL)
+            told_values.append(told[0])
             trials.append(trial)
             if progress is not None:
                 progress(len(trials), spec.trials, _best(trials, spec), trials)
+        if coord_search is not None:
+            coord_search.tell([t.params for t in asked], told_values)
     best = _best_set(trials, spec)
     held: dict[str, dict[str, float]] = {}
     checks = {"start": start, **{f"trial {t.number}": t.params for t in best}}

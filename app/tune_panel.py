@@ -37,7 +37,8 @@ from .tune import STATS, Constraint, Trial, TuneResult, TuneSpec, metric_names, 
 
 log = logging.getLogger(__name__)
 NONE = "(none)"
-SAMPLER_FOR = {1: "cmaes", 2: "tpe"}  # CMA-ES for one objective (measured best here); TPE for a front
+# the coordinate search for one objective (measured best here, README "Tuning"); TPE for a front
+SAMPLER_FOR = {1: TuneSpec.sampler, 2: "tpe"}
 PICK_RADIUS_PX = 12
 CHART_PADDING = (14, 24, 0, 0)  # [top, right, bottom, left] px: room for the top tick label (viser's default top is 0)
 

@@ -215,3 +215,60 @@ def test_ctrl_c_stops_and_keeps_the_best(tmp_path, jobs):
     prov = __import__("yaml").safe_load(out.read_text())["provenance"]
     assert prov["cancelled"] is True and 6 <= prov["trials"] < 2000
     assert "cancelled" in stdout
+
+
+def drive(search, f, evaluations: int, batch: int = 4) -> list[tuple[dict, float]]:
+    """Run a `CoordinateSearch` on `f(params) -> value` from its start; every (point, value)."""
+    start = {p.key: 10.0**0 for p in search.free}
+    seen = [(start, f(start))]
+    search.tell([start], [seen[0][1]])
+    while len(seen) < evaluations:
+        points = search.propose(batch)
+        values = [f(p) for p in points]
+        search.tell(points, values)
+        seen += list(zip(points, values, strict=True))
+    return seen
+
+
+def test_the_coordinate_search_steps_onto_the_minimum_of_a_quadratic_and_downhill_on_a_slope():
+    import math
+
+    from app.tune import CoordinateSearch, FreeParam
+
+    free = [FreeParam(f"cost.Q.{s}", 1e-4, 1e4, True, False) for s in ("x", "y", "theta", "v")]
+    target, curvature = {"cost.Q.x": 0.3, "cost.Q.y": -0.7, "cost.Q.theta": 0.9}, {"cost.Q.x": 1, "cost.Q.y": 5}
+
+    def f(p):  # a quadratic in log10 of three weights, a slope in the fourth (no curvature: 2h downhill)
+        return sum(curvature.get(k, 2) * (math.log10(p[k]) - t) ** 2 for k, t in target.items()) + 0.2 * math.log10(
+            p["cost.Q.v"]
+        )
+
+    seen = drive(CoordinateSearch(free, {p.key: 1.0 for p in free}, seed=3), f, 2 * len(free) + 2)
+    polls, step = seen[1 : 2 * len(free) + 1], seen[2 * len(free) + 1][0]
+    assert sorted(round(abs(math.log10(v)), 12) for p, _ in polls for v in p.values() if v != 1.0) == [0.5] * 8
+    for key, t in target.items():  # the parabola through three exact values has its minimum at the target
+        assert math.log10(step[key]) == pytest.approx(t, abs=1e-9)
+    assert math.log10(step["cost.Q.v"]) == pytest.approx(-1.0, abs=1e-12)  # 2h = 1 decade down the slope
+
+
+def test_the_coordinate_search_halves_its_step_when_an_iteration_finds_nothing_better():
+    import math
+
+    from app.tune import CoordinateSearch, FreeParam
+
+    free = [FreeParam(f"cost.R.{s}", 1e-4, 1e3, True, False) for s in ("v", "omega")]
+    search = CoordinateSearch(free, {p.key: 1.0 for p in free}, seed=0)
+    seen = drive(search, lambda p: sum(math.log10(v) ** 2 for v in p.values()), 1 + 4 + 4, batch=2)
+    assert all(v >= seen[0][1] for _, v in seen)
+    first, second = seen[1:5], seen[5:9]  # the model step lands on the centre: not evaluated, the step halves
+    assert {round(abs(math.log10(v)), 12) for p, _ in first for v in p.values() if v != 1.0} == {0.5}
+    assert {round(abs(math.log10(v)), 12) for p, _ in second for v in p.values() if v != 1.0} == {0.25}
+    assert search.scale == 0.5
+
+
+def test_the_default_search_is_the_coordinate_search_and_improves_on_the_start(tuned):
+    assert tuned.sampler == "coordinate" == TuneSpec().sampler
+    start = tuned.trials[0]
+    assert tuned.best[0].values[0] < start.values[0], "nine trials of three weights find a better point"
+    moved = [{k for k in t.params if t.params[k] != start.params[k]} for t in tuned.trials[1:7]]
+    assert all(len(m) == 1 for m in moved), "an iteration polls one weight at a time"

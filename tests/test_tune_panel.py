@@ -6,6 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from test_browser import browser_page  # noqa: F401  (the module's real headless Chromium on a dashboard)
+
 pytest.importorskip("optuna")
 
 NOISY = {"plant.kind": "continuous", "plant.process_noise.x": 0.01, "plant.process_noise.y": 0.01, "dt": 0.2}
@@ -124,3 +126,56 @@ def test_a_click_on_a_chart_point_previews_that_trial_and_stale_clicks_are_ignor
     assert tune.pick.value == f"trial {target.number}"
     assert f"Preview: trial {target.number}" in tune.preview.content
     assert f"{target.values[0]:.4g}" in tune.preview.content and f"{target.values[1]:.4g}" in tune.preview.content
+
+
+POINT_JS = """([uuid, i]) => {
+  const u = window.__viserTestpoints.uplots[uuid].chart;
+  u.over.scrollIntoView({block: 'center'});
+  const r = u.over.getBoundingClientRect();
+  return [r.left + u.valToPos(u.data[0][i], 'x'), r.top + u.valToPos(u.data[1][i], 'y'), u.data[0][i], u.data[1][i]];
+}"""
+
+
+def test_clicking_a_pareto_point_in_the_browser_previews_it_then_apply_and_undo(browser_page):  # noqa: F811
+    from conftest import wait_until
+    from test_browser import close_toasts
+
+    dash, page = browser_page
+    tune = dash.tune
+    page.get_by_role("tab", name="Auto-tune", exact=True).click()
+    tune.runs.value, tune.trials.value = 2, 8
+    tune.objective2.value = "control_effort"
+    before = dash.config
+    page.get_by_role("button", name="Run auto-tune").click()
+    wait_until(lambda: "Auto-tune done" in tune.status.content, timeout=300, message="the tuning to finish")
+    result = tune.result
+    uuid = tune.front_chart._impl.uuid
+    x, y, _ = tune.front_chart.data
+    wait_until(
+        lambda: page.evaluate(f"() => window.__viserTestpoints?.uplots?.['{uuid}']?.chart.data[0].length") == len(x),
+        message="the front chart in the page",
+    )
+    close_toasts(page)
+    # a front trial other than the one previewed first (or, with a front of one, any other trial)
+    plotted = sorted((t for t in result.trials if t.feasible), key=lambda t: tuple(t.values))
+    others = [t for t in result.best if f"trial {t.number}" != tune.pick.value] or [
+        t for t in plotted if f"trial {t.number}" != tune.pick.value
+    ]
+    target = others[-1]
+    i = plotted.index(target)
+    assert (x[i], y[i]) == tuple(target.values)
+    cx, cy, px, py = page.evaluate(POINT_JS, [uuid, i])
+    assert (px, py) == tuple(target.values), "the page plots what the server sent"
+    page.mouse.click(cx, cy)
+    wait_until(lambda: tune.pick.value == f"trial {target.number}", message="the click to pick the trial")
+    page.get_by_text(f"Preview: trial {target.number}").first.wait_for()
+    assert f"{target.values[0]:.4g}" in tune.preview.content and f"{target.values[1]:.4g}" in tune.preview.content
+    assert dash.config == before, "a preview changes nothing"
+    page.get_by_role("button", name="Apply tuned weights").click()
+    wait_until(lambda: all(dash.config[k] == v for k, v in target.params.items()), message="the clicked trial")
+    for k, v in target.params.items():
+        assert float(dash.controls[k].main.value) == pytest.approx(v, rel=1e-3)
+    if dash.config != before:
+        assert dash.wait_idle(120), "the applied trial's solve"
+        page.get_by_role("button", name="Undo").click()
+        wait_until(lambda: dash.config == before, timeout=60, message="undo of the applied trial")
