@@ -100,7 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tune.add_argument("--runs", type=int, default=10, help="K closed loops per trial, seeds plant.seed .. +K-1")
     tune.add_argument("--trials", type=int, default=40, help="trials (default 40)")
-    tune.add_argument("--sampler", default="cmaes", help="cmaes, tpe, gp or random (default cmaes)")
+    tune.add_argument(
+        "--sampler", default=None, help="coordinate, cmaes, tpe, gp or random (default: coordinate for one objective)"
+    )
     tune.add_argument("--batch", type=int, default=4, help="trials asked and evaluated together (default 4)")
     tune.add_argument("--seed", type=int, default=0, help="seed of the search (default 0)")
     _add_pool_arguments(tune, "trials")
@@ -337,7 +339,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
         constraints=tuple(parse_constraint(c, metrics) for c in args.constraint),
         runs=args.runs,
         trials=args.trials,
-        sampler=args.sampler,
+        sampler=args.sampler or TuneSpec.sampler,
         seed=args.seed,
         batch=args.batch,
     )
