@@ -273,18 +273,19 @@ class CoordinateSearch:
 
     An iteration polls the centre +- h along each free setting (log10 of it on a log scale), fits
     the parabola through each setting's three values (a central difference for the slope, one for
-    the curvature) and then tries the step to the minimum of every parabola at once, each setting
-    moved at most 2h (downhill 2h where the curvature is not positive). The best point seen
+    the curvature) and then tries half and all of the step to the minimum of every parabola at
+    once, each setting moved at most 2h (downhill 2h where the curvature is not positive; half
+    first: the weights interact, so the sum of their own minima can overshoot). The best point seen
     becomes the centre; an iteration that found nothing better halves h. It suits this objective:
     with the same seeds every trial the objective is deterministic (finite differences mean
     something), and the weights act mostly one at a time (their valleys are near the axes).
     It is a finite-difference Newton step with a diagonal Hessian in a box trust region
     (Conn, Scheinberg and Vicente 2009, "Introduction to derivative-free optimization", ch. 9-10).
 
-    Ask/tell in batches: `propose(n)` gives up to `n` new points (params; the model step comes
-    alone, after its polls), `tell(points, values)` takes the value told for each (`inf` for a
-    failed trial); tell the start first. `seed` orders the polls; the search is otherwise
-    deterministic. 2 * (number of free settings) + 1 trials an iteration."""
+    Ask/tell in batches: `propose(n)` gives up to `n` new points (params; the model steps come
+    after all of their polls were told), `tell(points, values)` takes the value told for each
+    (`inf` for a failed trial); tell the start first. `seed` orders the polls; the search is
+    otherwise deterministic. 2 * (number of free settings) + 2 trials an iteration."""
 
     def __init__(self, free: list[FreeParam], start: dict[str, float], seed: int):
         self.free = free
@@ -294,7 +295,7 @@ class CoordinateSearch:
         self.order = [int(i) for i in np.random.default_rng(seed).permutation(len(free))]
         self.seen: dict[tuple, float] = {}  # point -> value told, this iteration
         self.polls: list[dict[str, float]] = []  # still to propose, this iteration
-        self.stepped = False  # the model step of this iteration was proposed
+        self.stepped = False  # the model steps of this iteration were proposed
 
     @staticmethod
     def _coord(f: FreeParam, value: float) -> float:
@@ -328,8 +329,9 @@ class CoordinateSearch:
                 if self._key(point) not in self.seen and point not in self.polls:
                     self.polls.append(point)
 
-    def _model_step(self) -> dict[str, float]:
-        """The step to the minimum of each setting's parabola through its polls, at most 2h each."""
+    def _model_steps(self) -> list[dict[str, float]]:
+        """Half, then all of the step to the minimum of each setting's parabola through its polls
+        (at most 2h each): the weights interact, so the sum of their own minima can overshoot."""
         centre, moves = self._point({}), {}
         for f in self.free:
             h, f0 = self._h(f), self.value
@@ -351,21 +353,21 @@ class CoordinateSearch:
             else:
                 move = 0.0
             moves[f.key] = min(max(move, -2 * h), 2 * h)
-        return self._point(moves)
+        half, full = self._point({k: m / 2 for k, m in moves.items()}), self._point(moves)
+        return [half] if half == full else [half, full]
 
     def propose(self, n: int) -> list[dict[str, float]]:
-        """The next points, up to `n`: this iteration's polls, then its model step alone."""
-        for _ in range(60):  # each pass either proposes or halves h (a model step onto a point already seen)
+        """The next points, up to `n`: this iteration's polls, then its two model steps."""
+        for _ in range(60):  # each pass either proposes or halves h (model steps onto points already seen)
             if not self.polls and self.stepped:
                 self._begin()
             if self.polls:
                 points, self.polls = self.polls[:n], self.polls[n:]
                 return points
             self.stepped = True
-            step = self._model_step()
-            if self._key(step) not in self.seen:
-                return [step]
-            self._end()
+            self.polls = [p for p in self._model_steps() if self._key(p) not in self.seen]
+            if not self.polls:
+                self._end()
         return [self._point({})]  # h has shrunk to nothing: the centre again
 
     def _end(self) -> None:
@@ -377,7 +379,7 @@ class CoordinateSearch:
         self.polls, self.stepped = [], True
 
     def tell(self, points: list[dict[str, float]], values: list[float]) -> None:
-        """The values told for `points` (lower is better)."""
+        """The values told for `points` (lower is better); the start first."""
         if not self.started:  # the start
             self.value, self.started = values[0], True
             self._begin()

@@ -243,12 +243,13 @@ def test_the_coordinate_search_steps_onto_the_minimum_of_a_quadratic_and_downhil
             p["cost.Q.v"]
         )
 
-    seen = drive(CoordinateSearch(free, {p.key: 1.0 for p in free}, seed=3), f, 2 * len(free) + 2)
-    polls, step = seen[1 : 2 * len(free) + 1], seen[2 * len(free) + 1][0]
+    seen = drive(CoordinateSearch(free, {p.key: 1.0 for p in free}, seed=3), f, 2 * len(free) + 3)
+    polls, (half, _), (full, _) = seen[1 : 2 * len(free) + 1], *seen[2 * len(free) + 1 :]
     assert sorted(round(abs(math.log10(v)), 12) for p, _ in polls for v in p.values() if v != 1.0) == [0.5] * 8
     for key, t in target.items():  # the parabola through three exact values has its minimum at the target
-        assert math.log10(step[key]) == pytest.approx(t, abs=1e-9)
-    assert math.log10(step["cost.Q.v"]) == pytest.approx(-1.0, abs=1e-12)  # 2h = 1 decade down the slope
+        assert math.log10(full[key]) == pytest.approx(t, abs=1e-9)
+        assert math.log10(half[key]) == pytest.approx(t / 2, abs=1e-9)
+    assert math.log10(full["cost.Q.v"]) == pytest.approx(-1.0, abs=1e-12)  # 2h = 1 decade down the slope
 
 
 def test_the_coordinate_search_halves_its_step_when_an_iteration_finds_nothing_better():
