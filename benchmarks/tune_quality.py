@@ -36,13 +36,12 @@ sys.path.insert(0, str(ROOT))
 from closed_loops import PLANT  # noqa: E402
 
 from app.config import Config  # noqa: E402
-from app.tune import TuneResult, TuneSpec, evaluate, run_tuning  # noqa: E402
+from app.tune import SAMPLERS, TuneResult, TuneSpec, evaluate, run_tuning  # noqa: E402
 
 SCENARIOS = {
     "bell": Config(PLANT),
     "figure_eight": Config({**PLANT, "path.shape": "figure_eight"}),
 }
-SAMPLERS = ("cmaes", "tpe", "gp", "random")
 METRIC = "rms_position_error"
 RUNS = 10
 RESULTS = ROOT / "benchmarks" / "results"
