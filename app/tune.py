@@ -8,13 +8,16 @@ statistic (mean, p95 or worst over the K runs) of a metric of the JSON `metrics`
 all measured on the true states and the applied controls. A constraint `METRIC<=VALUE` bounds
 the same statistic of another metric: a trial that breaks one is told to the sampler as its
 objective plus `PENALTY` times the relative violations, and never chosen as the best. Two
-objectives give a Pareto front (TPE or random search; CMA-ES is single-objective).
+objectives give a Pareto front (TPE, GP or random search; the coordinate search and CMA-ES
+are single-objective).
 
-The search is Optuna's ask/tell (the optional extra `tune`): CMA-ES, TPE, the GP sampler
-(Optuna needs torch for it) or random search, seeded, warm-started from the config's values
-(trial 0 is the starting point; CMA-ES is centred on it). Trials go out in batches of `batch`
-to a `concurrent.futures` executor (a process pool or a Dask cluster, `app.executors`) and are
-told back in order, so a run is the same wherever it is evaluated. The best trial and the
+The search is Optuna's ask/tell (the optional extra `tune`), warm-started from the config's
+values (trial 0 is the starting point) and seeded: by default a coordinate search with a
+quadratic model (`CoordinateSearch`, which chooses the points, Optuna recording them), else
+CMA-ES (centred on the start), TPE, the GP sampler (Optuna needs torch for it) or random search.
+Trials go out in batches of `batch` to a `concurrent.futures` executor (a process pool or a
+Dask cluster, `app.executors`) and are told back in order, so a run is the same wherever it is
+evaluated. The best trial and the
 starting point are then measured again on K held-out seeds (`plant.seed` + K .. +2K-1).
 
 `run_tuning` is the engine (the CLI's `tracktune tune` and a dashboard panel call it);
