@@ -179,6 +179,10 @@ class TunePanel:
             self.run.disabled, self.cancel.visible, self.progress.visible = True, True, True
             self.progress.value = 0.0
             self.chart.visible, self.front_chart.visible = len(spec.objectives) == 1, len(spec.objectives) == 2
+            if len(spec.objectives) == 2:  # the axes name the two metrics (their keys: the titles do not fit)
+                first, second = spec.objectives
+                self.front_chart.axes = ({"label": first}, {"label": second, "size": 60})
+                self.front_chart.series = ({"label": first}, *self.front_chart.series[1:])
             self._plotted = {}
             self.preview.content = ""
             noisy = "" if _noisy(config) else " The plant is noise-free: every seed gives the same run."

@@ -239,7 +239,8 @@ def plot(doc: dict, path: Path) -> None:
         seen = set()
         for label, colour, values in curves:
             best = np.fmin.accumulate(np.array([np.nan if v is None else v for v in values], dtype=float))
-            ax.plot(np.arange(1, len(best) + 1), best, color=colour, alpha=0.85, label=None if label in seen else label)
+            ax.plot(np.arange(1, len(best) + 1), best, color=colour, alpha=0.85, drawstyle="steps-post",
+                    label=None if label in seen else label)  # fmt: skip
             seen.add(label)
         ax.set_xscale("log")
         ax.set_xlabel("trials")

@@ -138,7 +138,7 @@ POINT_JS = """([uuid, i]) => {
 
 def test_clicking_a_pareto_point_in_the_browser_previews_it_then_apply_and_undo(browser_page):  # noqa: F811
     from conftest import wait_until
-    from test_browser import close_toasts
+    from test_browser import ARTIFACTS, close_toasts
 
     dash, page = browser_page
     tune = dash.tune
@@ -169,6 +169,8 @@ def test_clicking_a_pareto_point_in_the_browser_previews_it_then_apply_and_undo(
     page.mouse.click(cx, cy)
     wait_until(lambda: tune.pick.value == f"trial {target.number}", message="the click to pick the trial")
     page.get_by_text(f"Preview: trial {target.number}").first.wait_for()
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / "auto-tune-front.png"))
     assert f"{target.values[0]:.4g}" in tune.preview.content and f"{target.values[1]:.4g}" in tune.preview.content
     assert dash.config == before, "a preview changes nothing"
     page.get_by_role("button", name="Apply tuned weights").click()
