@@ -175,8 +175,10 @@ def test_clicking_a_pareto_point_in_the_browser_previews_it_then_apply_and_undo(
     assert dash.config == before, "a preview changes nothing"
     page.get_by_role("button", name="Apply tuned weights").click()
     wait_until(lambda: all(dash.config[k] == v for k, v in target.params.items()), message="the clicked trial")
-    for k, v in target.params.items():
-        assert float(dash.controls[k].main.value) == pytest.approx(v, rel=1e-3)
+    wait_until(  # the controls show it right after the config changed
+        lambda: all(float(dash.controls[k].main.value) == pytest.approx(v, rel=1e-3) for k, v in target.params.items()),
+        message="the sliders to show the clicked trial",
+    )
     if dash.config != before:
         assert dash.wait_idle(120), "the applied trial's solve"
         page.get_by_role("button", name="Undo").click()
