@@ -105,32 +105,9 @@ class TunePanel:
         self.cancel = gui.add_button("Cancel auto-tune", icon=viser.Icon.X, visible=False)
         self.progress = gui.add_progress_bar(0.0, visible=False)
         self.status = gui.add_markdown("")
-        self.chart = gui.add_uplot(  # finite placeholder data: uPlot draws nothing for a NaN scale
-            (np.array([0.0, 1.0]), np.zeros(2), np.zeros(2)),
-            (
-                {"label": "trial"},
-                {"label": "objective", "stroke": "#999999", "width": 0, "points": {"show": True, "size": 6}},
-                {"label": "best so far", "stroke": "#e6550d", "width": 2, "points": {"show": False}},
-            ),
-            title="objective per trial (click a point to preview it)",
-            scales={"x": {"time": False}},
-            axes=({"label": "trial"}, {"label": "objective", "size": 60}),
-            aspect=1.4,
-            padding=CHART_PADDING,
-        )
-        self.front_chart = gui.add_uplot(
-            (np.array([0.0, 1.0]), np.zeros(2), np.zeros(2)),
-            (
-                {"label": "1st objective"},
-                {"label": "trial", "stroke": "#999999", "width": 0, "points": {"show": True, "size": 6}},
-                {"label": "Pareto front", "stroke": "#e6550d", "width": 2, "points": {"show": False}},
-            ),
-            title="trials and Pareto front (click a point to preview it)",
-            scales={"x": {"time": False}},
-            axes=({"label": "1st objective"}, {"label": "2nd objective", "size": 60}),
-            aspect=1.4,
-            padding=CHART_PADDING,
-            visible=False,
+        self.chart = _trials_chart(gui, "objective per trial", ("trial", "objective"), "best so far")
+        self.front_chart = _trials_chart(
+            gui, "trials and Pareto front", ("1st objective", "2nd objective"), "Pareto front", visible=False
         )
         # the trials plotted at each index of each chart's data (what a click on a point means)
         self._plotted: dict[str, tuple[list, tuple[np.ndarray, ...]]] = {}
@@ -308,6 +285,24 @@ class TunePanel:
         if trial is None or result is None:
             return
         self._apply(tuned_config(result, trial), f"auto-tune: applied trial {trial.number}")
+
+
+def _trials_chart(gui: viser.GuiApi, title: str, axes: tuple[str, str], line: str, visible: bool = True):
+    """A chart of trials as points (series 1, what a click picks) and a line (series 2)."""
+    return gui.add_uplot(  # finite placeholder data: uPlot draws nothing for a NaN scale
+        (np.array([0.0, 1.0]), np.zeros(2), np.zeros(2)),
+        (
+            {"label": axes[0]},
+            {"label": "trial", "stroke": "#999999", "width": 0, "points": {"show": True, "size": 6}},
+            {"label": line, "stroke": "#e6550d", "width": 2, "points": {"show": False}},
+        ),
+        title=f"{title} (click a point to preview it)",
+        scales={"x": {"time": False}},
+        axes=({"label": axes[0]}, {"label": axes[1], "size": 60}),
+        aspect=1.4,
+        padding=CHART_PADDING,
+        visible=visible,
+    )
 
 
 def _noisy(config: Config) -> bool:
