@@ -2,16 +2,23 @@
 
 Quality: two scenarios (a noisy, delayed, lagged, limited plant with sensor noise, on the
 bell and on a figure eight); objective the mean RMS position error (true state) of iLQR over
-K = 10 seeds, all nine Q and R weights free. For each sampler (CMA-ES, TPE, GP, random
-search) and search seed, the best training trial after 10, 20, 40, 80 trials is measured on
-the K held-out seeds (plant.seed + K ..); the reference is a long CMA-ES run (--long trials,
-400 by default) measured the same way. "x ref" is the held-out value over the reference's.
+K = 10 seeds, all nine Q and R weights free. For each sampler of `app.tune` (the coordinate
+search, CMA-ES, TPE, GP where torch is installed, random search) and search seed, the best
+training trial after 10, 20, 40, 80 trials is measured on the K held-out seeds (plant.seed +
+K ..). The reference is a long CMA-ES run (--long trials, 400 by default) measured the same
+way, cached in benchmarks/results/tune_reference.json under a hash of what it depends on
+(scenario config, objective, seeds, budget), so a rerun reuses it (--refresh-reference runs it
+again). A cell's ratio is to the best known held-out value: the reference's, or any search's
+in the table that went lower. Every number is saved to benchmarks/results/tune_quality.json;
+--replot prints the table and draws --plot from that file without computing anything.
 
-Throughput: trials per second of one CMA-ES run in this process, on 2 local processes and on
-a local Dask cluster (a scheduler and two workers started here on 127.0.0.1, stopped after).
+Throughput: trials per second of one run of the default search in this process, on 2 local
+processes and on a local Dask cluster (a scheduler and two workers started here on 127.0.0.1,
+stopped after).
 
     pip install -e '.[fast,tune,distributed,bench]' && python benchmarks/tune_quality.py \
-        [--long 400] [--seeds 2] [--budgets 10 20 40 80] [--plot docs/tuning.png]
+        [--long 400] [--seeds 2] [--budgets 10 20 40 80] [--plot docs/tuning.png] [--skip-throughput]
+    python benchmarks/tune_quality.py --replot --plot docs/tuning.png
 """
 
 from __future__ import annotations
