@@ -111,6 +111,7 @@ class TunePanel:
         )
         # the trials plotted at each index of each chart's data (what a click on a point means)
         self._plotted: dict[str, tuple[list, tuple[np.ndarray, ...]]] = {}
+        self._objectives = 1  # of the running or last tuning
         self.pick_channel = gui.add_text("chart pick channel", "", visible=False)
         charts = json.dumps([self.chart._impl.uuid, self.front_chart._impl.uuid])
         js = PICK_JS % {"charts": charts, "channel": json.dumps(self.pick_channel._impl.uuid), "radius": PICK_RADIUS_PX}
@@ -160,7 +161,7 @@ class TunePanel:
                 first, second = spec.objectives
                 self.front_chart.axes = ({"label": first}, {"label": second, "size": 60})
                 self.front_chart.series = ({"label": first}, *self.front_chart.series[1:])
-            self._plotted = {}
+            self._plotted, self._objectives = {}, len(spec.objectives)
             self.preview.content = ""
             noisy = "" if _noisy(config) else " The plant is noise-free: every seed gives the same run."
             self.status.content = f"*tuning {len(spec.objectives)} objective(s), {spec.trials} trials…*{noisy}"
@@ -186,7 +187,7 @@ class TunePanel:
 
     def _on_progress(self, done: int, total: int, best, trials) -> None:
         self.progress.value = 100.0 * done / max(total, 1)
-        self._plot(trials, len(trials[-1].values) if trials and trials[-1].values else 1)
+        self._plot(trials, self._objectives)
         note = f", best {best.values[0]:.5g} (trial {best.number})" if best is not None and best.values else ""
         self.status.content = f"*trial {done} of {total}{note}*"
 
