@@ -147,7 +147,7 @@ def quality(args) -> dict:
     return doc
 
 
-LABELS = {"compass": "compass", "cmaes": "CMA-ES", "tpe": "TPE", "gp": "GP", "random": "random"}
+LABELS = {"coordinate": "coordinate search", "cmaes": "CMA-ES", "tpe": "TPE", "gp": "GP", "random": "random"}
 
 
 def best_known(scenario: dict) -> float:
@@ -237,7 +237,13 @@ def plot(doc: dict, path: Path) -> None:
 
     names = list(doc["scenarios"])
     fig, axes = plt.subplots(1, len(names), figsize=(6.4 * len(names), 4.6), squeeze=False, layout="constrained")
-    colours = {"compass": "tab:red", "cmaes": "tab:blue", "tpe": "tab:orange", "gp": "tab:green", "random": "tab:grey"}
+    colours = {
+        "coordinate": "tab:red",
+        "cmaes": "tab:blue",
+        "tpe": "tab:orange",
+        "gp": "tab:green",
+        "random": "tab:grey",
+    }
     for ax, name in zip(axes[0], names, strict=True):
         sc = doc["scenarios"][name]
         curves = [(LABELS[s], colours[s], c) for s, row in sc["rows"].items() for c in row["curves"]]
