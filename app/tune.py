@@ -17,8 +17,8 @@ quadratic model (`CoordinateSearch`, which chooses the points, Optuna recording 
 CMA-ES (centred on the start), TPE, the GP sampler (Optuna needs torch for it) or random search.
 Trials go out in batches of `batch` to a `concurrent.futures` executor (a process pool or a
 Dask cluster, `app.executors`) and are told back in order, so a run is the same wherever it is
-evaluated. The best trial and the
-starting point are then measured again on K held-out seeds (`plant.seed` + K .. +2K-1).
+evaluated. The best trial and the starting point are then measured again on K held-out seeds
+(`plant.seed` + K .. +2K-1).
 
 `run_tuning` is the engine (the CLI's `tracktune tune` and a dashboard panel call it);
 `tuned_config`, `tuned_yaml` and `result_json` write its results.
@@ -80,6 +80,11 @@ class FreeParam:
     integer: bool
 
 
+def default_sampler(objectives: int) -> str:
+    """The search for one objective (the coordinate search, measured best here) or a front (TPE)."""
+    return "coordinate" if objectives == 1 else "tpe"
+
+
 @dataclass(frozen=True)
 class TuneSpec:
     """What to tune for. `free` empty: every Q and R weight of the config's model."""
@@ -91,7 +96,7 @@ class TuneSpec:
     constraints: tuple[Constraint, ...] = ()
     runs: int = 10
     trials: int = 40
-    sampler: str = "coordinate"
+    sampler: str = default_sampler(1)
     seed: int = 0
     batch: int = 4
 
@@ -447,11 +452,12 @@ def run_tuning(
 
     while len(trials) < spec.trials and not cancel.is_set():
         size = 1 if not trials else min(spec.batch, spec.trials - len(trials))  # the start alone: it fixes the space
+        points = [start]
         if coord_search is not None and trials:  # the coordinate search chooses the points; Optuna records them
-            polls = coord_search.propose(size)
-            for point in polls:
+            points = coord_search.propose(size)
+            for point in points:
                 study.enqueue_trial(point)
-            size = len(polls)
+            size = len(points)
         asked = [study.ask(distributions) for _ in range(size)]
         told_values = []
         pending = [submit(dict(config) | t.params, train) for t in asked]
@@ -472,7 +478,7 @@ def run_tuning(
             if progress is not None:
                 progress(len(trials), spec.trials, _best(trials, spec), trials)
         if coord_search is not None:
-            coord_search.tell([t.params for t in asked], told_values)
+            coord_search.tell(points, told_values)
     best = _best_set(trials, spec)
     held: dict[str, dict[str, float]] = {}
     checks = {"start": start, **{f"trial {t.number}": t.params for t in best}}

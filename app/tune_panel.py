@@ -33,12 +33,20 @@ from .config import Config, ConfigError
 from .controllers import BY_KEY
 from .panel import script_html
 from .results import metric
-from .tune import STATS, Constraint, Trial, TuneResult, TuneSpec, metric_names, run_tuning, tuned_config
+from .tune import (
+    STATS,
+    Constraint,
+    Trial,
+    TuneResult,
+    TuneSpec,
+    default_sampler,
+    metric_names,
+    run_tuning,
+    tuned_config,
+)
 
 log = logging.getLogger(__name__)
 NONE = "(none)"
-# the coordinate search for one objective (measured best here, README "Tuning"); TPE for a front
-SAMPLER_FOR = {1: TuneSpec.sampler, 2: "tpe"}
 PICK_RADIUS_PX = 12
 CHART_PADDING = (14, 24, 0, 0)  # [top, right, bottom, left] px: room for the top tick label (viser's default top is 0)
 
@@ -142,7 +150,7 @@ class TunePanel:
             constraints=constraints,
             runs=int(self.runs.value),
             trials=int(self.trials.value),
-            sampler=SAMPLER_FOR[len(objectives)],
+            sampler=default_sampler(len(objectives)),
         )
 
     def start(self) -> None:

@@ -273,3 +273,12 @@ def test_the_default_search_is_the_coordinate_search_and_improves_on_the_start(t
     assert tuned.best[0].values[0] < start.values[0], "nine trials of three weights find a better point"
     moved = [{k for k in t.params if t.params[k] != start.params[k]} for t in tuned.trials[1:7]]
     assert all(len(m) == 1 for m in moved), "an iteration polls one weight at a time"
+
+
+def test_cli_two_objectives_default_to_a_front_search(tmp_path):
+    out, js = tmp_path / "TUNED.yaml", tmp_path / "trials.json"
+    argv = ["tune", "--free", "cost.Q.x", "--runs", "2", "--trials", "3", "--jobs", "1", "--quiet"]
+    argv += ["--objective", "rms_position_error", "--objective", "control_effort", "--out", str(out), "--json", str(js)]
+    assert main(argv) == 0
+    doc = json.loads(js.read_text())
+    assert doc["provenance"]["sampler"] == "tpe" and len(doc["trials"]) == 3 and doc["best"]
