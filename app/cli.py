@@ -101,7 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--runs", type=int, default=10, help="K closed loops per trial, seeds plant.seed .. +K-1")
     tune.add_argument("--trials", type=int, default=40, help="trials (default 40)")
     tune.add_argument(
-        "--sampler", default=None, help="coordinate, cmaes, tpe, gp or random (default: coordinate for one objective)"
+        "--sampler", default=None, help="coordinate, cmaes, tpe, gp or random (default coordinate; two objectives: tpe)"
     )
     tune.add_argument("--batch", type=int, default=4, help="trials asked and evaluated together (default 4)")
     tune.add_argument("--seed", type=int, default=0, help="seed of the search (default 0)")
@@ -322,7 +322,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     import threading
 
     from .executors import check_jobs, open_pool
-    from .tune import TuneSpec, metric_names, parse_constraint, result_json, run_tuning, tuned_yaml
+    from .tune import TuneSpec, default_sampler, metric_names, parse_constraint, result_json, run_tuning, tuned_yaml
 
     config, base_dir = resolve_config(args.config, args.set)
     _check_writable(args.out, "--out")
@@ -331,15 +331,16 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if args.scheduler is None:
         check_jobs(args.jobs)
     metrics = metric_names(config, base_dir)
+    objectives = tuple(args.objective) or ("rms_position_error",)
     spec = TuneSpec(
         free=tuple(args.free),
-        objectives=tuple(args.objective) or ("rms_position_error",),
+        objectives=objectives,
         stat=args.stat,
         controller=args.controller,
         constraints=tuple(parse_constraint(c, metrics) for c in args.constraint),
         runs=args.runs,
         trials=args.trials,
-        sampler=args.sampler or TuneSpec.sampler,
+        sampler=args.sampler or default_sampler(len(objectives)),
         seed=args.seed,
         batch=args.batch,
     )
