@@ -60,16 +60,7 @@ def mpc(
             X[k + 1 :], U[k:], stopped = np.nan, np.nan, True
             break
         end = min(k + horizon, N - 1)
-        window = TrackingProblem(
-            problem.model,
-            problem.dt,
-            problem.r[k : end + 1],
-            problem.ur[k:end],
-            problem.Q,
-            problem.R,
-            problem.Qf if end == N - 1 else problem.Q,
-            see(X[k]),
-        )
+        window = problem.window(k, end, see(X[k]))
         result = ilqr(window, U_init=guess[: end - k], options=window_options)
         per_window.append(result.iterations)
         statuses.append(result.status)

@@ -1,0 +1,75 @@
+"""The fast paths added for speed give the answers of the slow ones: MPC's cheap windows
+(`TrackingProblem.window`) against windows built and validated from scratch."""
+
+import numpy as np
+import pytest
+
+from solvers import ILQROptions, ilqr
+from solvers.mpc import mpc
+from solvers.plants import Plant, PlantSpec
+from solvers.problem import ProblemError, TrackingProblem
+
+from conftest import load_reference
+
+
+def validated_window(problem: TrackingProblem, start: int, end: int, x0: np.ndarray) -> TrackingProblem:
+    """The window as MPC built it before: a new, fully validated problem."""
+    terminal = problem.Qf if end == problem.N - 1 else problem.Q
+    return TrackingProblem(
+        problem.model, problem.dt, problem.r[start : end + 1], problem.ur[start:end], problem.Q, problem.R, terminal, x0
+    )
+
+
+@pytest.mark.parametrize("start, end", [(0, 5), (10, 99), (98, 99), (40, 60)])
+def test_window_is_the_validated_problem(start, end):
+    problem, _ = load_reference("bell_diffdrive7_N100")
+    x0 = problem.r[start] + 0.01
+    cheap, slow = problem.window(start, end, x0), validated_window(problem, start, end, x0)
+    assert cheap.model is slow.model and cheap.dt == slow.dt and cheap.N == end - start + 1
+    for name in ("r", "ur", "Q", "R", "Qf", "x0"):
+        np.testing.assert_array_equal(getattr(cheap, name), getattr(slow, name))
+        assert not getattr(cheap, name).flags.writeable, name
+    x0[:] = np.nan  # the window keeps its own copy of the start
+    assert np.all(np.isfinite(cheap.x0))
+
+
+def test_window_refuses_bad_bounds_and_starts():
+    problem, _ = load_reference("bell_unicycle3_N100")
+    for start, end in ((-1, 5), (5, 5), (0, 100)):
+        with pytest.raises(ProblemError, match="window"):
+            problem.window(start, end, problem.x0)
+    with pytest.raises(ProblemError, match="x0"):
+        problem.window(0, 5, np.array([0.0, np.nan, 0.0]))
+    with pytest.raises(ProblemError, match="x0"):
+        problem.window(0, 5, np.zeros(4))
+
+
+def receding_horizon(problem: TrackingProblem, horizon: int, options: ILQROptions, plant=None):
+    """MPC written out with validated windows: states `(N, n)` and commands `(N-1, m)`."""
+    N = problem.N
+    step = plant if plant is not None else problem.step
+    see = plant.observe if plant is not None else np.asarray
+    X, U = np.empty((N, problem.model.n)), np.empty((N - 1, problem.model.m))
+    X[0], guess = problem.x0, np.array(problem.ur)
+    for k in range(N - 1):
+        end = min(k + horizon, N - 1)
+        result = ilqr(validated_window(problem, k, end, see(X[k])), U_init=guess[: end - k], options=options)
+        U[k] = result.plan_controls[0]
+        X[k + 1] = step(X[k], U[k])
+        guess = np.concatenate([result.plan_controls[1:], problem.ur[end : min(k + 1 + horizon, N - 1)]])
+    return X, U
+
+
+@pytest.mark.parametrize("name, noisy", [("bell_unicycle3_N100", False), ("bell_diffdrive7_N100", True)])
+def test_mpc_with_cheap_windows_is_unchanged(name, noisy):
+    problem, _ = load_reference(name)
+    options = ILQROptions(max_iterations=30, init="nominal")
+    spec = PlantSpec(kind="continuous", process_noise=(0.01, 0.01, 0.005), sensor_noise=(0.01, 0.01, 0.005), seed=3)
+
+    def plant():
+        return Plant(problem.model, problem.dt, spec) if noisy else None
+
+    result = mpc(problem, 12, options=options, plant=plant())
+    X, U = receding_horizon(problem, 12, options, plant())
+    np.testing.assert_allclose(result.states, X, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(result.commands if noisy else result.controls, U, rtol=0, atol=1e-12)
