@@ -131,6 +131,31 @@ class TrackingProblem:
         """The same problem from another initial state."""
         return TrackingProblem(self.model, self.dt, self.r, self.ur, self.Q, self.R, self.Qf, x0)
 
+    def window(self, start: int, end: int, x0: np.ndarray) -> TrackingProblem:
+        """The knots `start..end` of this problem from `x0: (n,)` (MPC's window), without validating
+        again: the weights are this problem's own (already checked), the terminal weight is `Qf`
+        where the window reaches the last knot and `Q` elsewhere. `0 <= start < end <= N-1`."""
+        if not 0 <= start < end <= self.N - 1:
+            raise ProblemError("window", f"expected 0 <= start < end <= {self.N - 1}, got {start}, {end}")
+        x = np.array(x0, dtype=float)
+        if x.shape != self.x0.shape or not np.all(np.isfinite(x)):
+            raise ProblemError("x0", f"expected finite values of shape {self.x0.shape}, got {x.shape}")
+        x.flags.writeable = False
+        window = object.__new__(TrackingProblem)  # the slices are read-only views of validated arrays
+        values = {
+            "model": self.model,
+            "dt": self.dt,
+            "r": self.r[start : end + 1],
+            "ur": self.ur[start:end],
+            "Q": self.Q,
+            "R": self.R,
+            "Qf": self.Qf if end == self.N - 1 else self.Q,
+            "x0": x,
+        }
+        for name, value in values.items():
+            object.__setattr__(window, name, value)
+        return window
+
 
 PARALLEL_MIN_KNOTS = 50  # without numba, horizons from here on use the parallel-in-time passes (`solvers.scan`)
 
