@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from operator import mul, sub
 
 import numpy as np
 
@@ -264,3 +265,40 @@ def closed_loop_scan(
             A, B = model.jacobians(X[:-1], U, dt)
             X = X + affine_scan(A + B @ gains, defects, np.zeros_like(x0))
     return None
+
+
+def closed_loop_steps(
+    model: Model,
+    dt: float,
+    x0: np.ndarray,
+    plan_states: np.ndarray,
+    plan_controls: np.ndarray,
+    gains: np.ndarray,
+    feedforward: np.ndarray,
+    predicted: np.ndarray,
+    bound: float,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """`closed_loop_scan`'s rollout one step at a time (where Newton does not converge), in
+    scalar arithmetic (`model.step_into`, no numpy call per step); None as soon as a state leaves
+    `predicted: (N, n)` by more than `bound` (max norm) or is not finite: the caller rejects
+    such a rollout whatever its rest.
+
+    `plan_states: (N, n)`, `plan_controls: (N-1, m)`, `gains: (N-1, m, n)`, `feedforward: (N-1, m)`.
+    Returns the states `(N, n)` and the applied controls `(N-1, m)`.
+    """
+    T, n = plan_controls.shape[0], plan_states.shape[1]
+    base = (plan_controls + feedforward).tolist()
+    plan, rows, targets = plan_states.tolist(), gains.tolist(), predicted.tolist()
+    step = model.step_into
+    x = [float(v) for v in x0]
+    states, controls = [x], []
+    for k in range(T):
+        error = list(map(sub, x, plan[k]))
+        u = [b + sum(map(mul, row, error)) for b, row in zip(base[k], rows[k], strict=True)]
+        x = [0.0] * n
+        step(states[-1], u, dt, x)
+        if not max(map(abs, map(sub, x, targets[k + 1]))) <= bound:  # also NaN
+            return None
+        states.append(x)
+        controls.append(u)
+    return np.array(states), np.array(controls)

@@ -1,13 +1,17 @@
 """The fast paths added for speed give the answers of the slow ones: MPC's cheap windows
-(`TrackingProblem.window`) against windows built and validated from scratch."""
+(`TrackingProblem.window`) against windows built and validated from scratch, the scalar
+fallback rollout (`scan.closed_loop_steps`) against the numpy forward pass."""
 
 import numpy as np
 import pytest
 
-from solvers import ILQROptions, ilqr
+from solvers import ILQROptions, ilqr, linearize, rollout
+from solvers.ilqr import forward_pass
 from solvers.mpc import mpc
 from solvers.plants import Plant, PlantSpec
 from solvers.problem import ProblemError, TrackingProblem
+from solvers.riccati import backward_pass
+from solvers.scan import closed_loop_steps
 
 from conftest import load_reference
 
@@ -73,3 +77,24 @@ def test_mpc_with_cheap_windows_is_unchanged(name, noisy):
     X, U = receding_horizon(problem, 12, options, plant())
     np.testing.assert_allclose(result.states, X, rtol=0, atol=1e-12)
     np.testing.assert_allclose(result.commands if noisy else result.controls, U, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["bell_unicycle3_N100", "bell_diffdrive7_N100"])
+def test_scalar_fallback_rollout_is_the_forward_pass_and_stops_when_it_leaves_the_bound(name):
+    problem, _ = load_reference(name)
+    U = problem.ur + 0.05 * np.random.default_rng(1).normal(size=problem.ur.shape)
+    X = rollout(problem, U)
+    A, B = linearize(problem, X, U)
+    bp = backward_pass(problem, X, U, A, B)
+    alpha = 0.5
+    Xs, Us, _ = forward_pass(problem, X, U, bp.k, bp.K, np.array([alpha]))
+    args = (problem.model, problem.dt, problem.x0, X, U, bp.K, alpha * bp.k)
+    states, controls = closed_loop_steps(*args, X, np.inf)
+    np.testing.assert_allclose(states, Xs[0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(controls, Us[0], rtol=0, atol=1e-12)
+    deviation = np.abs(Xs[0] - X).max()
+    assert deviation > 1e-3
+    assert closed_loop_steps(*args, X, 1.01 * deviation) is not None
+    assert closed_loop_steps(*args, X, 0.99 * deviation) is None
+    diverging = np.where(np.arange(len(U))[:, None] == 30, np.nan, alpha * bp.k)
+    assert closed_loop_steps(*args[:-1], diverging, X, np.inf) is None
