@@ -316,11 +316,15 @@ class ParallelBackend:
             rolled = scan.closed_loop_scan(
                 problem.model, problem.dt, problem.x0, X, U, bp.K, alpha * bp.k, guess=guess, max_iterations=8
             )
-            if rolled is not None:
-                Xs[i], Us[i] = rolled
-            else:  # Newton did not converge (a large step far from the optimum): the plain loop, same rollout
-                self.sequential_rollouts += 1
-                Xs[i : i + 1], Us[i : i + 1], _ = forward_pass(problem, X, U, bp.k, bp.K, alphas[i : i + 1])
+            if rolled is None:  # Newton did not converge (a large step far from the optimum): the plain loop,
+                self.sequential_rollouts += 1  # ended once it is surely unfaithful (then rejected whatever its rest)
+                surely = 1.001 * _tolerated(X, alphas[i : i + 1], step_X)[0]
+                rolled = scan.closed_loop_steps(
+                    problem.model, problem.dt, problem.x0, X, U, bp.K, alpha * bp.k, guess, surely
+                )
+                if rolled is None:
+                    continue
+            Xs[i], Us[i] = rolled
             with np.errstate(all="ignore"):
                 change = problem.cost_change(X, U, Xs[i], Us[i])
             if np.isfinite(change) and _faithful(Xs[i : i + 1], X, alphas[i : i + 1], step_X)[0]:
@@ -351,8 +355,13 @@ def _faithful(Xs: np.ndarray, X: np.ndarray, alphas: np.ndarray, step_X: np.ndar
     takes the same steps."""
     with np.errstate(all="ignore"):
         deviation = np.abs(Xs - X - alphas[:, None, None] * step_X).max(axis=(1, 2))
-        floor = np.sqrt(np.finfo(float).eps) * (1.0 + np.abs(X).max())  # round-off of a rollout: no test below it
-        return deviation <= FIDELITY * alphas * np.abs(step_X).max() + floor
+        return deviation <= _tolerated(X, alphas, step_X)
+
+
+def _tolerated(X: np.ndarray, alphas: np.ndarray, step_X: np.ndarray) -> np.ndarray:
+    """`(L,)`: the largest deviation `_faithful` lets a rollout of each step size have."""
+    floor = np.sqrt(np.finfo(float).eps) * (1.0 + np.abs(X).max())  # round-off of a rollout: no test below it
+    return FIDELITY * alphas * np.abs(step_X).max() + floor
 
 
 def _gradient_norm(gradient: np.ndarray, U: np.ndarray, limits: np.ndarray | None) -> float:
