@@ -34,15 +34,6 @@ def _block_length(T: int) -> int:
     return math.isqrt(T // 3) + 1
 
 
-def _pad(array: np.ndarray, total: int, fill: np.ndarray | float) -> np.ndarray:
-    """`array` with its first axis padded to `total` by copies of `fill`."""
-    if array.shape[0] == total:
-        return array
-    pad = np.empty((total - array.shape[0], *array.shape[1:]))
-    pad[...] = fill
-    return np.concatenate([array, pad])
-
-
 def _augmented(M: np.ndarray, c: np.ndarray, total: int) -> np.ndarray:
     """`[[M_k, c_k], [0, 1]]`: the affine maps `y -> M_k y + c_k` as matrices `(total, n+1, n+1)`,
     padded past `M: (T, n, n)`, `c: (T, n)` with identities."""
@@ -123,6 +114,26 @@ class LQSolution:
     K: np.ndarray
 
 
+def _by_steps(target: np.ndarray, a: np.ndarray, fill: np.ndarray | float) -> None:
+    """Write `a: (T, ...)` into `target: (L, blocks, ...)`, step `t` at `[t % L, t // L]`, and `fill`
+    into the steps past `T`."""
+    L, blocks = target.shape[:2]
+    T, full = a.shape[0], a.shape[0] // L
+    by_block = np.swapaxes(target, 0, 1)
+    by_block[:full] = a[: full * L].reshape(full, L, *a.shape[1:])
+    if full < blocks:
+        by_block[full, : T - full * L] = a[full * L :]
+        by_block[full, T - full * L :] = fill
+
+
+def _positive_definite(S: np.ndarray) -> bool:
+    """Whether one symmetric matrix `(m, m)` is positive definite (2x2: by its determinant)."""
+    if S.shape[-1] == 2:
+        (a, b), (c, d) = S.tolist()
+        return a > 0.0 and a * d - b * c > 0.0
+    return bool(np.all(np.linalg.eigvalsh(S) > 0.0))
+
+
 def riccati_scan(
     A: np.ndarray,
     B: np.ndarray,
@@ -150,71 +161,78 @@ def riccati_scan(
     control, `B luu^{-1} B'`, and the remaining state cost; a run of steps composes in closed
     form (Sarkka & Garcia-Fernandez 2023, Lemma 8, with the drift and linear terms in the
     extra state). Composing one step onto a run inverts only an `m x m` matrix (Woodbury);
-    applying a run to a cost-to-go, one `(n+1) x (n+1)`.
+    applying a run to a cost-to-go, one `(n+1) x (n+1)`. The arrays are laid out step first
+    (`(L, blocks, ...)`, `_by_steps`), so that every round of (1) and (3) works on contiguous
+    slices, and a step of (3) is three products with the stacked dynamics `G = [B, A]` and stage
+    Hessian `H` over `[du; dx; 1]`.
     """
     T, n, m = B.shape
     L = _block_length(T)
     blocks = -(-T // L)
-    total, na = blocks * L, n + 1
+    na, s = n + 1, m + n + 1
     eye_a = np.eye(na)
-    A_a = _augmented(A, np.zeros((T, n)), total)  # padding: steps that change nothing
-    B_a = _pad(np.concatenate([B, np.zeros((T, 1, m))], axis=1), total, 0.0)
-    lxx_a = np.zeros((total, na, na))
-    lxx_a[:T, :n, :n], lxx_a[:T, :n, n], lxx_a[:T, n, :n] = lxx, lx, lx
-    lux_a = np.zeros((total, m, na))
-    lux_a[:T, :, :n], lux_a[:T, :, n] = lux, lu
-    luu = _pad(luu, total, np.eye(m))
+    # [dx; 1]+ = G [du; dx; 1]; the stage cost 1/2 [du; dx; 1]' H [du; dx; 1]; padding: steps that change nothing
+    G, H = np.zeros((L, blocks, na, s)), np.zeros((L, blocks, s, s))
+    _by_steps(G[..., :n, :m], B, 0.0)
+    _by_steps(G[..., :n, m:-1], A, np.eye(n))
+    G[..., n, -1] = 1.0
+    _by_steps(H[..., :m, :m], luu, np.eye(m))
+    _by_steps(H[..., :m, m:-1], lux, 0.0)
+    _by_steps(H[..., :m, -1], lu, 0.0)
+    _by_steps(H[..., m:-1, m:-1], lxx, 0.0)
+    _by_steps(H[..., m:-1, -1], lx, 0.0)
+    H[..., m:, :m] = np.swapaxes(H[..., :m, m:], -1, -2)
+    H[..., -1, m:-1] = H[..., m:-1, -1]
+    Gt = np.ascontiguousarray(np.swapaxes(G, -1, -2))
+    B_a, Bt = G[..., :m], Gt[..., :m, :]
+    luu, lux_a = H[..., :m, :m], H[..., :m, m:]
     with np.errstate(all="ignore"):
         luu_inv, ok = _inverse_spd(luu)
     if not ok.all():
         return None
     gain = luu_inv @ lux_a  # du = w - gain [dx; 1]
-    F = A_a - B_a @ gain
-    C = B_a @ luu_inv @ B_a.mT
-    J = lxx_a - lux_a.mT @ gain
-    shape = (blocks, L)
-    A_a, B_a, lxx_a, lux_a, luu = (a.reshape(*shape, *a.shape[1:]) for a in (A_a, B_a, lxx_a, lux_a, luu))
-    F, C, J = (a.reshape(*shape, na, na) for a in (F, C, J))
-    Bt = B_a.mT
+    F = G[..., m:] - B_a @ gain
+    Ft = np.ascontiguousarray(np.swapaxes(F, -1, -2))
+    C = B_a @ luu_inv @ Bt
+    J = H[..., m:, m:] - np.swapaxes(lux_a, -1, -2) @ gain
     with np.errstate(all="ignore"):
         # (1) every block's composed map, from its last step back to its first, all blocks at once
-        EA = np.broadcast_to(eye_a, (blocks, na, na))
-        EC = EJ = np.zeros((blocks, na, na))
-        for j in range(L - 1, -1, -1):
-            BtJ = Bt[:, j] @ EJ
-            W = eye_a - B_a[:, j] @ (_inverse(luu[:, j] + BtJ @ B_a[:, j]) @ BtJ)  # (I + C_j EJ)^{-1}
-            EAW = EA @ W
-            EC = EAW @ C[:, j] @ EA.mT + EC
-            EJ = F[:, j].mT @ W.mT @ EJ @ F[:, j] + J[:, j]
-            EA = EAW @ F[:, j]
+        EA, EC, EJ = F[-1], C[-1], J[-1]
+        for j in range(L - 2, -1, -1):
+            BtJ = Bt[j] @ EJ
+            Y = _inverse(luu[j] + BtJ @ B_a[j]) @ BtJ  # (I + C_j EJ)^{-1} = I - B_j Y
+            EAW = EA @ (eye_a - B_a[j] @ Y)
+            EC = EAW @ C[j] @ EA.mT + EC
+            EJ = Ft[j] @ (EJ - Y.mT @ BtJ) @ F[j] + J[j]
+            EA = EAW @ F[j]
         # (2) the cost-to-go at every block end, last block first: P <- J + A'(I + P C)^{-1} P A
+        EAt = np.ascontiguousarray(EA.mT)
         P_end = np.empty((blocks, na, na))
         P = np.zeros((na, na))
         P[:n, :n], P[:n, n], P[n, :n] = Pf, pf, pf
         for b in range(blocks - 1, -1, -1):
             P_end[b] = P
-            BtP = Bt[b, -1] @ P  # the block's last Quu: a cheap early test before (3)
-            if not _inverse_spd(luu[b, -1] + BtP @ B_a[b, -1])[1]:
-                return None
+            if not _positive_definite(luu[-1, b] + Bt[-1, b] @ P @ B_a[-1, b]):
+                return None  # the block's last Quu: a cheap early test before (3)
             try:
-                P = EJ[b] + EA[b].T @ np.linalg.solve(eye_a + P @ EC[b], P @ EA[b])
+                P = EJ[b] + EAt[b] @ np.linalg.solve(eye_a + P @ EC[b], P @ EA[b])
             except np.linalg.LinAlgError:  # singular only where the problem is not convex
                 return None
         if not np.all(np.isfinite(P_end)):
             return None
         # (3) the ordinary recursion inside every block from its true end value, all blocks at once
-        gains = np.empty((blocks, L, m, na))
+        gains = np.empty((L, blocks, m, na))
         P = P_end
         for j in range(L - 1, -1, -1):
-            BtP = Bt[:, j] @ P
-            Quu_inv, ok = _inverse_spd(luu[:, j] + BtP @ B_a[:, j])
+            Q = Gt[j] @ P @ G[j] + H[j]  # [[Quu, Qux], [Qxu, Qxx]] over [du; dx; 1]
+            Quu_inv, ok = _inverse_spd(Q[:, :m, :m])
             if not ok.all():
                 return None
-            Qux = lux_a[:, j] + BtP @ A_a[:, j]
-            gains[:, j] = K = -Quu_inv @ Qux
-            P = lxx_a[:, j] + A_a[:, j].mT @ P @ A_a[:, j] + Qux.mT @ K
+            Qux = Q[:, :m, m:]
+            gains[j] = K = -Quu_inv @ Qux
+            P = Q[:, m:, m:] + Qux.mT @ K
             P = 0.5 * (P + P.mT)
-    gains = gains.reshape(total, m, na)[:T]
+    gains = np.swapaxes(gains, 0, 1).reshape(blocks * L, m, na)[:T]
     return LQSolution(k=gains[:, :, n], K=gains[:, :, :n])
 
 
