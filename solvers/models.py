@@ -65,6 +65,20 @@ class Model(ABC):
         """Second derivatives, output index first: `fxx: (N, n, n, n)`, `fxu: (N, n, n, m)`,
         `fuu: (N, n, m, m)`, with `fxx[k, i] = d^2 f_i / dx^2` at knot k."""
 
+    def hessian_terms(
+        self, X: np.ndarray, U: np.ndarray, dt: float, lam: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """DDP's second-order terms `sum_i lam[k, i] f_i''`: `(N, n, n)` (d^2/dx^2), `(N, m, n)`
+        (d^2/du dx) and `(N, m, m)` (d^2/du^2) at `X: (N, n)`, `U: (N, m)`, weighted by the costates
+        `lam: (N, n)` of the next knots. This contracts `hessians`; the models override it with
+        the few nonzero entries written out (no `(N, n, n, n)` array)."""
+        fxx, fxu, fuu = self.hessians(X, U, dt)
+        return (
+            np.einsum("ki,kijl->kjl", lam, fxx),
+            np.einsum("ki,kijl->klj", lam, fxu),
+            np.einsum("ki,kijl->kjl", lam, fuu),
+        )
+
     @abstractmethod
     def lift_reference(
         self, positions: np.ndarray, headings: np.ndarray, speeds: np.ndarray, turn_rates: np.ndarray
@@ -122,6 +136,14 @@ class Unicycle3(Model):
         fxu[:, 0, 2, 0] = -sin * dt
         fxu[:, 1, 2, 0] = cos * dt
         return fxx, fxu, np.zeros((N, 3, 2, 2))
+
+    def hessian_terms(self, X, U, dt, lam):
+        N = X.shape[0]
+        cos, sin, v = np.cos(X[:, 2]), np.sin(X[:, 2]), U[:, 0]
+        hxx, hux = np.zeros((N, 3, 3)), np.zeros((N, 2, 3))
+        hxx[:, 2, 2] = -(lam[:, 0] * v * cos + lam[:, 1] * v * sin) * dt
+        hux[:, 0, 2] = (lam[:, 1] * cos - lam[:, 0] * sin) * dt
+        return hxx, hux, np.zeros((N, 2, 2))
 
     def lift_reference(self, positions, headings, speeds, turn_rates):
         r = np.column_stack([positions, headings])
@@ -192,6 +214,14 @@ class DiffDrive7(Model):
         fxx[:, 1, 2, 2] = -v * sin * dt
         fxx[:, 1, 2, 3] = fxx[:, 1, 3, 2] = cos * dt
         return fxx, np.zeros((N, 7, 7, 2)), np.zeros((N, 7, 2, 2))
+
+    def hessian_terms(self, X, U, dt, lam):
+        N = X.shape[0]
+        cos, sin, v = np.cos(X[:, 2]), np.sin(X[:, 2]), X[:, 3]
+        hxx = np.zeros((N, 7, 7))
+        hxx[:, 2, 2] = -(lam[:, 0] * v * cos + lam[:, 1] * v * sin) * dt
+        hxx[:, 2, 3] = hxx[:, 3, 2] = (lam[:, 1] * cos - lam[:, 0] * sin) * dt
+        return hxx, np.zeros((N, 2, 7)), np.zeros((N, 2, 2))
 
     def lift_reference(self, positions, headings, speeds, turn_rates):
         v = np.append(speeds, speeds[-1])  # v_{N-1} = s_{N-2}

@@ -1,12 +1,14 @@
 """The fast paths added for speed give the answers of the slow ones: MPC's cheap windows
 (`TrackingProblem.window`) against windows built and validated from scratch, the scalar
-fallback rollout (`scan.closed_loop_steps`) against the numpy forward pass."""
+fallback rollout (`scan.closed_loop_steps`) against the numpy forward pass, the models'
+written-out DDP terms (`hessian_terms`) against the contraction of their full second derivatives."""
 
 import numpy as np
 import pytest
 
 from solvers import ILQROptions, ilqr, linearize, rollout
 from solvers.ilqr import forward_pass
+from solvers.models import MODELS, Model
 from solvers.mpc import mpc
 from solvers.plants import Plant, PlantSpec
 from solvers.problem import ProblemError, TrackingProblem
@@ -98,3 +100,16 @@ def test_scalar_fallback_rollout_is_the_forward_pass_and_stops_when_it_leaves_th
     assert closed_loop_steps(*args, X, 0.99 * deviation) is None
     diverging = np.where(np.arange(len(U))[:, None] == 30, np.nan, alpha * bp.k)
     assert closed_loop_steps(*args[:-1], diverging, X, np.inf) is None
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_hessian_terms_are_the_contracted_second_derivatives(name):
+    model = MODELS[name]
+    rng = np.random.default_rng(4)
+    X, U, lam = rng.normal(size=(50, model.n)), rng.normal(size=(50, model.m)), rng.normal(size=(50, model.n))
+    fast = model.hessian_terms(X, U, 0.1, lam)
+    contracted = Model.hessian_terms(model, X, U, 0.1, lam)  # the base class: einsum over `hessians`
+    for a, b in zip(fast, contracted, strict=True):
+        assert a.shape == b.shape
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-14)
+    assert np.abs(contracted[0]).max() > 0.1  # the terms are not all zero
