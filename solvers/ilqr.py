@@ -281,10 +281,8 @@ class ParallelBackend:
         lux = np.zeros((T, m, n))
         luu = np.broadcast_to(problem.R, (T, m, m))
         if ddp:  # second-order terms of the Lagrangian, lam_{k+1} . f_k''
-            fxx, fxu, fuu = problem.model.hessians(X[:-1], U, problem.dt)
-            lxx = lxx + np.einsum("ki,kijl->kjl", lam[1:], fxx)
-            lux = np.einsum("ki,kijl->klj", lam[1:], fxu)
-            luu = luu + np.einsum("ki,kijl->kjl", lam[1:], fuu)
+            hxx, lux, huu = problem.model.hessian_terms(X[:-1], U, problem.dt, lam[1:])
+            lxx, luu = lxx + hxx, luu + huu
         data = (lx, lu, lxx, lux, luu, gradient, problem.Qf @ dX[-1])
         self._expansion = (key, data)
         return data
