@@ -34,15 +34,16 @@ def _block_length(T: int) -> int:
     return math.isqrt(T // 3) + 1
 
 
-def _augmented(M: np.ndarray, c: np.ndarray, total: int) -> np.ndarray:
-    """`[[M_k, c_k], [0, 1]]`: the affine maps `y -> M_k y + c_k` as matrices `(total, n+1, n+1)`,
-    padded past `M: (T, n, n)`, `c: (T, n)` with identities."""
-    T, n = c.shape
-    out = np.zeros((total, n + 1, n + 1))
-    out[:T, :n, :n], out[:T, :n, n] = M, c
-    out[T:, :n, :n] = np.eye(n)
-    out[:, n, n] = 1.0
-    return out
+def _by_steps(target: np.ndarray, a: np.ndarray, fill: np.ndarray | float) -> None:
+    """Write `a: (T, ...)` into `target: (L, blocks, ...)`, step `t` at `[t % L, t // L]`, and `fill`
+    into the steps past `T`."""
+    L, blocks = target.shape[:2]
+    T, full = a.shape[0], a.shape[0] // L
+    by_block = np.swapaxes(target, 0, 1)
+    by_block[:full] = a[: full * L].reshape(full, L, *a.shape[1:])
+    if full < blocks:
+        by_block[full, : T - full * L] = a[full * L :]
+        by_block[full, T - full * L :] = fill
 
 
 def affine_scan(M: np.ndarray, c: np.ndarray, y0: np.ndarray) -> np.ndarray:
@@ -53,21 +54,31 @@ def affine_scan(M: np.ndarray, c: np.ndarray, y0: np.ndarray) -> np.ndarray:
     T, n = c.shape
     L = _block_length(T)
     blocks = -(-T // L)
-    maps = _augmented(M, c, blocks * L).reshape(blocks, L, n + 1, n + 1)
+    # the maps `[[M_k, c_k], [0, 1]]` on `[y; 1]`, step first (`_by_steps`), identities past T
+    maps = np.zeros((L, blocks, n + 1, n + 1))
+    _by_steps(maps[..., :n, :n], M, np.eye(n))
+    _by_steps(maps[..., :n, n], c, 0.0)
+    maps[..., n, n] = 1.0
     # (1) inside every block: the composed maps from the block start to each of its states
     composed = np.empty_like(maps)
-    composed[:, 0] = maps[:, 0]
+    composed[0] = maps[0]
     for j in range(1, L):
-        composed[:, j] = maps[:, j] @ composed[:, j - 1]
-    # (2) the state at every block start, [y; 1]
-    starts = np.empty((blocks, n + 1, 1))
-    starts[0, :n, 0], starts[0, n, 0] = y0, 1.0
-    for b in range(blocks - 1):
-        starts[b + 1] = composed[b, -1] @ starts[b]
+        np.matmul(maps[j], composed[j - 1], out=composed[j])
+    # (2) the state at every block start, [y; 1]: the blocks' maps composed by doubling
+    # (after the round of d, `through[b]` is the map from the start of block b-2d+1 to the end of b)
+    through = composed[-1].copy()
+    d = 1
+    while d < blocks:
+        through[d:] = through[d:] @ through[:-d]
+        d *= 2
+    start = np.append(y0, 1.0)
+    starts = np.empty((blocks, n + 1))
+    starts[0], starts[1:] = start, through[:-1] @ start
     # (3) every state at once
     out = np.empty((T + 1, n))
     out[0] = y0
-    out[1:] = (composed @ starts[:, None])[..., :n, 0].reshape(-1, n)[:T]
+    inside = (composed[..., :n, :] @ starts[:, :, None])[..., 0]  # (L, blocks, n)
+    out[1:] = np.swapaxes(inside, 0, 1).reshape(-1, n)[:T]
     return out
 
 
@@ -112,18 +123,6 @@ class LQSolution:
 
     k: np.ndarray
     K: np.ndarray
-
-
-def _by_steps(target: np.ndarray, a: np.ndarray, fill: np.ndarray | float) -> None:
-    """Write `a: (T, ...)` into `target: (L, blocks, ...)`, step `t` at `[t % L, t // L]`, and `fill`
-    into the steps past `T`."""
-    L, blocks = target.shape[:2]
-    T, full = a.shape[0], a.shape[0] // L
-    by_block = np.swapaxes(target, 0, 1)
-    by_block[:full] = a[: full * L].reshape(full, L, *a.shape[1:])
-    if full < blocks:
-        by_block[full, : T - full * L] = a[full * L :]
-        by_block[full, T - full * L :] = fill
 
 
 def _positive_definite(S: np.ndarray) -> bool:
