@@ -13,9 +13,15 @@ both tracktune variants). Per-waypoint LQR: the batched doubling
 DARE against scipy's DARE one waypoint at a time.
 
 Times are medians of --repeat runs after a warm-up; "x IPOPT" / "x crocoddyl" / "x scipy"
-are ratios to the baseline measured in the same run (below 1 is faster).
+are ratios to the baseline measured in the same run (below 1 is faster); on the tracking cases
+IPOPT is timed before and after tracktune's rows and its median over both is the baseline (the
+machine's speed drifts). `--init lqr` starts iLQR from the per-waypoint LQR closed loop, whose
+solve is then part of the time; `--sections` and `--backends` run part of the table. The core
+install's rows: the `parallel` rows (numba switched off for them), or exactly, the same command in
+a venv without the fast extra.
 
     pip install -e '.[fast,bench]' && python benchmarks/compare_solvers.py [--repeat 5] [--sizes 100 500 1000 2000]
+    python benchmarks/compare_solvers.py --sections tracking --backends parallel --init lqr
 """
 
 from __future__ import annotations
@@ -68,13 +74,23 @@ def regulation_problem(T: int) -> TrackingProblem:
     )
 
 
-def timed(run, repeat: int):
-    run()  # warm-up (and numba compilation)
+SECTIONS = ("tracking", "box", "regulation", "lqr", "latency")
+
+
+def timed_runs(run, repeat: int):
+    """The times of `repeat` runs after a warm-up (and numba compilation), and the last result."""
+    run()
     times, out = [], None
     for _ in range(repeat):
         start = time.perf_counter()
         out = run()
         times.append(time.perf_counter() - start)
+    return times, out
+
+
+def timed(run, repeat: int):
+    """Median time of `repeat` runs after a warm-up, and the last result."""
+    times, out = timed_runs(run, repeat)
     return statistics.median(times), out
 
 
@@ -89,9 +105,11 @@ def without_numba():
 
 
 def timed_ilqr(problem: TrackingProblem, repeat: int, **options):
-    """Median time and result of iLQR from the nominal controls to max |dJ/dU| <= 1e-6; the
+    """Median time and result of iLQR (from the nominal controls unless `init` says otherwise;
+    the per-waypoint LQR start is computed inside the timed solve) to max |dJ/dU| <= 1e-6; the
     numpy backends run without numba (core install)."""
-    o = ILQROptions(tolerance=0.0, gradient_tolerance=1e-6, max_iterations=3000, init="nominal", **options)
+    options = {"init": "nominal", **options}
+    o = ILQROptions(tolerance=0.0, gradient_tolerance=1e-6, max_iterations=3000, **options)
     if o.backend == "numba":
         return timed(lambda: ilqr(problem, options=o), repeat)
     with without_numba():
@@ -192,6 +210,27 @@ def main() -> None:
         default=[500, 2000],
         help="waypoint counts for the dashboard's change-to-scene latency (none: skip)",
     )
+    parser.add_argument(
+        "--sections",
+        nargs="+",
+        choices=SECTIONS,
+        default=list(SECTIONS),
+        help="which parts of the table to run (default: all)",
+    )
+    parser.add_argument(
+        "--backends",
+        nargs="+",
+        choices=["numba", "parallel", "numpy"],
+        help="tracktune backends to time (default: numba when installed, parallel, numpy)",
+    )
+    parser.add_argument(
+        "--init",
+        choices=["nominal", "lqr", "best"],
+        default="nominal",
+        help="iLQR's start on the tracking cases: nominal controls (default), the per-waypoint LQR closed loop "
+        "(its solve included in the time) or both",
+    )
+    parser.add_argument("--no-gauss-newton", action="store_true", help="time DDP only on the tracking cases")
     args = parser.parse_args()
     try:
         import casadi  # noqa: F401
@@ -203,7 +242,9 @@ def main() -> None:
         have_crocoddyl = True
     except ImportError:
         have_crocoddyl = False
-    backends = (["numba"] if fast.AVAILABLE else []) + ["parallel", "numpy"]
+    backends = args.backends or (["numba"] if fast.AVAILABLE else []) + ["parallel", "numpy"]
+    if "numba" in backends and not fast.AVAILABLE:
+        sys.exit("--backends numba needs the fast extra: pip install -e '.[fast]'")
     if fast.AVAILABLE:
         fast.preload()  # the numba rows use the kernels at every horizon, as in `tracktune serve`
     print(
@@ -212,29 +253,29 @@ def main() -> None:
     )
     print("| case | method | iterations | time ms | x baseline | J | note |")
     print("|---|---|---:|---:|---:|---:|---|")
-    for model_name in ("unicycle3", "diffdrive7"):
+    for model_name in ("unicycle3", "diffdrive7") if "tracking" in args.sections else ():
         for N in args.sizes:
             problem = tracking_problem(model_name, N)
-            case = f"track {model_name} N={N}"
-            t_ipopt, (J_ipopt, it_ipopt) = timed(ipopt_solver(problem), args.repeat)
-            row(case, "CasADi+IPOPT (baseline)", t_ipopt, J_ipopt, it_ipopt, None)
+            case = f"track {model_name} N={N}" + ("" if args.init == "nominal" else f", init {args.init}")
+            ipopt = ipopt_solver(problem)
+            first, (J_ipopt, it_ipopt) = timed_runs(ipopt, args.repeat)
+            rows = []  # printed once IPOPT has been timed again after them (the machine drifts)
             for backend in backends:
-                for ddp in (True, False):
+                for ddp in (True,) if args.no_gauss_newton else (True, False):
                     if backend == "numpy" and (N > 500 or not ddp):
                         continue  # minutes per run; the numba rows are the same algorithm (tests/test_fast.py)
                     repeat = args.repeat if backend == "numba" or (backend == "parallel" and ddp) else 1
-                    ilqr_row(
-                        case,
-                        problem,
-                        repeat,
-                        t_ipopt,
-                        lambda r, p=problem, J=J_ipopt: (
-                            f"max abs dJ/dU {np.abs(cost_gradient(p, r.plan_controls)).max():.1e}, {optimum(r.cost, J)}"
-                        ),
-                        ddp=ddp,
-                        backend=backend,
-                    )
-    for model_name in ("unicycle3", "diffdrive7"):
+                    seconds, result = timed_ilqr(problem, repeat, ddp=ddp, backend=backend, init=args.init)
+                    gradient = np.abs(cost_gradient(problem, result.plan_controls)).max()
+                    method = f"tracktune {'DDP' if ddp else 'iLQR'} ({backend})"
+                    rows.append((method, seconds, result, f"max abs dJ/dU {gradient:.1e}"))
+            again, _ = timed_runs(ipopt, args.repeat)
+            t_ipopt = statistics.median(first + again)
+            row(case, "CasADi+IPOPT (baseline, median before and after)", t_ipopt, J_ipopt, it_ipopt, None)
+            for method, seconds, result, note in rows:
+                note = f"{note}, {optimum(result.cost, J_ipopt)}"
+                row(case, method, seconds, result.cost, result.iterations, t_ipopt, note)
+    for model_name in ("unicycle3", "diffdrive7") if "box" in args.sections else ():
         for N in args.sizes[:2]:
             problem = tracking_problem(model_name, N)
             limits = np.array([1.05 * problem.ur[:, 0].max(), 0.6 * np.abs(problem.ur[:, 1]).max()])
@@ -252,7 +293,7 @@ def main() -> None:
                     backend=backend,
                     control_limits=tuple(limits),
                 )
-    for T in args.regulation:
+    for T in args.regulation if "regulation" in args.sections else ():
         problem = regulation_problem(T)
         case = f"regulation unicycle T={T}"
         baseline = None
@@ -272,7 +313,7 @@ def main() -> None:
                     ddp=ddp,
                     backend=backend,
                 )
-    for N in args.sizes[:1] + [1000] + args.sizes[-1:]:
+    for N in args.sizes[:1] + [1000] + args.sizes[-1:] if "lqr" in args.sections else ():
         problem = tracking_problem("diffdrive7", N)
         A, B = linearize(problem, problem.r, problem.ur)
         case = f"per-waypoint LQR gains diffdrive7 N={N}"
@@ -284,7 +325,7 @@ def main() -> None:
         t_batch, (K, undefined) = timed(lambda A=A, B=B, p=problem: per_waypoint_gains(A, B, p.Q, p.R), args.repeat)
         row(case, "tracktune batched doubling", t_batch, float("nan"), "-", t_scipy, f"{len(undefined)} undefined")
 
-    if args.latency:
+    if args.latency and "latency" in args.sections:
         from latency import measure  # benchmarks/latency.py: a dashboard on a local viser server
 
         base = None
