@@ -11,28 +11,16 @@ the same run.
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.append(str(Path(__file__).resolve().parent))
 
-from compare_solvers import tracking_problem  # noqa: E402
+from compare_solvers import timed, tracking_problem  # noqa: E402
 
 from solvers import ILQROptions, TrackingProblem  # noqa: E402
 from solvers.mpc import mpc  # noqa: E402
-
-
-def median_time(run, repeat: int) -> float:
-    run()
-    times = []
-    for _ in range(repeat):
-        start = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def validated_windows(problem: TrackingProblem, horizon: int) -> None:
@@ -60,12 +48,12 @@ def main() -> None:
         for N in args.sizes:
             problem = tracking_problem(model_name, N)
             case = f"{N - 1} MPC windows, {model_name} N={N}, H={args.horizon}"
-            base = median_time(lambda p=problem: validated_windows(p, args.horizon), args.repeat)
-            cheap = median_time(lambda p=problem: cheap_windows(p, args.horizon), args.repeat)
+            base = timed(lambda p=problem: validated_windows(p, args.horizon), args.repeat)[0]
+            cheap = timed(lambda p=problem: cheap_windows(p, args.horizon), args.repeat)[0]
             print(f"| {case} | validated TrackingProblem per knot (before) | {1e3 * base:.2f} | 1.00 |")
             print(f"| {case} | TrackingProblem.window | {1e3 * cheap:.2f} | {cheap / base:.2f} |")
             options = ILQROptions(max_iterations=30, init="nominal")
-            whole = median_time(lambda p=problem, o=options: mpc(p, args.horizon, options=o), max(1, args.repeat // 2))
+            whole = timed(lambda p=problem, o=options: mpc(p, args.horizon, options=o), max(1, args.repeat // 2))[0]
             share = base / (whole - cheap + base)
             print(f"| MPC closed loop, {model_name} N={N}, H={args.horizon} | mpc() | {1e3 * whole:.2f} | |")
             print(f"| | validated windows' share of MPC's time before | | {share:.3f} |", flush=True)
