@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from enum import Enum
 from operator import mul, sub
 
 import numpy as np
@@ -125,14 +126,6 @@ class LQSolution:
     K: np.ndarray
 
 
-def _positive_definite(S: np.ndarray) -> bool:
-    """Whether one symmetric matrix `(m, m)` is positive definite (2x2: by its determinant)."""
-    if S.shape[-1] == 2:
-        (a, b), (c, d) = S.tolist()
-        return a > 0.0 and a * d - b * c > 0.0
-    return bool(np.all(np.linalg.eigvalsh(S) > 0.0))
-
-
 def riccati_scan(
     A: np.ndarray,
     B: np.ndarray,
@@ -209,10 +202,8 @@ def riccati_scan(
         P_end = np.empty((blocks, na, na))
         P = np.zeros((na, na))
         P[:n, :n], P[:n, n], P[n, :n] = Pf, pf, pf
-        for b in range(blocks - 1, -1, -1):
+        for b in range(blocks - 1, -1, -1):  # a Quu that is not positive definite is found by (3)
             P_end[b] = P
-            if not _positive_definite(luu[-1, b] + Bt[-1, b] @ P @ B_a[-1, b]):
-                return None  # the block's last Quu: a cheap early test before (3)
             try:
                 P = EJ[b] + EAt[b] @ np.linalg.solve(eye_a + P @ EC[b], P @ EA[b])
             except np.linalg.LinAlgError:  # singular only where the problem is not convex
@@ -233,6 +224,53 @@ def riccati_scan(
             P = 0.5 * (P + P.mT)
     gains = np.swapaxes(gains, 0, 1).reshape(blocks * L, m, na)[:T]
     return LQSolution(k=gains[:, :, n], K=gains[:, :, :n])
+
+
+class _Newton(Enum):
+    """How `_newton` ended."""
+
+    CONVERGED = "converged"
+    DIVERGED = "diverged"
+    UNFAITHFUL = "unfaithful"  # a state known exact left the prediction by more than the bound
+
+
+def _newton(
+    model: Model,
+    dt: float,
+    X: np.ndarray,
+    plan_states: np.ndarray,
+    base: np.ndarray,
+    gains: np.ndarray,
+    max_iterations: int,
+    tolerance: float,
+    predicted: np.ndarray | None = None,
+    bound: float = np.inf,
+) -> tuple[_Newton, np.ndarray, np.ndarray, int]:
+    """Newton's iterations of `closed_loop_scan` from `X: (N, n)` (its first state the start), for the
+    law `u_k = base[k] + gains[k] (x_k - plan_states[k])`. Returns how they ended, the last states
+    and controls, and `p`: states `X[:p+1]` and controls `U[:p]` are the rollout's own (every defect
+    before them within the tolerance). With a finite `bound`, `UNFAITHFUL` as soon as one of those
+    states leaves `predicted: (N, n)` by more than `bound`."""
+    scale = 1.0 + np.abs(X).max()
+    largest, growing = np.inf, 0
+    with np.errstate(all="ignore"):
+        for _ in range(max_iterations + 1):
+            U = base + (gains @ (X[:-1] - plan_states[:-1])[:, :, None])[:, :, 0]
+            defects = model.step(X[:-1], U, dt) - X[1:]
+            worst = np.abs(defects).max(axis=1)
+            inexact = ~(worst <= tolerance * scale)  # also NaN
+            if not inexact.any():
+                return _Newton.CONVERGED, X, U, len(U)
+            exact = int(np.argmax(inexact))
+            if bound < np.inf and np.abs(X[: exact + 1] - predicted[: exact + 1]).max() > bound:
+                return _Newton.UNFAITHFUL, X, U, exact
+            previous, largest = largest, worst.max()
+            growing = growing + 1 if largest > previous else 0
+            if not np.isfinite(largest) or growing == 2:  # Newton diverging
+                return _Newton.DIVERGED, X, U, exact
+            A, B = model.jacobians(X[:-1], U, dt)
+            X = X + affine_scan(A + B @ gains, defects, np.zeros(X.shape[1]))
+    return _Newton.DIVERGED, X, U, exact
 
 
 def closed_loop_scan(
@@ -265,23 +303,44 @@ def closed_loop_scan(
     X = np.array(plan_states if guess is None else guess, dtype=float)
     X[0] = x0
     base = plan_controls if feedforward is None else plan_controls + feedforward
-    scale = 1.0 + np.abs(X).max()
-    largest, growing = np.inf, 0
-    with np.errstate(all="ignore"):
-        for _ in range(max_iterations + 1):
-            U = base + (gains @ (X[:-1] - plan_states[:-1])[:, :, None])[:, :, 0]
-            defects = model.step(X[:-1], U, dt) - X[1:]
-            previous, largest = largest, np.abs(defects).max()
-            if not np.isfinite(largest):
-                return None
-            if largest <= tolerance * scale:
-                return X, U
-            growing = growing + 1 if largest > previous else 0
-            if growing == 2:  # Newton diverging
-                return None
-            A, B = model.jacobians(X[:-1], U, dt)
-            X = X + affine_scan(A + B @ gains, defects, np.zeros_like(x0))
-    return None
+    ended, X, U, _ = _newton(model, dt, X, plan_states, base, gains, max_iterations, tolerance)
+    return (X, U) if ended is _Newton.CONVERGED else None
+
+
+def faithful_rollout(
+    model: Model,
+    dt: float,
+    x0: np.ndarray,
+    plan_states: np.ndarray,
+    plan_controls: np.ndarray,
+    gains: np.ndarray,
+    feedforward: np.ndarray,
+    predicted: np.ndarray,
+    bound: float,
+    max_iterations: int = 8,
+    tolerance: float = 1e-13,
+) -> tuple[tuple[np.ndarray, np.ndarray] | None, bool]:
+    """A line search's closed-loop rollout: `closed_loop_scan` started from the linear prediction
+    `predicted: (N, n)`, or None as soon as a state known to be the rollout's own leaves
+    `predicted` by more than `bound` (max norm; the caller rejects such a step whatever the rest).
+    Where Newton diverges, the plain loop (`closed_loop_steps`) takes over from the last state
+    Newton got right. Returns the rollout (states `(N, n)`, applied controls `(N-1, m)`) or None,
+    and whether the plain loop ran. Shapes as `closed_loop_scan`."""
+    X = np.array(predicted, dtype=float)
+    X[0] = x0
+    ended, X, U, p = _newton(
+        model, dt, X, plan_states, plan_controls + feedforward, gains, max_iterations, tolerance, predicted, bound
+    )
+    if ended is _Newton.CONVERGED:
+        return (X, U), False
+    if ended is _Newton.UNFAITHFUL:
+        return None, False
+    rest = closed_loop_steps(
+        model, dt, X[p], plan_states[p:], plan_controls[p:], gains[p:], feedforward[p:], predicted[p:], bound
+    )
+    if rest is None:
+        return None, True
+    return (np.concatenate([X[:p], rest[0]]), np.concatenate([U[:p], rest[1]])), True
 
 
 def closed_loop_steps(

@@ -1,19 +1,20 @@
 """The fast paths added for speed give the answers of the slow ones: MPC's cheap windows
 (`TrackingProblem.window`) against windows built and validated from scratch, the scalar
-fallback rollout (`scan.closed_loop_steps`) against the numpy forward pass, the models'
+fallback rollout (`scan.closed_loop_steps`) and the line search's rollout (`scan.faithful_rollout`)
+against the numpy forward pass, the models'
 written-out DDP terms (`hessian_terms`) against the contraction of their full second derivatives."""
 
 import numpy as np
 import pytest
 
 from solvers import ILQROptions, ilqr, linearize, rollout
-from solvers.ilqr import forward_pass
+from solvers.ilqr import forward_pass, linear_step
 from solvers.models import MODELS, Model
 from solvers.mpc import mpc
 from solvers.plants import Plant, PlantSpec
 from solvers.problem import ProblemError, TrackingProblem
 from solvers.riccati import backward_pass
-from solvers.scan import closed_loop_steps
+from solvers.scan import closed_loop_scan, closed_loop_steps, faithful_rollout
 
 from conftest import load_reference
 
@@ -113,3 +114,28 @@ def test_hessian_terms_are_the_contracted_second_derivatives(name):
         assert a.shape == b.shape
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-14)
     assert np.abs(contracted[0]).max() > 0.1  # the terms are not all zero
+
+
+def test_line_search_rollout_falls_back_to_the_plain_loop_and_stops_on_unfaithful_states():
+    problem, _ = load_reference("bell_unicycle3_N100")
+    U = problem.ur + 0.05 * np.random.default_rng(1).normal(size=problem.ur.shape)
+    X = rollout(problem, U)
+    A, B = linearize(problem, X, U)
+    bp = backward_pass(problem, X, U, A, B)
+    args = (problem.model, problem.dt, problem.x0, X, U, bp.K, bp.k)
+    assert closed_loop_scan(*args, guess=X, max_iterations=8) is None  # Newton diverges from X
+    Xs, Us, _ = forward_pass(problem, X, U, bp.k, bp.K, np.array([1.0]))
+    rolled, plain = faithful_rollout(*args, X, np.inf)
+    assert plain
+    np.testing.assert_allclose(rolled[0], Xs[0], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(rolled[1], Us[0], rtol=0, atol=1e-10)
+    deviation = np.abs(Xs[0] - X).max()
+    assert faithful_rollout(*args, X, 0.5 * deviation)[0] is None
+    rolled, plain = faithful_rollout(*args, X, 1.01 * deviation)
+    np.testing.assert_allclose(rolled[0], Xs[0], rtol=0, atol=1e-10)
+    # a small step Newton rolls out by itself, the same rollout
+    Xs, Us, _ = forward_pass(problem, X, U, bp.k, bp.K, np.array([0.01]))
+    predicted = X + 0.01 * linear_step(A, B, bp.k, bp.K)[0]
+    rolled, plain = faithful_rollout(*args[:-1], 0.01 * bp.k, predicted, np.inf)
+    assert not plain
+    np.testing.assert_allclose(rolled[0], Xs[0], rtol=0, atol=1e-10)
