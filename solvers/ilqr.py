@@ -311,17 +311,13 @@ class ParallelBackend:
         reduction = np.full(len(alphas), -np.inf)
         for i, alpha in enumerate(alphas):
             guess = X + alpha * step_X  # the linearized prediction
-            rolled = scan.closed_loop_scan(
-                problem.model, problem.dt, problem.x0, X, U, bp.K, alpha * bp.k, guess=guess, max_iterations=8
+            surely = 1.001 * _tolerated(X, alphas[i : i + 1], step_X)[0]  # beyond it surely not `_faithful`
+            rolled, plain = scan.faithful_rollout(
+                problem.model, problem.dt, problem.x0, X, U, bp.K, alpha * bp.k, guess, surely
             )
-            if rolled is None:  # Newton did not converge (a large step far from the optimum): the plain loop,
-                self.sequential_rollouts += 1  # ended once it is surely unfaithful (then rejected whatever its rest)
-                surely = 1.001 * _tolerated(X, alphas[i : i + 1], step_X)[0]
-                rolled = scan.closed_loop_steps(
-                    problem.model, problem.dt, problem.x0, X, U, bp.K, alpha * bp.k, guess, surely
-                )
-                if rolled is None:
-                    continue
+            self.sequential_rollouts += plain  # Newton did not converge (a large step far from the optimum)
+            if rolled is None:
+                continue
             Xs[i], Us[i] = rolled
             with np.errstate(all="ignore"):
                 change = problem.cost_change(X, U, Xs[i], Us[i])

@@ -178,12 +178,14 @@ def test_newton_rollout_reports_non_convergence():
     assert closed_loop_scan(problem.model, problem.dt, problem.x0, X, U, bp.K, bp.k, max_iterations=8) is None
 
 
-def test_parallel_backend_falls_back_to_the_plain_loop_and_takes_the_sequential_steps():
+def test_parallel_backend_takes_the_sequential_steps():
+    # the large early steps here are ones Newton cannot roll out: rejected as unfaithful, as the
+    # sequential backend rejects them (the plain-loop fallback itself: tests/test_speed_paths.py)
     problem, data = load_reference("bell_unicycle3_N500")
     options = ILQROptions(backend="parallel", ddp=True, tolerance=0.0, gradient_tolerance=1e-9, init="nominal")
     result = ilqr(problem, options=options)
     sequential = ilqr(problem, options=replace(options, backend="numpy"))
-    assert result.status.converged and result.info["sequential_rollouts"] >= 1
+    assert result.status.converged
     # the same steps until J has converged to round-off (the tail to |dJ/dU| < 1e-9 is round-off's business)
     settled = int(np.argmax(np.abs(np.array(sequential.cost_history) - sequential.cost) <= 1e-10 * sequential.cost))
     assert settled > 5
