@@ -14,7 +14,10 @@ sequential recursions' to round-off.
   dynamic programming and linear quadratic control");
 - `closed_loop_scan`: the nonlinear closed-loop rollout as Newton's method on the whole
   trajectory, each iteration one `affine_scan` (Lim et al. 2024, "Parallelizing non-linear
-  sequential models over the sequence length").
+  sequential models over the sequence length");
+- `faithful_rollout`: the line search's rollout, `closed_loop_scan` from the linear prediction,
+  given up as soon as a state it has got right leaves the step's trust region, and continued by
+  the plain loop in scalar arithmetic (`closed_loop_steps`) where Newton diverges.
 """
 
 from __future__ import annotations
