@@ -253,11 +253,12 @@ class ParallelBackend:
     The backward pass is the same Riccati recursion, by blocks (`scan.riccati_scan`), with the
     adjoint gradient from `scan.costates`. The forward pass is iLQR's closed loop
     `u = U + alpha k + K (x - X)`, rolled out by Newton's method on the whole trajectory
-    (`scan.closed_loop_scan`, started from the linearized prediction); where that does not
+    (`scan.faithful_rollout`, started from the linearized prediction); where that does not
     converge (large steps, far from the optimum) by the plain loop (counted in
-    `sequential_rollouts`): the same rollout either way. With `ddp` the second-order dynamics
-    terms are weighted by the costates, as in the sequential passes (Pantoja's exact Newton
-    step of `J(U)`). `mu` adds `mu |du|^2 / 2` to the subproblem (the same as theirs while
+    `sequential_rollouts`): the same rollout either way. A rollout is given up as soon as a state
+    of it leaves the trust region (`_faithful`), which rejects it whatever the rest. With `ddp`
+    the second-order dynamics terms are weighted by the costates, as in the sequential passes
+    (Pantoja's exact Newton step of `J(U)`). `mu` adds `mu |du|^2 / 2` to the subproblem (the same as theirs while
     `mu = 0`, which it is unless no step size was accepted).
     """
 
