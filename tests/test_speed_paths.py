@@ -82,13 +82,19 @@ def test_mpc_with_cheap_windows_is_unchanged(name, noisy):
     np.testing.assert_allclose(result.commands if noisy else result.controls, U, rtol=0, atol=1e-12)
 
 
-@pytest.mark.parametrize("name", ["bell_unicycle3_N100", "bell_diffdrive7_N100"])
-def test_scalar_fallback_rollout_is_the_forward_pass_and_stops_when_it_leaves_the_bound(name):
+def far_step(name: str):
+    """A reference problem, a rollout `X, U` far from its optimum, its Jacobians and the
+    sequential backward pass there (whose full step Newton cannot roll out from `X`)."""
     problem, _ = load_reference(name)
     U = problem.ur + 0.05 * np.random.default_rng(1).normal(size=problem.ur.shape)
     X = rollout(problem, U)
     A, B = linearize(problem, X, U)
-    bp = backward_pass(problem, X, U, A, B)
+    return problem, X, U, A, B, backward_pass(problem, X, U, A, B)
+
+
+@pytest.mark.parametrize("name", ["bell_unicycle3_N100", "bell_diffdrive7_N100"])
+def test_scalar_fallback_rollout_is_the_forward_pass_and_stops_when_it_leaves_the_bound(name):
+    problem, X, U, A, B, bp = far_step(name)
     alpha = 0.5
     Xs, Us, _ = forward_pass(problem, X, U, bp.k, bp.K, np.array([alpha]))
     args = (problem.model, problem.dt, problem.x0, X, U, bp.K, alpha * bp.k)
@@ -117,11 +123,7 @@ def test_hessian_terms_are_the_contracted_second_derivatives(name):
 
 
 def test_line_search_rollout_falls_back_to_the_plain_loop_and_stops_on_unfaithful_states():
-    problem, _ = load_reference("bell_unicycle3_N100")
-    U = problem.ur + 0.05 * np.random.default_rng(1).normal(size=problem.ur.shape)
-    X = rollout(problem, U)
-    A, B = linearize(problem, X, U)
-    bp = backward_pass(problem, X, U, A, B)
+    problem, X, U, A, B, bp = far_step("bell_unicycle3_N100")
     args = (problem.model, problem.dt, problem.x0, X, U, bp.K, bp.k)
     assert closed_loop_scan(*args, guess=X, max_iterations=8) is None  # Newton diverges from X
     Xs, Us, _ = forward_pass(problem, X, U, bp.k, bp.K, np.array([1.0]))
