@@ -14,13 +14,18 @@ sequential recursions' to round-off.
   dynamic programming and linear quadratic control");
 - `closed_loop_scan`: the nonlinear closed-loop rollout as Newton's method on the whole
   trajectory, each iteration one `affine_scan` (Lim et al. 2024, "Parallelizing non-linear
-  sequential models over the sequence length").
+  sequential models over the sequence length");
+- `faithful_rollout`: the line search's rollout, `closed_loop_scan` from the linear prediction,
+  given up as soon as a state it has got right leaves the step's trust region, and continued by
+  the plain loop in scalar arithmetic (`closed_loop_steps`) where Newton diverges.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from enum import Enum
+from operator import mul, sub
 
 import numpy as np
 
@@ -33,24 +38,16 @@ def _block_length(T: int) -> int:
     return math.isqrt(T // 3) + 1
 
 
-def _pad(array: np.ndarray, total: int, fill: np.ndarray | float) -> np.ndarray:
-    """`array` with its first axis padded to `total` by copies of `fill`."""
-    if array.shape[0] == total:
-        return array
-    pad = np.empty((total - array.shape[0], *array.shape[1:]))
-    pad[...] = fill
-    return np.concatenate([array, pad])
-
-
-def _augmented(M: np.ndarray, c: np.ndarray, total: int) -> np.ndarray:
-    """`[[M_k, c_k], [0, 1]]`: the affine maps `y -> M_k y + c_k` as matrices `(total, n+1, n+1)`,
-    padded past `M: (T, n, n)`, `c: (T, n)` with identities."""
-    T, n = c.shape
-    out = np.zeros((total, n + 1, n + 1))
-    out[:T, :n, :n], out[:T, :n, n] = M, c
-    out[T:, :n, :n] = np.eye(n)
-    out[:, n, n] = 1.0
-    return out
+def _by_steps(target: np.ndarray, a: np.ndarray, fill: np.ndarray | float) -> None:
+    """Write `a: (T, ...)` into `target: (L, blocks, ...)`, step `t` at `[t % L, t // L]`, and `fill`
+    into the steps past `T`."""
+    L, blocks = target.shape[:2]
+    T, full = a.shape[0], a.shape[0] // L
+    by_block = np.swapaxes(target, 0, 1)
+    by_block[:full] = a[: full * L].reshape(full, L, *a.shape[1:])
+    if full < blocks:
+        by_block[full, : T - full * L] = a[full * L :]
+        by_block[full, T - full * L :] = fill
 
 
 def affine_scan(M: np.ndarray, c: np.ndarray, y0: np.ndarray) -> np.ndarray:
@@ -61,21 +58,31 @@ def affine_scan(M: np.ndarray, c: np.ndarray, y0: np.ndarray) -> np.ndarray:
     T, n = c.shape
     L = _block_length(T)
     blocks = -(-T // L)
-    maps = _augmented(M, c, blocks * L).reshape(blocks, L, n + 1, n + 1)
+    # the maps `[[M_k, c_k], [0, 1]]` on `[y; 1]`, step first (`_by_steps`), identities past T
+    maps = np.zeros((L, blocks, n + 1, n + 1))
+    _by_steps(maps[..., :n, :n], M, np.eye(n))
+    _by_steps(maps[..., :n, n], c, 0.0)
+    maps[..., n, n] = 1.0
     # (1) inside every block: the composed maps from the block start to each of its states
     composed = np.empty_like(maps)
-    composed[:, 0] = maps[:, 0]
+    composed[0] = maps[0]
     for j in range(1, L):
-        composed[:, j] = maps[:, j] @ composed[:, j - 1]
-    # (2) the state at every block start, [y; 1]
-    starts = np.empty((blocks, n + 1, 1))
-    starts[0, :n, 0], starts[0, n, 0] = y0, 1.0
-    for b in range(blocks - 1):
-        starts[b + 1] = composed[b, -1] @ starts[b]
+        np.matmul(maps[j], composed[j - 1], out=composed[j])
+    # (2) the state at every block start, [y; 1]: the blocks' maps composed by doubling
+    # (after the round of d, `through[b]` is the map from the start of block b-2d+1 to the end of b)
+    through = composed[-1].copy()
+    d = 1
+    while d < blocks:
+        through[d:] = through[d:] @ through[:-d]
+        d *= 2
+    start = np.append(y0, 1.0)
+    starts = np.empty((blocks, n + 1))
+    starts[0], starts[1:] = start, through[:-1] @ start
     # (3) every state at once
     out = np.empty((T + 1, n))
     out[0] = y0
-    out[1:] = (composed @ starts[:, None])[..., :n, 0].reshape(-1, n)[:T]
+    inside = (composed[..., :n, :] @ starts[:, :, None])[..., 0]  # (L, blocks, n)
+    out[1:] = np.swapaxes(inside, 0, 1).reshape(-1, n)[:T]
     return out
 
 
@@ -149,72 +156,124 @@ def riccati_scan(
     control, `B luu^{-1} B'`, and the remaining state cost; a run of steps composes in closed
     form (Sarkka & Garcia-Fernandez 2023, Lemma 8, with the drift and linear terms in the
     extra state). Composing one step onto a run inverts only an `m x m` matrix (Woodbury);
-    applying a run to a cost-to-go, one `(n+1) x (n+1)`.
+    applying a run to a cost-to-go, one `(n+1) x (n+1)`. The arrays are laid out step first
+    (`(L, blocks, ...)`, `_by_steps`), so that every round of (1) and (3) works on contiguous
+    slices, and a step of (3) is three products with the stacked dynamics `G = [B, A]` and stage
+    Hessian `H` over `[du; dx; 1]`.
     """
     T, n, m = B.shape
     L = _block_length(T)
     blocks = -(-T // L)
-    total, na = blocks * L, n + 1
+    na, s = n + 1, m + n + 1
     eye_a = np.eye(na)
-    A_a = _augmented(A, np.zeros((T, n)), total)  # padding: steps that change nothing
-    B_a = _pad(np.concatenate([B, np.zeros((T, 1, m))], axis=1), total, 0.0)
-    lxx_a = np.zeros((total, na, na))
-    lxx_a[:T, :n, :n], lxx_a[:T, :n, n], lxx_a[:T, n, :n] = lxx, lx, lx
-    lux_a = np.zeros((total, m, na))
-    lux_a[:T, :, :n], lux_a[:T, :, n] = lux, lu
-    luu = _pad(luu, total, np.eye(m))
+    # [dx; 1]+ = G [du; dx; 1]; the stage cost 1/2 [du; dx; 1]' H [du; dx; 1]; padding: steps that change nothing
+    G, H = np.zeros((L, blocks, na, s)), np.zeros((L, blocks, s, s))
+    _by_steps(G[..., :n, :m], B, 0.0)
+    _by_steps(G[..., :n, m:-1], A, np.eye(n))
+    G[..., n, -1] = 1.0
+    _by_steps(H[..., :m, :m], luu, np.eye(m))
+    _by_steps(H[..., :m, m:-1], lux, 0.0)
+    _by_steps(H[..., :m, -1], lu, 0.0)
+    _by_steps(H[..., m:-1, m:-1], lxx, 0.0)
+    _by_steps(H[..., m:-1, -1], lx, 0.0)
+    H[..., m:, :m] = np.swapaxes(H[..., :m, m:], -1, -2)
+    H[..., -1, m:-1] = H[..., m:-1, -1]
+    Gt = np.ascontiguousarray(np.swapaxes(G, -1, -2))
+    B_a, Bt = G[..., :m], Gt[..., :m, :]
+    luu, lux_a = H[..., :m, :m], H[..., :m, m:]
     with np.errstate(all="ignore"):
         luu_inv, ok = _inverse_spd(luu)
     if not ok.all():
         return None
     gain = luu_inv @ lux_a  # du = w - gain [dx; 1]
-    F = A_a - B_a @ gain
-    C = B_a @ luu_inv @ B_a.mT
-    J = lxx_a - lux_a.mT @ gain
-    shape = (blocks, L)
-    A_a, B_a, lxx_a, lux_a, luu = (a.reshape(*shape, *a.shape[1:]) for a in (A_a, B_a, lxx_a, lux_a, luu))
-    F, C, J = (a.reshape(*shape, na, na) for a in (F, C, J))
-    Bt = B_a.mT
+    F = G[..., m:] - B_a @ gain
+    Ft = np.ascontiguousarray(np.swapaxes(F, -1, -2))
+    C = B_a @ luu_inv @ Bt
+    J = H[..., m:, m:] - np.swapaxes(lux_a, -1, -2) @ gain
     with np.errstate(all="ignore"):
         # (1) every block's composed map, from its last step back to its first, all blocks at once
-        EA = np.broadcast_to(eye_a, (blocks, na, na))
-        EC = EJ = np.zeros((blocks, na, na))
-        for j in range(L - 1, -1, -1):
-            BtJ = Bt[:, j] @ EJ
-            W = eye_a - B_a[:, j] @ (_inverse(luu[:, j] + BtJ @ B_a[:, j]) @ BtJ)  # (I + C_j EJ)^{-1}
-            EAW = EA @ W
-            EC = EAW @ C[:, j] @ EA.mT + EC
-            EJ = F[:, j].mT @ W.mT @ EJ @ F[:, j] + J[:, j]
-            EA = EAW @ F[:, j]
+        EA, EC, EJ = F[-1], C[-1], J[-1]
+        for j in range(L - 2, -1, -1):
+            BtJ = Bt[j] @ EJ
+            Y = _inverse(luu[j] + BtJ @ B_a[j]) @ BtJ  # (I + C_j EJ)^{-1} = I - B_j Y
+            EAW = EA @ (eye_a - B_a[j] @ Y)
+            EC = EAW @ C[j] @ EA.mT + EC
+            EJ = Ft[j] @ (EJ - Y.mT @ BtJ) @ F[j] + J[j]
+            EA = EAW @ F[j]
         # (2) the cost-to-go at every block end, last block first: P <- J + A'(I + P C)^{-1} P A
+        EAt = np.ascontiguousarray(EA.mT)
         P_end = np.empty((blocks, na, na))
         P = np.zeros((na, na))
         P[:n, :n], P[:n, n], P[n, :n] = Pf, pf, pf
-        for b in range(blocks - 1, -1, -1):
+        for b in range(blocks - 1, -1, -1):  # a Quu that is not positive definite is found by (3)
             P_end[b] = P
-            BtP = Bt[b, -1] @ P  # the block's last Quu: a cheap early test before (3)
-            if not _inverse_spd(luu[b, -1] + BtP @ B_a[b, -1])[1]:
-                return None
             try:
-                P = EJ[b] + EA[b].T @ np.linalg.solve(eye_a + P @ EC[b], P @ EA[b])
+                P = EJ[b] + EAt[b] @ np.linalg.solve(eye_a + P @ EC[b], P @ EA[b])
             except np.linalg.LinAlgError:  # singular only where the problem is not convex
                 return None
         if not np.all(np.isfinite(P_end)):
             return None
         # (3) the ordinary recursion inside every block from its true end value, all blocks at once
-        gains = np.empty((blocks, L, m, na))
+        gains = np.empty((L, blocks, m, na))
         P = P_end
         for j in range(L - 1, -1, -1):
-            BtP = Bt[:, j] @ P
-            Quu_inv, ok = _inverse_spd(luu[:, j] + BtP @ B_a[:, j])
+            Q = Gt[j] @ P @ G[j] + H[j]  # [[Quu, Qux], [Qxu, Qxx]] over [du; dx; 1]
+            Quu_inv, ok = _inverse_spd(Q[:, :m, :m])
             if not ok.all():
                 return None
-            Qux = lux_a[:, j] + BtP @ A_a[:, j]
-            gains[:, j] = K = -Quu_inv @ Qux
-            P = lxx_a[:, j] + A_a[:, j].mT @ P @ A_a[:, j] + Qux.mT @ K
+            Qux = Q[:, :m, m:]
+            gains[j] = K = -Quu_inv @ Qux
+            P = Q[:, m:, m:] + Qux.mT @ K
             P = 0.5 * (P + P.mT)
-    gains = gains.reshape(total, m, na)[:T]
+    gains = np.swapaxes(gains, 0, 1).reshape(blocks * L, m, na)[:T]
     return LQSolution(k=gains[:, :, n], K=gains[:, :, :n])
+
+
+class _Newton(Enum):
+    """How `_newton` ended."""
+
+    CONVERGED = "converged"
+    DIVERGED = "diverged"
+    UNFAITHFUL = "unfaithful"  # a state known exact left the prediction by more than the bound
+
+
+def _newton(
+    model: Model,
+    dt: float,
+    X: np.ndarray,
+    plan_states: np.ndarray,
+    base: np.ndarray,
+    gains: np.ndarray,
+    max_iterations: int,
+    tolerance: float,
+    predicted: np.ndarray | None = None,
+    bound: float = np.inf,
+) -> tuple[_Newton, np.ndarray, np.ndarray, int]:
+    """Newton's iterations of `closed_loop_scan` from `X: (N, n)` (its first state the start), for the
+    law `u_k = base[k] + gains[k] (x_k - plan_states[k])`. Returns how they ended, the last states
+    and controls, and `p`: states `X[:p+1]` and controls `U[:p]` are the rollout's own (every defect
+    before them within the tolerance). With a finite `bound`, `UNFAITHFUL` as soon as one of those
+    states leaves `predicted: (N, n)` by more than `bound`."""
+    scale = 1.0 + np.abs(X).max()
+    largest, growing = np.inf, 0
+    with np.errstate(all="ignore"):
+        for _ in range(max_iterations + 1):
+            U = base + (gains @ (X[:-1] - plan_states[:-1])[:, :, None])[:, :, 0]
+            defects = model.step(X[:-1], U, dt) - X[1:]
+            worst = np.abs(defects).max(axis=1)
+            inexact = ~(worst <= tolerance * scale)  # also NaN
+            if not inexact.any():
+                return _Newton.CONVERGED, X, U, len(U)
+            exact = int(np.argmax(inexact))
+            if bound < np.inf and np.abs(X[: exact + 1] - predicted[: exact + 1]).max() > bound:
+                return _Newton.UNFAITHFUL, X, U, exact
+            previous, largest = largest, worst.max()
+            growing = growing + 1 if largest > previous else 0
+            if not np.isfinite(largest) or growing == 2:  # Newton diverging
+                return _Newton.DIVERGED, X, U, exact
+            A, B = model.jacobians(X[:-1], U, dt)
+            X = X + affine_scan(A + B @ gains, defects, np.zeros(X.shape[1]))
+    return _Newton.DIVERGED, X, U, exact
 
 
 def closed_loop_scan(
@@ -247,20 +306,78 @@ def closed_loop_scan(
     X = np.array(plan_states if guess is None else guess, dtype=float)
     X[0] = x0
     base = plan_controls if feedforward is None else plan_controls + feedforward
-    scale = 1.0 + np.abs(X).max()
-    largest, growing = np.inf, 0
-    with np.errstate(all="ignore"):
-        for _ in range(max_iterations + 1):
-            U = base + (gains @ (X[:-1] - plan_states[:-1])[:, :, None])[:, :, 0]
-            defects = model.step(X[:-1], U, dt) - X[1:]
-            previous, largest = largest, np.abs(defects).max()
-            if not np.isfinite(largest):
-                return None
-            if largest <= tolerance * scale:
-                return X, U
-            growing = growing + 1 if largest > previous else 0
-            if growing == 2:  # Newton diverging
-                return None
-            A, B = model.jacobians(X[:-1], U, dt)
-            X = X + affine_scan(A + B @ gains, defects, np.zeros_like(x0))
-    return None
+    ended, X, U, _ = _newton(model, dt, X, plan_states, base, gains, max_iterations, tolerance)
+    return (X, U) if ended is _Newton.CONVERGED else None
+
+
+def faithful_rollout(
+    model: Model,
+    dt: float,
+    x0: np.ndarray,
+    plan_states: np.ndarray,
+    plan_controls: np.ndarray,
+    gains: np.ndarray,
+    feedforward: np.ndarray,
+    predicted: np.ndarray,
+    bound: float,
+    max_iterations: int = 8,
+    tolerance: float = 1e-13,
+) -> tuple[tuple[np.ndarray, np.ndarray] | None, bool]:
+    """A line search's closed-loop rollout: `closed_loop_scan` started from the linear prediction
+    `predicted: (N, n)`, or None as soon as a state known to be the rollout's own leaves
+    `predicted` by more than `bound` (max norm; the caller rejects such a step whatever the rest).
+    Where Newton diverges, the plain loop (`closed_loop_steps`) takes over from the last state
+    Newton got right. Returns the rollout (states `(N, n)`, applied controls `(N-1, m)`) or None,
+    and whether the plain loop ran. Shapes as `closed_loop_scan`."""
+    X = np.array(predicted, dtype=float)
+    X[0] = x0
+    ended, X, U, p = _newton(
+        model, dt, X, plan_states, plan_controls + feedforward, gains, max_iterations, tolerance, predicted, bound
+    )
+    if ended is _Newton.CONVERGED:
+        return (X, U), False
+    if ended is _Newton.UNFAITHFUL:
+        return None, False
+    rest = closed_loop_steps(
+        model, dt, X[p], plan_states[p:], plan_controls[p:], gains[p:], feedforward[p:], predicted[p:], bound
+    )
+    if rest is None:
+        return None, True
+    return (np.concatenate([X[:p], rest[0]]), np.concatenate([U[:p], rest[1]])), True
+
+
+def closed_loop_steps(
+    model: Model,
+    dt: float,
+    x0: np.ndarray,
+    plan_states: np.ndarray,
+    plan_controls: np.ndarray,
+    gains: np.ndarray,
+    feedforward: np.ndarray,
+    predicted: np.ndarray,
+    bound: float,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """`closed_loop_scan`'s rollout one step at a time (where Newton does not converge), in
+    scalar arithmetic (`model.step_into`, no numpy call per step); None as soon as a state leaves
+    `predicted: (N, n)` by more than `bound` (max norm) or is not finite: the caller rejects
+    such a rollout whatever its rest.
+
+    `plan_states: (N, n)`, `plan_controls: (N-1, m)`, `gains: (N-1, m, n)`, `feedforward: (N-1, m)`.
+    Returns the states `(N, n)` and the applied controls `(N-1, m)`.
+    """
+    T, n = plan_controls.shape[0], plan_states.shape[1]
+    base = (plan_controls + feedforward).tolist()
+    plan, rows, targets = plan_states.tolist(), gains.tolist(), predicted.tolist()
+    step = model.step_into
+    x = [float(v) for v in x0]
+    states, controls = [x], []
+    for k in range(T):
+        error = list(map(sub, x, plan[k]))
+        u = [b + sum(map(mul, row, error)) for b, row in zip(base[k], rows[k], strict=True)]
+        x = [0.0] * n
+        step(states[-1], u, dt, x)
+        if not max(map(abs, map(sub, x, targets[k + 1]))) <= bound:  # also NaN
+            return None
+        states.append(x)
+        controls.append(u)
+    return np.array(states), np.array(controls)

@@ -197,8 +197,13 @@ def faithful(Xs: np.ndarray, X: np.ndarray, alphas: np.ndarray, step_X: np.ndarr
     takes the same steps."""
     with np.errstate(all="ignore"):
         deviation = np.abs(Xs - X - alphas[:, None, None] * step_X).max(axis=(1, 2))
-        floor = np.sqrt(np.finfo(float).eps) * (1.0 + np.abs(X).max())  # round-off of a rollout: no test below it
-        return deviation <= FIDELITY * alphas * np.abs(step_X).max() + floor
+        return deviation <= tolerated(X, alphas, step_X)
+
+
+def tolerated(X: np.ndarray, alphas: np.ndarray, step_X: np.ndarray) -> np.ndarray:
+    """`(L,)`: the largest deviation `faithful` lets a rollout of each step size have."""
+    floor = np.sqrt(np.finfo(float).eps) * (1.0 + np.abs(X).max())  # round-off of a rollout: no test below it
+    return FIDELITY * alphas * np.abs(step_X).max() + floor
 
 
 def acceptable(reduction: np.ndarray, alphas: np.ndarray, dV: tuple[float, float], armijo: float) -> np.ndarray:

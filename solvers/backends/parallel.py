@@ -14,9 +14,9 @@ from .base import (
     acceptable,
     choose,
     faithful,
-    forward_pass,
     linear_step,
     plain_loop,
+    tolerated,
 )
 
 CLOSED_LOOP_TOLERANCE = 1e-15  # of the state scale: a few round-offs (the line search's rollouts stop at 1e-13)
@@ -26,9 +26,10 @@ class ParallelBackend(BackendBase):
     """The backward pass is the same Riccati recursion, by blocks (`scan.riccati_scan`), with the
     adjoint gradient from `scan.costates`. The forward pass is iLQR's closed loop
     `u = U + alpha k + K (x - X)`, rolled out by Newton's method on the whole trajectory
-    (`scan.closed_loop_scan`, started from the linearized prediction); where that does not
+    (`scan.faithful_rollout`, started from the linearized prediction); where that does not
     converge (large steps, far from the optimum) by the plain loop (counted in
-    `sequential_rollouts`): the same rollout either way. With `ddp` the second-order dynamics
+    `sequential_rollouts`): the same rollout either way. A rollout is given up as soon as a state
+    of it leaves the trust region (`faithful`), which rejects it whatever the rest. With `ddp` the second-order dynamics
     terms are weighted by the costates, as in the sequential passes (Pantoja's exact Newton
     step of `J(U)`). `mu` adds `mu |du|^2 / 2` to the subproblem (the same as theirs while
     `mu = 0`, which it is unless no step size was accepted). No box-QP form: refuses limits.
@@ -58,10 +59,8 @@ class ParallelBackend(BackendBase):
         lux = np.zeros((T, m, n))
         luu = np.broadcast_to(problem.R, (T, m, m))
         if ddp:  # second-order terms of the Lagrangian, lam_{k+1} . f_k''
-            fxx, fxu, fuu = expansion.hessians
-            lxx = lxx + np.einsum("ki,kijl->kjl", lam[1:], fxx)
-            lux = np.einsum("ki,kijl->klj", lam[1:], fxu)
-            luu = luu + np.einsum("ki,kijl->kjl", lam[1:], fuu)
+            hxx, lux, huu = problem.model.hessian_terms(expansion.X[:-1], expansion.U, problem.dt, lam[1:])
+            lxx, luu = lxx + hxx, luu + huu
         data = (terms.lx, terms.lu, lxx, lux, luu, gradient, terms.lf)
         self._expansion = ((expansion, ddp), data)
         return data
@@ -94,14 +93,14 @@ class ParallelBackend(BackendBase):
         reduction = np.full(len(alphas), -np.inf)
         for i, alpha in enumerate(alphas):
             guess = X + alpha * step_X  # the linearized prediction
-            rolled = scan.closed_loop_scan(
-                problem.model, problem.dt, problem.x0, X, U, bp.K, alpha * bp.k, guess=guess, max_iterations=8
+            surely = 1.001 * tolerated(X, alphas[i : i + 1], step_X)[0]  # beyond it surely not `faithful`
+            rolled, plain = scan.faithful_rollout(
+                problem.model, problem.dt, problem.x0, X, U, bp.K, alpha * bp.k, guess, surely
             )
-            if rolled is not None:
-                Xs[i], Us[i] = rolled
-            else:  # Newton did not converge (a large step far from the optimum): the plain loop, same rollout
-                self.sequential_rollouts += 1
-                Xs[i : i + 1], Us[i : i + 1], _ = forward_pass(problem, X, U, bp.k, bp.K, alphas[i : i + 1])
+            self.sequential_rollouts += plain  # Newton did not converge (a large step far from the optimum)
+            if rolled is None:
+                continue
+            Xs[i], Us[i] = rolled
             with np.errstate(all="ignore"):
                 change = problem.cost_change(X, U, Xs[i], Us[i])
             if np.isfinite(change) and faithful(Xs[i : i + 1], X, alphas[i : i + 1], step_X)[0]:
