@@ -314,7 +314,7 @@ def _build_table() -> list[Param]:
             "choice",
             "best",
             "iLQR",
-            "initial guess: best of nominal and LQR, the nominal controls, or the LQR closed loop",
+            "initial guess: best of LQR and the careful nominal start, the nominal controls, or the LQR closed loop",
             choices=INITS,
         ),
     ]

@@ -3,8 +3,9 @@
 Per case (a config: shape, initial offset, waypoint density, model), the same problem solved by
 
 - tracktune iLQR (DDP, the config's settings) from each start alone (`init: nominal`,
-  `init: lqr`) and with `init: best` (both, plus the careful start where `solvers.starts`
-  calls for it: the "careful" column says why it ran);
+  `init: lqr`) and with `init: best` (the LQR start and the careful nominal start,
+  `solvers.starts`; "first step" is the plain nominal start's first step size: below 1 its
+  Newton step was cut);
 - scipy's L-BFGS-B on the controls with the adjoint gradient, from the nominal and from the LQR
   controls (`tests/test_trust.py::lbfgs`, the tests' independent reference; skipped above
   `--lbfgs-max-knots`, where it takes minutes);
@@ -94,10 +95,13 @@ def measure(settings: dict, lbfgs_max_knots: int) -> dict:
     problem, options = sc.problem, ilqr_options(sc.config)
     row: dict = {"N": problem.N, "model": problem.model.name}
     for init in ("nominal", "lqr"):
-        row[init] = ilqr(problem, options=replace(options, init=init)).cost
+        result = ilqr(problem, options=replace(options, init=init))
+        row[init] = result.cost
+        if init == "nominal":
+            row["first_step"] = result.stats.ilqr.starts[0].first_step
     best, row["t_best"] = timed(lambda: ilqr(problem, options=options))
     facts = best.stats.ilqr
-    row["best"], row["kept"], row["careful"] = best.cost, facts.init, facts.careful_start
+    row["best"], row["kept"] = best.cost, facts.init
     row["status"] = best.status.value
     row["t_careful"] = sum(s.seconds for s in facts.starts if s.start == CAREFUL)
     row["lbfgs"] = {}
@@ -170,7 +174,7 @@ def main() -> None:
     if fast.AVAILABLE:
         fast.preload()
     print(
-        "| case | N | iLQR nominal | iLQR lqr | iLQR best (kept) | careful | L-BFGS-B nominal | L-BFGS-B lqr "
+        "| case | N | iLQR nominal | iLQR lqr | iLQR best (kept) | first step | L-BFGS-B nominal | L-BFGS-B lqr "
         "| IPOPT | best / L-BFGS-B | best / IPOPT | iLQR best s | of which careful s | IPOPT s | x IPOPT |"
     )
     print("|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
@@ -187,7 +191,7 @@ def main() -> None:
             f"{r['nominal']:.6g}",
             f"{r['lqr']:.6g}",
             f"{r['best']:.6g} ({r['kept']})",
-            r["careful"] or "-",
+            f"{r['first_step']:g}",
             f"{lb['nominal']:.6g}" if "nominal" in lb else "-",
             f"{lb['lqr']:.6g}" if "lqr" in lb else "-",
             f"{r['ipopt']:.6g}",

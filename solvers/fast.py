@@ -239,9 +239,11 @@ def _backward(A, B, dX, dU, Q, R, Qf, mu, fxx, fxu, fuu, ddp, U, limits, k_ff, K
                 s += A[t, l, i] * lam[l]
             lam_new[i] = s
         lam[:] = lam_new
+        for i in range(m):  # the subproblem's mu |du|^2 / 2: in the gains and in the value update alike
+            H[n + i, n + i] += mu
         for i in range(m):
             for j in range(m):
-                Quu[i, j] = H[n + i, n + j] + (mu if i == j else 0.0)
+                Quu[i, j] = H[n + i, n + j]
         if m == 2:
             det = Quu[0, 0] * Quu[1, 1] - Quu[0, 1] * Quu[1, 0]
             if Quu[0, 0] <= 0.0 or det <= 0.0:
@@ -266,7 +268,7 @@ def _backward(A, B, dX, dU, Q, R, Qf, mu, fxx, fxu, fuu, ddp, U, limits, k_ff, K
                 K_fb[t, i, c] = -s
         if m == 2 and (np.isfinite(limits[0]) or np.isfinite(limits[1])):
             _clamp_step(Quu, g[n:], H[n:, :n], -limits - U[t], limits - U[t], k_ff[t], K_fb[t])
-        # Vx = Qx + K' Quu k + K' Qu + Qux' k;  Vxx = Qxx + K' Quu K + K' Qux + Qux' K  (Quu unregularized)
+        # Vx = Qx + K' Quu k + K' Qu + Qux' k;  Vxx = Qxx + K' Quu K + K' Qux + Qux' K
         for i in range(n):
             s = g[i]
             for a in range(m):

@@ -41,8 +41,8 @@ class ILQROptions:
     `tolerance`: stop when the relative cost change of an accepted step is below it and
     `max |dJ/dU|` is within `GRADIENT_SLACK` times `gradient_tolerance`.
     `gradient_tolerance`: stop when `max |dJ/dU|` is below it. `ddp`: add the second-order
-    dynamics terms. `init`: `"best"` (solve from nominal and from LQR, and the careful start
-    where `solvers.starts` calls for it; keep the lowest final cost), `"nominal"` (`U = ur`)
+    dynamics terms. `init`: `"best"` (solve from LQR and from the nominal controls begun with a
+    Levenberg-Marquardt term, `solvers.starts`; keep the lowest final cost), `"nominal"` (`U = ur`)
     or `"lqr"` (the LQR closed-loop controls); a given `U_init` overrides it. The line search
     accepts a step size whose actual reduction is at least `armijo` times the expected one:
     the largest such (`"backtracking"`), or the one that reduces the cost most (`"best"`).
@@ -229,8 +229,8 @@ def ilqr(
     lqr: ControllerResult | None = None,
     plant: Plant | None = None,
 ) -> ControllerResult:
-    """Optimize the controls from `U_init: (N-1, m)` (or `options.init`; `"best"` runs from both
-    starts, and the careful start where `solvers.starts` calls for it, and keeps the lowest final
+    """Optimize the controls from `U_init: (N-1, m)` (or `options.init`; `"best"` runs from the LQR
+    closed loop and the careful nominal start, `solvers.starts`, and keeps the lowest final
     cost), then close the loop of the optimal plan with the TVLQR gains along it on the plant.
 
     The gains are those of the Gauss-Newton (TVLQR) recursion without the control limits,
@@ -243,11 +243,10 @@ def ilqr(
     `GRADIENT_SLACK` times `gradient_tolerance` (else the iterations go on); a solve that
     cannot decrease J any more with a larger gradient is `stalled`. `stats.ilqr` (`ILQRStats`)
     holds the start kept, every start's outcome (cost, status, iterations, first step size,
-    seconds), why the careful start ran (`careful_start`, None: it did not), the gradient norm
-    at the plan, `mu`, the backend and the counters. Everything (rollouts, the closed loop on the
-    model) runs on the backend `options.backend` selects; an explicit backend that cannot serve
-    the request is a `ValueError` naming `ilqr.backend` (unless the choice is not strict: then
-    `backend_fallback` says what ran instead).
+    seconds), the gradient norm at the plan, `mu`, the backend and the counters. Everything
+    (rollouts, the closed loop on the model) runs on the backend `options.backend` selects; an
+    explicit backend that cannot serve the request is a `ValueError` naming `ilqr.backend`
+    (unless the choice is not strict: then `backend_fallback` says what ran instead).
     """
     begin = time.perf_counter()
     limits = None if options.control_limits is None else np.asarray(options.control_limits, dtype=float)
@@ -264,8 +263,7 @@ def ilqr(
         U = U if limits is None else np.clip(U, -limits, limits)  # start feasible
         return _optimize(problem, name, U, opts, backend, limits, record)
 
-    careful = U_init is None and options.init == "best"
-    tried = solve_from_starts(problem, starts, options, optimize, callback, careful)
+    tried = solve_from_starts(problem, starts, options, optimize, callback)
     run = tried.kept
     status, reason = run.status, run.reason
     if tried.stopped:
@@ -287,7 +285,6 @@ def ilqr(
         ddp=options.ddp,
         backend=backend.name,
         backend_fallback=backend.fallback,
-        careful_start=tried.careful,
         gauss_newton_retries=run.retries,
         gauss_newton_steps=run.gauss_newton_steps,
         sequential_rollouts=backend.sequential_rollouts,

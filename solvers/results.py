@@ -92,7 +92,6 @@ class ILQRStats:
     ddp: bool
     backend: str
     backend_fallback: str | None = None
-    careful_start: str | None = None  # why `init: best` ran the careful start (`solvers.starts`); None: it did not
     gauss_newton_retries: int = 0
     gauss_newton_steps: int = 0
     sequential_rollouts: int = 0

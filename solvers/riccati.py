@@ -134,18 +134,18 @@ def backward_pass(
             Quu = Quu + (lam @ fuu[k]).reshape(m, m)
         gradient[k] = lu + Bk.T @ lam
         lam = lx + Ak.T @ lam
-        Quu_inv = _inverse_if_positive_definite(Quu + eye_m)
+        Quu = Quu + eye_m  # the subproblem's mu |du|^2 / 2: in the gains and in the value update alike
+        Quu_inv = _inverse_if_positive_definite(Quu)
         if Quu_inv is None:
             return None
         if limits is None:
             kk = -Quu_inv @ Qu
             KK = -Quu_inv @ Qux
         else:
-            Quu_reg = Quu + eye_m
-            kk, free = box_qp(Quu_reg, Qu, -limits - U[k], limits - U[k])
+            kk, free = box_qp(Quu, Qu, -limits - U[k], limits - U[k])
             KK = np.zeros((m, n))
             if free.any():
-                KK[free] = -np.linalg.solve(Quu_reg[np.ix_(free, free)], Qux[free])
+                KK[free] = -np.linalg.solve(Quu[np.ix_(free, free)], Qux[free])
         k_ff[k], K_fb[k] = kk, KK
         QuuK = Quu @ KK
         Vx = Qx + KK.T @ (Quu @ kk) + KK.T @ Qu + Qux.T @ kk

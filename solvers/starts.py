@@ -1,22 +1,22 @@
-"""Where iLQR starts, and when one start is not enough.
+"""Where iLQR starts.
 
 The tracking cost has several local optima once the initial offset is large (a robot facing
 backwards may turn round to the left or to the right), and which one the iterations reach
 depends on the start and on the first steps. `ilqr.init` picks the starts (`initial_guesses`);
 `solve_from_starts` optimizes from each and keeps the lowest final cost.
 
-The careful start (under `init: best`). The iterations start with no Levenberg-Marquardt term
-(`mu_init = 0`): the first step is the full Newton (Riccati) step of the quadratic model at the
-start. Where the line search has to cut that step, the start lies outside the region where its
-quadratic model holds, and the short piece of a long Newton step can lead into a worse basin
-than the steepest-descent-like steps L-BFGS-B takes from the same start (unicycle3, offset
-(-5, 5, 3.0): 665.26 against L-BFGS-B's 622.58). Then, and where the starts ended at different
-costs (several optima in reach) or none converged, `best` also runs from the nominal controls
-with `mu` started at `CAREFUL_MU` times R's largest eigenvalue (`careful_mu`): `Quu + mu I`
-makes the first steps short and close to the gradient's direction, and `mu` falls by the usual
-schedule (halving, then faster) after each accepted step, so the iterations end with the same
-Newton steps. Where the nominal start takes its full first step and the starts agree (small
-offsets: the default case), nothing more runs.
+The careful nominal start (`init: best`). Plain iterations start with no Levenberg-Marquardt
+term (`mu_init = 0`): the first step is the full Newton (Riccati) step of the quadratic model
+at the start, and far from the optimum (a large offset, or a long horizon whose model is poor
+at the reference controls) a piece of that long step can lead into a worse basin than the
+steepest-descent-like steps L-BFGS-B and IPOPT take (unicycle3, offset (-5, 5, 3.0): 665.26
+against L-BFGS-B's 622.58; the bell at 1,000 waypoints, offset (0.3, -0.3, 0.3): 8.4795
+against IPOPT's 7.5839, with every step taken in full). `best` therefore starts from the
+nominal controls with `mu` at `CAREFUL_MU` times R's largest eigenvalue (`careful_mu`):
+`Quu + mu I` makes the first steps short and close to the gradient's direction, and `mu` falls
+by the usual schedule after each accepted step, so the iterations end with Newton steps. On 54
+cases (the shapes, the bell at 100-2,000 waypoints, 32 large offsets) it never ended above the
+plain nominal start, and below it in 7, at the same total time (README, "init").
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from .results import ControllerResult, StartOutcome
 from .sim import DEFAULT_CHOICE, rollout
 
 INITS = ("best", "nominal", "lqr")
-CAREFUL_MU = 10.0  # the careful start's initial Levenberg-Marquardt term, in units of R's largest eigenvalue
+CAREFUL_MU = 10.0  # the careful nominal start's initial Levenberg-Marquardt term, in units of R's largest eigenvalue
 SAME = 1e-6  # final costs within this (relative) of each other are one optimum; farther apart, different optima
 CAREFUL = "nominal (careful)"
 
@@ -48,8 +48,9 @@ def initial_guesses(
 ) -> list[tuple[str, np.ndarray]]:
     """The starts `(name, controls (N-1, m))` for `init`: `"nominal"` (`U = ur`), `"lqr"` (the
     closed-loop controls of `lqr`, computed with the per-waypoint LQR, or TVLQR where that is
-    undefined, when not given) or `"best"`: both (one where they coincide, or where the LQR
-    closed loop diverged), lower cost first. Closed loops and rollouts run on `backend`.
+    undefined, when not given) or `"best"`: the LQR start and the careful nominal start
+    (`CAREFUL`: `U = ur`, begun with `careful_mu`; alone where the LQR closed loop diverged or
+    gives the nominal controls), lower cost first. Closed loops and rollouts run on `backend`.
     """
     if init not in INITS:
         raise ValueError(f"ilqr.init: unknown initial guess {init!r}; allowed: {', '.join(INITS)}")
@@ -64,15 +65,16 @@ def initial_guesses(
     from_lqr = ("lqr", np.array(lqr.controls))
     if init == "lqr":
         return [from_lqr]
+    careful = (CAREFUL, nominal)
     if lqr.status == Status.DIVERGED or np.array_equal(from_lqr[1], nominal) or not np.all(np.isfinite(from_lqr[1])):
-        return [("nominal", nominal)]  # a diverged closed loop is round-off: no start for one answer per config
+        return [careful]  # a diverged closed loop is round-off: no start for one answer per config
     if lqr.cost <= problem.cost(rollout(problem, nominal, backend=backend), nominal):
-        return [from_lqr, ("nominal", nominal)]
-    return [("nominal", nominal), from_lqr]
+        return [from_lqr, careful]
+    return [careful, from_lqr]
 
 
 def careful_mu(problem: TrackingProblem) -> float:
-    """The careful start's `mu_init`: `CAREFUL_MU` times R's largest eigenvalue (cost per control^2,
+    """The careful nominal start's `mu_init`: `CAREFUL_MU` times R's largest eigenvalue (cost per control^2,
     the units of `Quu`), so scaling the whole cost scales it too and the iterates stay the same."""
     return CAREFUL_MU * float(np.linalg.eigvalsh(problem.R).max())
 
@@ -88,32 +90,17 @@ class Run(Protocol):
 @dataclass(frozen=True)
 class Starts:
     """The runs from every start: `kept` (the run of lowest final cost, ilqr's record),
-    `outcomes` (every start in the order run), `careful` (why the careful start ran; None: it
-    did not) and `stopped` (the last run was cancelled: no further start ran)."""
+    `outcomes` (every start in the order run) and `stopped` (the last run was cancelled: no
+    further start ran)."""
 
     kept: Any
     kept_start: str
     outcomes: tuple[StartOutcome, ...]
-    careful: str | None
     stopped: bool
 
 
 Optimize = Callable[[str, np.ndarray, Any, Callable | None], Run]
 """`optimize(name, U: (N-1, m), options, callback) -> run`: one optimization from `U`."""
-
-
-def careful_reason(outcomes: list[StartOutcome]) -> str | None:
-    """Why the outcomes call for the careful start (None: they do not): the nominal start's first
-    step was cut by the line search, the starts ended apart, or none converged."""
-    nominal = next((o for o in outcomes if o.start == "nominal"), None)
-    costs = [o.cost for o in outcomes]
-    if nominal is not None and nominal.first_step < 1.0:
-        return f"the nominal start's first step was cut to {nominal.first_step:g}"
-    if max(costs) - min(costs) > SAME * abs(min(costs)):
-        return "the starts ended in different optima"
-    if not any(o.status.converged for o in outcomes):
-        return "no start converged"
-    return None
 
 
 def keep(runs: list[tuple[str, Run]]) -> tuple[str, Run]:
@@ -131,38 +118,30 @@ def solve_from_starts(
     options: Any,
     optimize: Optimize,
     callback: Callable | None = None,
-    careful: bool = False,
 ) -> Starts:
-    """Optimize from each of `starts` (`(name, U: (N-1, m))`) with `options` (ilqr's `ILQROptions`)
-    and keep the lowest final cost (`keep`); with `careful` (`init: best`) add the careful start
-    where `careful_reason` says so (module doc). A cancelled run (`Status.STOPPED`) ends the loop."""
+    """Optimize from each of `starts` (`(name, U: (N-1, m))`) with `options` (ilqr's `ILQROptions`;
+    the `CAREFUL` start with `mu_init` at least `careful_mu`) and keep the lowest final cost
+    (`keep`). A cancelled run (`Status.STOPPED`) ends the loop."""
     runs: list[tuple[str, Run]] = []
     outcomes: list[StartOutcome] = []
-
-    def run(name: str, U: np.ndarray, opts: Any) -> bool:
+    going = True
+    for name, U in starts:
         steps: list[float] = []
 
-        def record(info):
+        def record(info, steps=steps):
             if not steps:
                 steps.append(info.step_size)
             return None if callback is None else callback(info)
 
+        opts = replace(options, mu_init=max(options.mu_init, careful_mu(problem))) if name == CAREFUL else options
         begin = time.perf_counter()
         result = optimize(name, U, opts, record)
         seconds = time.perf_counter() - begin
         runs.append((name, result))
         first = steps[0] if steps else 1.0  # converged before a step: nothing was cut
         outcomes.append(StartOutcome(name, float(result.cost), result.status, result.iterations, first, seconds))
-        return result.status != Status.STOPPED
-
-    going = True
-    for name, U in starts:
-        going = run(name, U, options)
+        going = result.status != Status.STOPPED
         if not going:
             break
-    reason = careful_reason(outcomes) if going and careful else None
-    if reason is not None:
-        nominal = dict(starts).get("nominal", np.array(problem.ur))
-        going = run(CAREFUL, nominal, replace(options, mu_init=max(options.mu_init, careful_mu(problem))))
     kept_start, kept = keep(runs)
-    return Starts(kept, kept_start, tuple(outcomes), reason, not going)
+    return Starts(kept, kept_start, tuple(outcomes), not going)

@@ -14,11 +14,25 @@ import numpy as np
 import pytest
 import scipy.optimize
 
+import paths
 from app.cli import main
 from app.config import Config, ConfigError
 from app.report import comparison_rows
 from app.session import build_scenario, ilqr_options, rerun_on_plant, solve
-from solvers import ProblemError, Signal, Status, cost_gradient, fast, ilqr, linearize, per_waypoint_lqr, rollout
+from solvers import (
+    ILQROptions,
+    ProblemError,
+    Signal,
+    Status,
+    TrackingProblem,
+    cost_gradient,
+    fast,
+    get_model,
+    ilqr,
+    linearize,
+    per_waypoint_lqr,
+    rollout,
+)
 from solvers.backends import Expansion
 from solvers.lqr import DIVERGED_SENSITIVITY
 from solvers.mpc import mpc
@@ -118,7 +132,7 @@ def test_every_backend_gives_the_same_answer_within_1_percent_of_lbfgs(model, dt
     assert len(statuses) == 1 and statuses.pop().converged, {b: r.status for b, r in results.items()}
     costs = np.array([r.cost for r in results.values()])
     assert costs.max() - costs.min() <= 1e-6 * costs.min(), costs
-    assert len({(r.stats.ilqr.init, r.stats.ilqr.careful_start) for r in results.values()}) == 1
+    assert len({r.stats.ilqr.init for r in results.values()}) == 1
     best_lbfgs = min(lbfgs(problem, U) for _, U in initial_guesses(problem, "best"))
     assert costs.max() <= 1.01 * best_lbfgs, (costs.max(), best_lbfgs)
     # init best keeps the lowest final cost of its starts
@@ -132,9 +146,8 @@ def test_the_careful_start_reaches_the_lbfgs_optimum_where_the_nominal_newton_st
     optimum = lbfgs(problem, np.array(problem.ur))  # 622.58
     nominal = ilqr(problem, options=replace(options, init="nominal"))
     assert nominal.status.converged and nominal.cost > 1.05 * optimum, "the plain start: another optimum (665.26)"
+    assert starts_of(nominal)["nominal"].first_step < 1.0  # its full Newton step was cut
     best = ilqr(problem, options=options)
-    assert best.stats.ilqr.careful_start.startswith("the nominal start's first step was cut")
-    assert starts_of(best)["nominal"].first_step < 1.0
     assert best.stats.ilqr.init == CAREFUL and best.status.converged
     assert best.cost == pytest.approx(optimum, rel=1e-6)
     assert np.abs(cost_gradient(problem, best.plan_controls)).max() <= GRADIENT_SLACK * options.gradient_tolerance
@@ -144,25 +157,42 @@ def test_the_careful_start_reaches_the_lbfgs_optimum_where_the_nominal_newton_st
     assert ilqr(scaled, options=options).cost == pytest.approx(10 * best.cost, rel=1e-6)
 
 
-def test_the_default_case_runs_no_careful_start():
+def test_the_careful_start_reaches_ipopts_optimum_on_a_long_path_where_every_newton_step_is_full():
+    # the bell at 1,000 waypoints (parameter spacing, dt 0.1), offset (0.3, -0.3, 0.3): the plain nominal start
+    # takes every step in full and ends at 8.4795, IPOPT (and L-BFGS-B) from the same start at 7.5839
+    model = get_model("unicycle3")
+    kin = paths.kinematics(paths.waypoints("bell", 1000, spacing="parameter"), 0.1)
+    r, ur = model.lift_reference(kin.positions, kin.headings, kin.speeds, kin.turn_rates)
+    x0 = r[0] + [0.3, -0.3, 0.3]
+    problem = TrackingProblem(model, 0.1, r, ur, np.diag([10, 10, 1]), np.diag([0.1, 0.1]), np.diag([100, 100, 10]), x0)
+    options = ILQROptions(tolerance=0.0, gradient_tolerance=1e-6, max_iterations=3000, ddp=True)
+    plain = ilqr(problem, options=replace(options, init="nominal"))
+    assert starts_of(plain)["nominal"].first_step == 1.0 and plain.status.converged
+    best = ilqr(problem, options=options)
+    assert best.status.converged and best.stats.ilqr.init == CAREFUL
+    assert best.cost < 0.95 * plain.cost
+    assert best.cost <= 1.001 * lbfgs(problem, np.array(problem.ur))
+
+
+def test_init_best_runs_the_lqr_and_the_careful_nominal_start():
     sc = scenario()
     result = ilqr(sc.problem, options=ilqr_options(sc.config))
-    assert result.stats.ilqr.careful_start is None and CAREFUL not in starts_of(result)
-    assert all(s.first_step == 1.0 for s in result.stats.ilqr.starts)
+    assert set(starts_of(result)) == {"lqr", CAREFUL}
+    plain = ilqr(sc.problem, options=replace(ilqr_options(sc.config), init="nominal"))
+    assert result.cost == pytest.approx(plain.cost, rel=1e-9)  # the default case: one optimum
 
 
 def test_a_cancelled_start_runs_no_further_start():
-    sc = offset_scenario("unicycle3", 0.1, (-5.0, 5.0, 3.0))
+    sc = scenario()
     seen = []
 
-    def cancel_in_the_careful_start(info):
+    def cancel_in_the_first_start(info):
         seen.append(info.iteration)
-        return Signal.STOP if len(seen) > 1 and info.iteration == 1 else None  # the second start's first iteration
+        return Signal.STOP if info.iteration == 1 else None
 
-    result = ilqr(sc.problem, options=ilqr_options(sc.config), callback=cancel_in_the_careful_start)
-    assert result.status == Status.STOPPED
-    assert list(starts_of(result)) == ["nominal", CAREFUL]
-    assert starts_of(result)[CAREFUL].status == Status.STOPPED
+    result = ilqr(sc.problem, options=ilqr_options(sc.config), callback=cancel_in_the_first_start)
+    assert result.status == Status.STOPPED and seen == [1]
+    assert len(result.stats.ilqr.starts) == 1 and result.stats.ilqr.starts[0].status == Status.STOPPED
 
 
 def test_init_best_keeps_the_lower_final_cost_not_the_lower_start():
@@ -174,9 +204,8 @@ def test_init_best_keeps_the_lower_final_cost_not_the_lower_start():
     from_nominal = ilqr(problem, options=replace(options, init="nominal"))
     best = ilqr(problem, options=options)
     assert from_nominal.cost < 0.9 * from_lqr.cost, "the cheaper start ends in the worse optimum"
-    assert best.cost <= from_nominal.cost * (1 + 1e-12)
-    assert {"lqr", "nominal"} <= set(starts_of(best))
-    assert starts_of(best)["nominal"].cost == pytest.approx(from_nominal.cost, rel=1e-12)
+    assert best.cost <= from_nominal.cost * (1 + 1e-9)
+    assert set(starts_of(best)) == {"lqr", CAREFUL}
     assert best.cost == pytest.approx(min(s.cost for s in best.stats.ilqr.starts), rel=1e-6)
     assert best.cost <= 1.01 * lbfgs(problem, np.array(problem.ur))
 

@@ -31,8 +31,7 @@ class ParallelBackend(BackendBase):
     `sequential_rollouts`): the same rollout either way. A rollout is given up as soon as a state
     of it leaves the trust region (`faithful`), which rejects it whatever the rest. With `ddp` the second-order dynamics
     terms are weighted by the costates, as in the sequential passes (Pantoja's exact Newton
-    step of `J(U)`). `mu` adds `mu |du|^2 / 2` to the subproblem (the same as theirs while
-    `mu = 0`, which it is unless no step size was accepted). No box-QP form: refuses limits.
+    step of `J(U)`). `mu` adds `mu |du|^2 / 2` to the subproblem, as theirs do. No box-QP form: refuses limits.
     """
 
     name = "parallel"
@@ -69,7 +68,8 @@ class ParallelBackend(BackendBase):
         problem, A, B = expansion.problem, expansion.A, expansion.B
         n, m = B.shape[1:]
         lx, lu, lxx, lux, luu, gradient, pf = self._lq_data(expansion, ddp)
-        lq = scan.riccati_scan(A, B, lxx, lux, luu + mu * np.eye(m), lx, lu, problem.Qf, pf)
+        luu = luu + mu * np.eye(m)  # the subproblem's mu |du|^2 / 2, as in the sequential passes
+        lq = scan.riccati_scan(A, B, lxx, lux, luu, lx, lu, problem.Qf, pf)
         if lq is None:
             return None
         step_X, step_U = linear_step(A, B, lq.k, lq.K)
