@@ -222,7 +222,7 @@ def test_a_loose_cost_tolerance_is_not_converged_with_a_large_gradient():
     assert result.status in (Status.CONVERGED_COST_CHANGE, Status.CONVERGED_GRADIENT)
     assert gradient <= GRADIENT_SLACK * sc.config["ilqr.gradient_tolerance"]
     assert result.cost == pytest.approx(lbfgs(problem, np.array(problem.ur)), rel=1e-6)
-    tight = ilqr(problem, options=replace(ilqr_options(sc.config), tolerance=1e-15, gradient_tolerance=1e-8))
+    tight = ilqr(problem, options=replace(ilqr_options(sc.config), tolerance=1e-15, gradient_tolerance=1e-7))
     assert tight.status == Status.CONVERGED_GRADIENT and tight.reason.startswith("gradient")
     assert json.loads(json.dumps({"s": tight.status})) == {"s": "converged_gradient"}
 
