@@ -16,7 +16,7 @@ nominal controls with `mu` at `CAREFUL_MU` times R's largest eigenvalue (`carefu
 `Quu + mu I` makes the first steps short and close to the gradient's direction, and `mu` falls
 by the usual schedule after each accepted step, so the iterations end with Newton steps. On 54
 cases (the shapes, the bell at 100-2,000 waypoints, 32 large offsets) it never ended above the
-plain nominal start, and below it in 7, at the same total time (README, "init").
+plain nominal start, and below it in 4, at about the same total time (`benchmarks/careful_start.py`).
 """
 
 from __future__ import annotations
