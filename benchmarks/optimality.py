@@ -106,7 +106,7 @@ def measure(settings: dict, lbfgs_max_knots: int) -> dict:
     row["t_careful"] = sum(s.seconds for s in facts.starts if s.start == CAREFUL)
     row["lbfgs"] = {}
     if problem.N <= lbfgs_max_knots:
-        for name, U in initial_guesses(problem, "best"):
+        for name, U in initial_guesses(problem, "nominal") + initial_guesses(problem, "lqr"):
             row["lbfgs"][name], row[f"t_lbfgs_{name}"] = timed(lambda U=U: lbfgs(problem, U))
     (row["ipopt"], _), row["t_ipopt"] = timed(ipopt_solver(problem))
     return row
