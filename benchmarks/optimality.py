@@ -106,7 +106,8 @@ def measure(settings: dict, lbfgs_max_knots: int) -> dict:
     row["t_careful"] = sum(s.seconds for s in facts.starts if s.start == CAREFUL)
     row["lbfgs"] = {}
     if problem.N <= lbfgs_max_knots:
-        for name, U in initial_guesses(problem, "nominal") + initial_guesses(problem, "lqr"):
+        for start, U in initial_guesses(problem, "best"):  # the LQR start where it is one, the nominal controls
+            name = "nominal" if start == CAREFUL else start
             row["lbfgs"][name], row[f"t_lbfgs_{name}"] = timed(lambda U=U: lbfgs(problem, U))
     (row["ipopt"], _), row["t_ipopt"] = timed(ipopt_solver(problem))
     return row
