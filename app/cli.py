@@ -192,13 +192,16 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from solvers.montecarlo import monte_carlo, summarize
 
     from .executors import check_jobs, open_pool
+    from .metrics import BETTER_THRESHOLD, better, fmt, metric
     from .report import LABELS
-    from .session import build_scenario, closed_loop_laws, plant_spec, solve
+    from .session import NOISE_FREE, build_scenario, closed_loop_laws, plant_spec, solve
 
     config, base_dir = resolve_config(args.config, args.set)
     runs = config["montecarlo.runs"] if args.runs is None else _count("montecarlo.runs", args.runs, "--runs")
     if args.scheduler is None:
         check_jobs(args.jobs)
+    if not plant_spec(config).noisy:  # as the dashboard: every run would be the same
+        raise ConfigError([("plant", NOISE_FREE)])
     solution = solve(build_scenario(config, base_dir))
     controllers = closed_loop_laws(solution)  # MPC re-plans on every run's plant
 
@@ -229,12 +232,16 @@ def cmd_compare(args: argparse.Namespace) -> int:
         f"{spec.seed + runs - 1}; {pool.where}); {solution.scenario.describe()}"
     )
     print("applied controls and true states: effort and cost J are of what the robot ran")
+    print(f"better: lowest by more than {100 * BETTER_THRESHOLD:g}% of every other value (≈: all within it)")
     names = list(summary)
-    header = ["metric"] + [f"{LABELS[n]} {s}" for n in names for s in ("mean", "p95", "worst")]
-    rows = [
-        [key] + [f"{summary[n][key][s]:.4g}" for n in names for s in ("mean", "p95", "worst")]
-        for key in summary[names[0]]
-    ]
+    header = ["metric", "stat", *(LABELS[n] for n in names), "better"]
+    rows = []
+    for key in summary[names[0]]:
+        m = metric(key)
+        for i, stat in enumerate(("mean", "p95", "worst")):
+            per = {n: summary[n][key][stat] for n in names if key in summary[n]}
+            cells = [fmt(m, per[n]) if n in per else "-" for n in names]
+            rows.append([m.title if i == 0 else "", stat, *cells, better(m, per)])
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
     for r in [header, *rows]:
         print("  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True))))

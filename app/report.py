@@ -9,57 +9,45 @@ import numpy as np
 from solvers import ControllerResult
 
 from .controllers import CONTROLLERS
+from .metrics import BETTER_THRESHOLD, better, fmt, metric
 from .session import Solution, plant_spec
 
 SCHEMA = "tracktune.solve/1"
 
-# (label, results key, format); the better value is marked where lower is better.
-TABLE_ROWS = (
-    ("RMS position error [m]", "rms_position_error", "{:.4f}", True),
-    ("max position error [m]", "max_position_error", "{:.4f}", True),
-    ("RMS pos. error after start [m]", "rms_position_error_after_start", "{:.4f}", True),
-    ("max pos. error after start [m]", "max_position_error_after_start", "{:.4f}", True),
-    ("final position error [m]", "final_position_error", "{:.4f}", True),
-    ("RMS heading error [rad]", "rms_heading_error", "{:.4f}", True),
-    ("control effort [m²/s, rad²/s]", "control_effort", "{:.3f}", False),
-    ("max lateral error / half-width", "max_track_fraction", "{:.3f}", True),  # with track bounds only
-    ("knots outside the track", "knots_outside_track", "{:.0f}", True),
-    ("cost J", "cost", "{:.6g}", True),
-    ("iterations", "iterations", "{:d}", False),
-    ("solve time [ms]", "solve_time_s", "{:.1f}", False),
-    ("status", "status", "{}", False),
+# the CLI table's rows, in order (labels, units, formats and the "better" rule: `app.metrics`); then the status
+TABLE_KEYS = (
+    "rms_position_error",
+    "max_position_error",
+    "rms_position_error_after_start",
+    "max_position_error_after_start",
+    "final_position_error",
+    "rms_heading_error",
+    "control_effort",
+    "max_track_fraction",  # with track bounds only
+    "knots_outside_track",
+    "cost",
+    "iterations",
+    "solve_time_s",
 )
 
 
 LABELS = {c.key: c.label for c in CONTROLLERS}
 
 
-def comparison_rows(solution: Solution) -> list[tuple[str, ...]]:
+def comparison_rows(solution: Solution, threshold: float = BETTER_THRESHOLD) -> list[tuple[str, ...]]:
     """`(label, one cell per controller..., better)` rows, controllers in `solution.results()`
-    order; `better` names the controller(s) whose value prints lowest, blank where all print equal."""
+    order; `better` as in the dashboard (`app.metrics.better`): the controller(s) lowest by more
+    than `threshold` of every other value, "≈" where none is, blank where not compared."""
     results = solution.results()
     rows = []
-    for label, key, fmt, lower_is_better in TABLE_ROWS:
+    for key in TABLE_KEYS:
         if all(key not in res for res in results.values()):
             continue  # e.g. the track-bound rows of a path without half-widths
-        scale = 1e3 if key == "solve_time_s" else 1.0
-
-        def cell(res: dict, key=key, fmt=fmt, scale=scale) -> str:
-            if key not in res:
-                return "-"
-            value = res[key]
-            return fmt.format(value * scale) if isinstance(value, float) else fmt.format(value)
-
-        cells = [cell(res) for res in results.values()]
-        comparable = {name: res[key] for name, res in results.items() if key in res}
-        better = ""
-        if lower_is_better and len(comparable) > 1:
-            shown = dict(zip(results, cells, strict=True))
-            lowest = shown[min(comparable, key=comparable.get)]
-            tied = [LABELS[name] for name in comparable if shown[name] == lowest]  # equal as printed: no winner
-            if len(tied) < len(comparable):
-                better = ", ".join(tied)
-        rows.append((label, *cells, better))
+        m = metric(key)
+        cells = [fmt(m, res[key]) if key in res else "-" for res in results.values()]
+        comparable = {name: float(res[key]) for name, res in results.items() if key in res}
+        rows.append((m.title, *cells, better(m, comparable, threshold)))
+    rows.append(("status", *(str(res.get("status", "-")) for res in results.values()), ""))
     return rows
 
 
@@ -87,6 +75,7 @@ def format_table(solution: Solution) -> str:
         )
         if i == 0:
             lines.append("  ".join("-" * w for w in widths))
+    lines.append(f"better: lowest by more than {100 * BETTER_THRESHOLD:g}% of every other value (≈: all within it)")
     return "\n".join(lines)
 
 

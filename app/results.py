@@ -10,64 +10,15 @@ does not know.
 from __future__ import annotations
 
 import io
-import re
-from dataclasses import dataclass
 
 import numpy as np
 
 from solvers import TrackingProblem
 
 from .controllers import BY_KEY, CONTROLLERS, REFERENCE_COLOR
+from .metrics import BETTER_THRESHOLD, METRICS, NOT_SHOWN, Metric, better, fmt, metric
 from .scene import BASELINE_COLOR, BUNDLE_LIGHTEN, hex_color, lighten, line_px
 from .session import Solution
-
-BETTER_THRESHOLD = 0.01  # "better" only when the lowest value beats every other by more than this (relative)
-
-
-@dataclass(frozen=True)
-class Metric:
-    """How a metric is shown: `label` with its `unit` (may be empty), format specs of the value
-    (`".4f"`) and of differences (default: the value's), whether lower is better (None: not
-    compared), and the factor from the stored value to the shown unit (s -> ms: 1e3)."""
-
-    label: str
-    unit: str
-    spec: str
-    lower_is_better: bool | None = True
-    delta_spec: str | None = None
-    scale: float = 1.0
-
-    @property
-    def title(self) -> str:
-        return f"{self.label} [{self.unit}]" if self.unit else self.label
-
-
-METRICS: dict[str, Metric] = {
-    "cost": Metric("cost J", "", ".6g", delta_spec=".4g"),
-    "cost_state": Metric("J: state error", "", ".4f"),
-    "cost_control": Metric("J: control", "", ".4f"),
-    "cost_terminal": Metric("J: terminal", "", ".4f"),
-    "rms_position_error": Metric("RMS position error", "m", ".4f"),
-    "max_position_error": Metric("max position error", "m", ".4f"),
-    "final_position_error": Metric("final position error", "m", ".4f"),
-    "rms_heading_error": Metric("RMS heading error", "rad", ".4f"),
-    "control_effort": Metric("control effort Σu²·dt", "m²/s, rad²/s", ".3f"),
-    "iterations": Metric("iterations", "", "d", None),
-    "solve_time_s": Metric("solve time", "ms", ".1f", None, scale=1e3),
-}
-_WORDS = {"rms": "RMS", "k0": "knot 0", "ilqr": "iLQR", "lqr": "LQR", "mpc": "MPC", "p95": "p95"}
-_NOT_SHOWN = ("status", "error", "reason")  # words, shown beside the table
-
-
-def metric(key: str) -> Metric:
-    """The display of results key `key`; unknown keys get a label from their words
-    (`max_position_error_after_k0` -> "max position error after knot 0 [m]")."""
-    if key in METRICS:
-        return METRICS[key]
-    label = " ".join(_WORDS.get(w, w) for w in key.split("_") if w)
-    unit = "m" if "position" in key else "rad" if "heading" in key else ""
-    lower = True if re.search(r"error|cost|effort", key) else None
-    return Metric(label, unit, ".4f" if unit else ".4g", lower)
 
 
 def cost_terms(problem: TrackingProblem, X: np.ndarray, U: np.ndarray) -> dict[str, np.ndarray]:
@@ -92,7 +43,7 @@ def _values(solution: Solution) -> dict[str, dict[str, float]]:
             continue
         terms = {f"cost_{t}": float(v.sum()) for t, v in cost_terms(problem, result.states, result.controls).items()}
         res = results[key]
-        numbers = {k: v for k, v in res.items() if k not in _NOT_SHOWN and isinstance(v, int | float)}
+        numbers = {k: v for k, v in res.items() if k not in NOT_SHOWN and isinstance(v, int | float)}
         out[key] = numbers | terms
     return out
 
@@ -103,36 +54,13 @@ def _order(keys) -> list[str]:
     return [k for k in METRICS if k in keys] + [k for k in keys if k not in METRICS]
 
 
-def _fmt(m: Metric, value: float, spec: str | None = None) -> str:
-    spec = spec or m.spec
-    return format(int(value), spec) if spec.endswith("d") else format(value * m.scale, spec)
-
-
 def _delta(m: Metric, value: float, base: float) -> str:
     """`value - base` and its relative size, or "=" when both print equal."""
-    if _fmt(m, value) == _fmt(m, base):
+    if fmt(m, value) == fmt(m, base):
         return "="
-    diff = _fmt(m, value - base, "+" + (m.delta_spec or m.spec))
+    diff = fmt(m, value - base, "+" + (m.delta_spec or m.spec))
     rel = f"{100 * (value - base) / abs(base):+.1f}%" if base != 0 else "n/a"
     return f"{diff}<br>{rel}"
-
-
-def better(m: Metric, values: dict[str, float], threshold: float = BETTER_THRESHOLD) -> str:
-    """The labels of the controllers with the lowest value (those within `threshold` (relative) of
-    it or printing equal to it tie), when they beat every other value by more than `threshold` and
-    do not print equal to it; "≈" when no controller does; "" when the metric is not compared."""
-    if m.lower_is_better is None or len(values) < 2:
-        return ""
-    lowest = min(values.values())
-
-    def close(value: float) -> bool:
-        gap = (value - lowest) / max(abs(value), abs(lowest), 1e-300)
-        return gap <= threshold or _fmt(m, value) == _fmt(m, lowest)
-
-    best = [key for key, value in values.items() if close(value)]
-    if len(best) == len(values):
-        return "≈"
-    return ", ".join(BY_KEY[key].label for key in best)
 
 
 def _table(
@@ -157,7 +85,7 @@ def _table(
     for lead, m, values, pins in rows:
         cells = [lead] if isinstance(lead, str) else list(lead)
         for key in controllers:
-            cells.append(_fmt(m, values[key]) if key in values else "-")
+            cells.append(fmt(m, values[key]) if key in values else "-")
             if pinned:
                 ok = pins is not None and key in pins and key in values and m.lower_is_better is not None
                 cells.append(_delta(m, values[key], pins[key]) if ok else "")

@@ -202,6 +202,12 @@ def build_scenario(config: Config, base_dir: Path | None = None, waypoints: np.n
     return Scenario(config, kin.positions, kin, problem, driven.closed, driven.laps, driven.half_widths)
 
 
+NOISE_FREE = (
+    "the plant is noise-free, so every Monte Carlo run would be the same: set a noise level "
+    "(plant.process_noise.*, plant.actuator_noise.* or plant.sensor_noise.*)"
+)
+
+
 def plant_spec(config: Config, seed_offset: int = 0) -> PlantSpec:
     """The config's plant; Monte Carlo run i uses `seed_offset=i`."""
     limits = (config["plant.limits.v_max"], config["plant.limits.omega_max"])

@@ -144,13 +144,18 @@ def test_compare_runs_monte_carlo_with_a_summary(tmp_path):
         str(out),
     )
     assert proc.returncode == 0, proc.stderr
-    assert "8 runs on the continuous plant (noise: yes" in proc.stdout and "rms_position_error" in proc.stdout
+    assert "8 runs on the continuous plant (noise: yes" in proc.stdout and "RMS position error [m]" in proc.stdout
+    table = [line.split() for line in proc.stdout.splitlines()]
+    assert sum(row[:1] == ["p95"] for row in table) >= 5, "a row per metric and statistic"
     assert "8/8" in proc.stderr, "a progress bar"
     doc = json.loads(out.read_text())
     assert doc["schema"] == "tracktune.compare/1" and len(doc["values"]["ilqr"]["cost"]) == 8
     worst = max(doc["values"]["lqr"]["max_position_error"])
     assert doc["summary"]["lqr"]["max_position_error"]["worst"] == pytest.approx(worst)
     assert run("compare", "--runs", "0").returncode == 2
+    refused = run("compare", "--runs", "4")  # the default plant is noise-free: every run would be the same
+    assert refused.returncode == 2 and "tracktune: plant: the plant is noise-free" in refused.stderr
+    assert "plant.sensor_noise" in refused.stderr and "Traceback" not in refused.stderr
 
 
 def test_solve_with_mpc_adds_a_controller(tmp_path):

@@ -128,10 +128,12 @@ def test_cli_compare_on_the_cluster_writes_the_local_numbers(scheduler, tmp_path
 def test_an_unreachable_scheduler_is_exit_2_in_bounded_time(tmp_path):
     address = f"tcp://127.0.0.1:{free_port()}"  # nobody listens there
     proc = subprocess.run(
-        [sys.executable, "-m", "app.cli", "compare", "--runs", "2", "--scheduler", address, "--quiet"],
+        [sys.executable, "-m", "app.cli", "compare", "--runs", "2", "--scheduler", address, "--quiet",
+         "--set", "plant.process_noise.x=0.01"],
         capture_output=True, text=True, timeout=120,  # a hang fails here
     )  # fmt: skip
     assert proc.returncode == 2, proc.stderr
     assert f"tracktune: --scheduler: cannot reach the Dask scheduler at {address}" in proc.stderr
     assert "Traceback" not in proc.stderr
-    assert main(["compare", "--runs", "2", "--scheduler", "127.0.0.1:8786"]) == 2  # not an address
+    noisy = ["--set", "plant.process_noise.x=0.01"]
+    assert main(["compare", "--runs", "2", "--scheduler", "127.0.0.1:8786", *noisy]) == 2  # not an address

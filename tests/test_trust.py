@@ -17,7 +17,8 @@ import scipy.optimize
 import paths
 from app.cli import main
 from app.config import Config, ConfigError
-from app.report import comparison_rows
+from app.metrics import metric
+from app.report import TABLE_KEYS, comparison_rows
 from app.session import build_scenario, ilqr_options, rerun_on_plant, solve
 from solvers import (
     ILQROptions,
@@ -332,10 +333,17 @@ def test_config_list_prints_yaml_and_whole_number_ranges(capsys):
 def test_the_better_column_names_no_winner_between_values_that_print_equal():
     solution = solve(scenario())
     rows = {row[0]: row for row in comparison_rows(solution)}
-    for _label, *cells, better in rows.values():
-        if better:
-            named = better.split(", ")
-            shown = dict(zip(["LQR", "iLQR"], cells, strict=True))
-            assert len({shown[n] for n in named}) == 1 and len(named) < len(shown)
+    values = solution.results()
+    for label, *cells, better in rows.values():
+        if better in ("", "≈"):
+            continue
+        key = next(k for k in TABLE_KEYS if metric(k).title == label)
+        named = better.split(", ")
+        by_label = {"LQR": values["lqr"][key], "iLQR": values["ilqr"][key]}
+        lowest = min(by_label.values())
+        # the named ones are within 1% of the lowest, every other is more than 1% above it (the dashboard's rule)
+        assert all(by_label[n] - lowest <= 0.01 * abs(lowest) for n in named)
+        assert all(v - lowest > 0.01 * abs(v) for n, v in by_label.items() if n not in named), (label, cells)
     # knot 0's error prints the same for both: no winner
-    assert rows["max position error [m]"][-1] == ""
+    assert rows["max position error [m]"][-1] == "≈"
+    assert rows["status"][1:] == ("ok", "converged_gradient", "")

@@ -1,0 +1,88 @@
+"""How metrics are shown, in the CLI's table and the dashboard alike: label and unit, number
+format, whether lower is better, and the "better" rule (lowest by more than `BETTER_THRESHOLD`
+of every other value). No GUI imports: the CLI loads it without viser."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from .controllers import BY_KEY
+
+BETTER_THRESHOLD = 0.01  # "better" only when the lowest value beats every other by more than this (relative)
+
+
+@dataclass(frozen=True)
+class Metric:
+    """How a metric is shown: `label` with its `unit` (may be empty), format specs of the value
+    (`".4f"`) and of differences (default: the value's), whether lower is better (None: not
+    compared), and the factor from the stored value to the shown unit (s -> ms: 1e3)."""
+
+    label: str
+    unit: str
+    spec: str
+    lower_is_better: bool | None = True
+    delta_spec: str | None = None
+    scale: float = 1.0
+
+    @property
+    def title(self) -> str:
+        return f"{self.label} [{self.unit}]" if self.unit else self.label
+
+
+METRICS: dict[str, Metric] = {
+    "cost": Metric("cost J", "", ".6g", delta_spec=".4g"),
+    "cost_state": Metric("J: state error", "", ".4f"),
+    "cost_control": Metric("J: control", "", ".4f"),
+    "cost_terminal": Metric("J: terminal", "", ".4f"),
+    "rms_position_error": Metric("RMS position error", "m", ".4f"),
+    "max_position_error": Metric("max position error", "m", ".4f"),
+    "final_position_error": Metric("final position error", "m", ".4f"),
+    "rms_position_error_after_start": Metric("RMS position error after start", "m", ".4f"),
+    "max_position_error_after_start": Metric("max position error after start", "m", ".4f"),
+    "rms_heading_error": Metric("RMS heading error", "rad", ".4f"),
+    "control_effort": Metric("control effort Σu²·dt", "m²/s, rad²/s", ".3f"),
+    "max_track_fraction": Metric("max lateral error / half-width", "", ".3f"),  # with track bounds only
+    "knots_outside_track": Metric("knots outside the track", "", "d"),
+    "iterations": Metric("iterations", "", "d", None),
+    "solve_time_s": Metric("solve time", "ms", ".1f", None, scale=1e3),
+}
+_WORDS = {"rms": "RMS", "k0": "knot 0", "ilqr": "iLQR", "lqr": "LQR", "mpc": "MPC", "p95": "p95"}
+NOT_SHOWN = ("status", "error", "reason")  # words, shown beside the table
+
+
+def metric(key: str) -> Metric:
+    """The display of results key `key`; unknown keys get a label from their words
+    (`max_position_error_after_k0` -> "max position error after knot 0 [m]")."""
+    if key in METRICS:
+        return METRICS[key]
+    label = " ".join(_WORDS.get(w, w) for w in key.split("_") if w)
+    unit = "m" if "position" in key else "rad" if "heading" in key else ""
+    lower = True if re.search(r"error|cost|effort", key) else None
+    return Metric(label, unit, ".4f" if unit else ".4g", lower)
+
+
+def fmt(m: Metric, value: float, spec: str | None = None) -> str:
+    """`value` as `m` shows it (in its unit; `spec` instead of `m.spec` where given)."""
+    spec = spec or m.spec
+    return format(int(value), spec) if spec.endswith("d") else format(value * m.scale, spec)
+
+
+def better(m: Metric, values: dict[str, float], threshold: float = BETTER_THRESHOLD) -> str:
+    """The labels of the controllers with the lowest value (those within `threshold` (relative) of
+    it or printing equal to it tie), when they beat every other value by more than `threshold` and
+    do not print equal to it; "≈" when no controller does; "" when the metric is not compared."""
+    if m.lower_is_better is None or len(values) < 2:
+        return ""
+    lowest = min(values.values())
+
+    def close(value: float) -> bool:
+        gap = (value - lowest) / max(abs(value), abs(lowest), 1e-300)
+        return gap <= threshold or fmt(m, value) == fmt(m, lowest)
+
+    best = [key for key, value in values.items() if close(value)]
+    if len(best) == len(values):
+        return "≈"
+    return ", ".join(BY_KEY[key].label for key in best)
+
+
