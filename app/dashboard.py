@@ -47,6 +47,7 @@ log = logging.getLogger(__name__)
 PLAYBACK_HZ = 15.0
 MARK_INTERVAL_S = 0.25  # how often playback re-sends the plots' "now" marker
 RESULTS_WIDTH = 460  # px, the right panel
+HISTORY = ("Undo", "Redo", "Pin baseline", "Unpin")
 
 
 @dataclass
@@ -97,7 +98,8 @@ class Dashboard:
             self.status = gui.add_markdown("Starting…")
             self.progress = gui.add_progress_bar(0.0, animated=True, visible=False)
             gui.add_html(legend_html())
-            self.history = gui.add_button_group("history", ("Undo", "Redo", "Pin baseline", "Unpin"))
+            # buttons, not a button group: a group's buttons cannot be disabled
+            self.history = {name: gui.add_button(name, disabled=name != "Pin baseline") for name in HISTORY}
             self.results = gui.add_markdown("")
             self.derived = gui.add_markdown("")
             with gui.add_folder("Monte Carlo"):
@@ -163,7 +165,8 @@ class Dashboard:
             backends,
         )
         self.mc_cancel.on_click(lambda _: self.jobs.cancel_monte_carlo())
-        self.history.on_click(lambda event: self._on_history(event.target.value))
+        for name, button in self.history.items():
+            button.on_click(lambda _, name=name: self._on_history(name))
         self.play.on_click(lambda _: self.set_playing(None))
         self.play_plots.on_click(lambda _: self.set_playing(None))
         self.time.on_update(lambda _: self._on_time())
@@ -224,7 +227,7 @@ class Dashboard:
                 if key in self.state.refused:
                     self.panel.revert(key, format_value(PARAMS[key], self.state.config[key]))
                 return
-            outcome = self.state.propose({key: value}, "")
+            outcome = self.state.propose({key: value}, "", live=how == "live")
             if outcome.verdict is Verdict.REFUSED and key == "path.shape" and value == FILE_SHAPE:
                 self.state.note(f"{self.state.notice} Use **Upload path** (Path tab) to bring one from your machine.")
             if outcome.verdict is Verdict.REFUSED and how == "blur":
@@ -293,6 +296,8 @@ class Dashboard:
                     control.visible = parts[2] in names
                 if control.visible and key in refused:
                     control.message.visible = True
+            if self.state.solution is not None:  # a count that follows from the path, not the config
+                self._show_waypoint_count(self.state.solution)
 
     def _render_status(self) -> None:
         """Write the status line; computed and written under the state lock, so a slow writer
@@ -301,6 +306,9 @@ class Dashboard:
             text = self.state.status_markdown()
             if self.status.content != text:
                 self.status.content = text
+            for name, can in zip(("Undo", "Redo", "Unpin"), self.state.can(), strict=True):
+                if self.history[name].disabled == can:
+                    self.history[name].disabled = not can
 
     # ---- results -----------------------------------------------------------------------------
 

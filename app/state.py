@@ -9,6 +9,7 @@ solution with `accept_solution`, which keeps it only while it belongs to the new
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
@@ -19,6 +20,7 @@ from .controllers import BY_KEY
 from .session import Solution
 
 MAX_HISTORY = 100  # undo steps kept
+COALESCE_S = 1.0  # live changes of one setting less than this apart (s) are one undo step (a drag)
 
 
 class Verdict(Enum):
@@ -60,9 +62,19 @@ class DashboardState:
     path file); it runs on every proposal before acceptance.
     """
 
-    def __init__(self, config: Config, check: Callable[[Config], Config] | None = None):
+    def __init__(
+        self,
+        config: Config,
+        check: Callable[[Config], Config] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        """`clock()` (s) times the live changes that coalesce into one undo step."""
         self.lock = threading.RLock()
         self._check = check or (lambda config: config)
+        self._clock = clock
+        # the drag in progress: (key, time of its last change, undo depth after its step); None when
+        # the next change starts a new undo step
+        self._drag: tuple[str, float, int] | None = None
         self.config = config
         self.revision = 0
         self.solution: Solution | None = None
@@ -76,8 +88,13 @@ class DashboardState:
 
     # ---- inputs ------------------------------------------------------------------------------
 
-    def propose(self, changes: dict[str, Any], what: str = "") -> Outcome:
-        """Apply `changes` ({key: value}) if valid; otherwise refuse them and change nothing."""
+    def propose(self, changes: dict[str, Any], what: str = "", live: bool = False) -> Outcome:
+        """Apply `changes` ({key: value}) if valid; otherwise refuse them and change nothing.
+
+        `live` marks a slider or choice sent while it moves: consecutive live changes of one
+        setting, each less than `COALESCE_S` after the previous one, are one undo step (the value
+        before the first, the value after the last). Any other step ends the drag.
+        An accepted change clears every refusal (they refer to the config it replaced)."""
         with self.lock:
             try:
                 if "path.file" in changes:  # a new path file replaces the points read from the old one
@@ -89,9 +106,24 @@ class DashboardState:
                 return self._refuse(exc, changes)
             for key in changes:
                 self.refused.pop(key, None)
+            now, one = self._clock(), next(iter(changes)) if len(changes) == 1 else None
+            drag = self._drag
+            dragging = (
+                live and one is not None and drag is not None and drag[0] == one
+                and now - drag[1] < COALESCE_S and drag[2] == len(self.undo_stack)
+            )
             if candidate == self.config:
+                if dragging:
+                    self._drag = (one, now, len(self.undo_stack))
                 return Outcome(Verdict.UNCHANGED, self.config, self.revision)
-            return self._accept(candidate, what)
+            self.refused.clear()
+            outcome = self._accept(candidate, what, record=not dragging)
+            top = self.undo_stack[-1] if dragging and self.undo_stack else None
+            if top is not None and top.config == self.config and top.baseline is self.baseline:
+                self.undo_stack.pop()  # dragged back to where it started: no step (the next change makes one)
+            elif live and one is not None:
+                self._drag = (one, now, len(self.undo_stack))
+            return outcome
 
     def replace(self, config: Config, what: str) -> Outcome:
         """Replace the whole config (load, reset, undo target), if usable."""
@@ -122,6 +154,7 @@ class DashboardState:
         return Outcome(Verdict.REFUSED, self.config, self.revision, errors)
 
     def _accept(self, config: Config, what: str, record: bool = True) -> Outcome:
+        self._drag = None
         if record:
             self.undo_stack.append(Snapshot(self.config, self.baseline))
             del self.undo_stack[:-MAX_HISTORY]
@@ -145,6 +178,7 @@ class DashboardState:
             if not source:
                 return None
             snapshot = source.pop()
+            self._drag = None
             target.append(Snapshot(self.config, self.baseline))
             self.baseline = snapshot.baseline
             self.refused.clear()
@@ -152,6 +186,11 @@ class DashboardState:
                 self.notice = what
                 return Outcome(Verdict.UNCHANGED, self.config, self.revision)
             return self._accept(snapshot.config, what, record=False)
+
+    def can(self) -> tuple[bool, bool, bool]:
+        """Whether Undo, Redo and Unpin would do something (their buttons are disabled otherwise)."""
+        with self.lock:
+            return bool(self.undo_stack), bool(self.redo_stack), self.baseline is not None
 
     # ---- baseline ----------------------------------------------------------------------------
 
@@ -162,6 +201,7 @@ class DashboardState:
                 return False
             self.undo_stack.append(Snapshot(self.config, self.baseline))
             self.redo_stack.clear()
+            self._drag = None
             self.baseline = self.solution
             self.notice = "pinned this result as the baseline"
             return True
@@ -171,6 +211,7 @@ class DashboardState:
             if self.baseline is not None:
                 self.undo_stack.append(Snapshot(self.config, self.baseline))
                 self.redo_stack.clear()
+                self._drag = None
                 self.baseline = None
                 self.notice = "baseline removed"
 

@@ -282,3 +282,118 @@ def test_the_waypoint_box_shows_the_count_the_path_has(dashboard):
     assert n != 40 and int(d.controls["path.waypoints"].main.value) == n and d.controls["path.waypoints"].main.disabled
     d.controls["path.speed"].commit("0")
     assert d.wait_idle(60) and not d.controls["path.waypoints"].main.disabled
+
+
+def test_a_drag_is_one_undo_step_and_a_typed_commit_or_another_setting_starts_a_new_one():
+    """Trial: one drag of R omega 0.1 -> 5.37 was ~20 undo steps (one per value the browser sent)."""
+    now = [0.0]
+    state = DashboardState(Config(), clock=lambda: now[0])
+    start = state.config["cost.R.omega"]
+    for value in np.linspace(0.2, 5.37, 20):  # the browser sends the dragged value every ~50 ms
+        now[0] += 0.05
+        assert state.propose({"cost.R.omega": float(value)}, live=True).verdict is Verdict.ACCEPTED
+    assert len(state.undo_stack) == 1 and state.config["cost.R.omega"] == 5.37
+    now[0] += 0.05
+    state.propose({"cost.R.omega": 4.0})  # typed: a new step even within the interval
+    now[0] += 0.05
+    state.propose({"cost.R.omega": 3.0}, live=True)  # a drag right after the typed value: a new step
+    now[0] += 0.05
+    state.propose({"cost.R.v": 0.5}, live=True)  # another setting: a new step
+    now[0] += 0.05
+    state.propose({"cost.R.omega": 2.0}, live=True)  # back to omega: a new step again
+    now[0] += 2.0
+    state.propose({"cost.R.omega": 1.0}, live=True)  # after a quiet second: a new step
+    assert len(state.undo_stack) == 6
+    walked = []
+    while state.undo() is not None:
+        walked.append(state.config["cost.R.omega"])
+    assert walked == [2.0, 3.0, 3.0, 4.0, 5.37, start]
+    assert state.config == Config()
+    state.redo()
+    assert state.config["cost.R.omega"] == 5.37, "redo gives the value after the drag's last change"
+
+
+def test_a_drag_back_to_its_start_leaves_no_step():
+    now = [0.0]
+    state = DashboardState(Config(), clock=lambda: now[0])
+    for value in (10.5, 11.0, 10.0, 12.0):  # Q.x starts at 10: passes it, ends elsewhere
+        now[0] += 0.1
+        state.propose({"cost.Q.x": value}, live=True)
+    assert len(state.undo_stack) == 1
+    state.undo()
+    assert state.config == Config() and state.undo() is None
+
+
+def test_a_slider_drag_in_the_dashboard_is_undone_in_one_step(dashboard):
+    d = dashboard
+    slider = d.controls["cost.R.omega"].log_slider  # a log-scale weight: dragged on its log10 slider
+    for exponent in np.linspace(-0.9, 0.73, 12):  # assigned from Python: the callbacks run as for a drag
+        slider.value = float(exponent)
+    assert d.config["cost.R.omega"] == pytest.approx(10**0.73, rel=1e-3)
+    assert not d.history["Undo"].disabled
+    d._on_history("Undo")
+    assert d.config == Config() and d.controls["cost.R.omega"].main.value == "0.1"
+    assert d.history["Undo"].disabled and not d.history["Redo"].disabled
+    assert d.wait_idle(60)
+
+
+def test_history_buttons_are_disabled_when_they_would_do_nothing(dashboard):
+    """Trial: Undo, Redo and Unpin looked active at the first load and did nothing."""
+    d = dashboard
+    assert [d.history[n].disabled for n in ("Undo", "Redo", "Pin baseline", "Unpin")] == [True, True, False, True]
+    d._on_history("Pin baseline")
+    assert not d.history["Undo"].disabled and not d.history["Unpin"].disabled and d.history["Redo"].disabled
+    d._on_history("Unpin")
+    assert d.history["Unpin"].disabled
+    d._on_history("Undo")  # the unpin: the pin is back
+    assert not d.history["Unpin"].disabled and not d.history["Redo"].disabled
+    d._on_history("Undo")  # the pin
+    assert d.history["Undo"].disabled and d.history["Unpin"].disabled and not d.history["Redo"].disabled
+    d.controls["cost.Q.x"].commit("20")
+    assert not d.history["Undo"].disabled and d.history["Redo"].disabled
+    assert d.wait_idle(60)
+
+
+def test_a_refused_upload_leaves_the_controls_at_the_last_good_config(dashboard):
+    """Trial: after Silverstone (1179 waypoints) a bad CSV was refused but the waypoints box showed 3."""
+    from viser import UploadedFile
+
+    d = dashboard
+    d.upload_path._impl.value = UploadedFile("w.csv", b"x,y\n" + b"".join(b"%d,%d\n" % (i, i % 3) for i in range(40)))
+    d._on_upload_path(None)
+    assert d.wait_idle(60) and d.solution.scenario.problem.N == 40
+    assert int(d.controls["path.waypoints"].main.value) == 40
+    config, solution = d.config, d.solution
+    d.upload_path._impl.value = UploadedFile("bad.csv", b"x,y\n0,0\n1,abc\n2,2")
+    d._on_upload_path(None)
+    assert "Not applied" in d.status.content and "Kept the last good result" in d.status.content
+    assert d.config == config and d.solution is solution
+    assert int(d.controls["path.waypoints"].main.value) == 40, "the box shows the path that is still solved"
+    assert all(c.main.value == d.controls[k].main.value for k, c in d.controls.items())  # nothing half-applied
+    assert d.controls["path.shape"].main.value == config["path.shape"]
+
+
+def test_an_old_refusal_is_cleared_once_another_change_is_applied(dashboard):
+    """Trial: `abc` in waypoints N, then 0.05 in dt: the box was back at 100 but its red line stayed."""
+    d = dashboard
+    d.controls["path.waypoints"].commit("abc")
+    assert d.controls["path.waypoints"].message.visible and "abc" in d.controls["path.waypoints"].message.content
+    d.controls["path.waypoints"].commit("abc", "leave")  # the user leaves the box: it shows 100 again
+    d.controls["dt"].commit("0.05")
+    assert d.config["dt"] == 0.05 and d.config["path.waypoints"] == 100
+    assert not d.controls["path.waypoints"].message.visible and d.controls["path.waypoints"].message.content == ""
+    assert "path.waypoints" not in d.state.refused
+    d.controls["dt"].commit("-1")  # a refusal of this box still shows under it
+    assert d.controls["dt"].message.visible and d.config["dt"] == 0.05
+    assert d.wait_idle(60)
+
+
+def test_the_monte_carlo_refusal_names_every_noise_source_and_sensor_noise_alone_runs_it(dashboard):
+    from app.jobs import monte_carlo_refusal
+
+    d = dashboard
+    d.controls["montecarlo.enabled"].main.value = True
+    assert d.wait_idle(60)
+    message = d.mc_results.content
+    assert all(word in message for word in ("process", "actuator", "sensor")), message
+    assert monte_carlo_refusal(d.config.replace({"plant.sensor_noise.x": 0.01})) is None
