@@ -51,7 +51,7 @@ def monte_carlo_refusal(config: Config) -> str | None:
     if not plant_spec(config).noisy:
         return (
             "Monte Carlo not run: the plant is noise-free, so every run would be the same. "
-            "Set a process or actuator noise level (Plant tab)."
+            "Set a process, actuator or sensor noise level (Plant tab: Process noise, Actuator noise, Sensor noise)."
         )
     return None
 
