@@ -170,7 +170,8 @@ class TunePanel:
                 self.front_chart.axes = ({"label": first}, {"label": second, "size": 60})
                 self.front_chart.series = ({"label": first}, *self.front_chart.series[1:])
             self._plotted, self._objectives = {}, len(spec.objectives)
-            self.preview.content = ""
+            self.preview.content = self.table.content = ""  # the previous run's results are not this run's
+            self.pick.options, self.pick.value = (NONE,), NONE
             noisy = "" if _noisy(config) else " The plant is noise-free: every seed gives the same run."
             self.status.content = f"*tuning {len(spec.objectives)} objective(s), {spec.trials} trials…*{noisy}"
             self._thread = threading.Thread(
@@ -212,7 +213,7 @@ class TunePanel:
         else:
             chart, shown = self.front_chart, sorted(shown, key=lambda t: (t.values[0], t.values[1]))
             second = np.array([t.values[1] for t in shown], dtype=float)
-            data = (np.array([t.values[0] for t in shown], dtype=float), second, np.minimum.accumulate(second))
+            data = (np.array([t.values[0] for t in shown], dtype=float), second, front_line(second))
         self._plotted[chart._impl.uuid] = (shown, data)
         chart.data = data
 
@@ -310,8 +311,18 @@ def _trials_chart(gui: viser.GuiApi, title: str, axes: tuple[str, str], line: st
         axes=({"label": axes[0]}, {"label": axes[1], "size": 60}),
         aspect=1.4,
         padding=CHART_PADDING,
+        legend={"live": False},  # the series' names only: no "x: --" entry (values show on a click)
         visible=visible,
     )
+
+
+def front_line(second: np.ndarray) -> np.ndarray:
+    """The Pareto front's line over trials sorted by the 1st objective, `second`: (n,) their 2nd
+    objective: the lowest 2nd objective reached so far, ending at the front's last point (the
+    lowest 2nd objective): NaN after it, which the chart does not draw."""
+    line = np.minimum.accumulate(second)
+    line[int(np.argmin(second)) + 1 :] = np.nan
+    return line
 
 
 def _noisy(config: Config) -> bool:

@@ -93,14 +93,46 @@ def test_two_objectives_plot_every_trial_and_the_pareto_front(noisy_dashboard):
     x, y, front = tune.front_chart.data
     feasible = [t for t in result.trials if t.feasible]
     assert sorted(zip(x, y, strict=True)) == sorted(tuple(t.values) for t in feasible) and np.all(np.diff(x) >= 0)
-    # the front line is the lowest 2nd objective reached at a 1st objective <= x: computed here independently
-    for xi, fi in zip(x, front, strict=True):
-        assert fi == min(t.values[1] for t in feasible if t.values[0] <= xi)
+    # the front line is the lowest 2nd objective reached at a 1st objective <= x (computed here
+    # independently), up to the front's last point (the lowest 2nd objective); not drawn after it
+    last = min(t.values[1] for t in feasible)
+    for xi, yi, fi in zip(x, y, front, strict=True):
+        reached = min(t.values[1] for t in feasible if t.values[0] <= xi)
+        if reached > last or (yi == last and xi == min(t.values[0] for t in feasible if t.values[1] == last)):
+            assert fi == reached
+        else:
+            assert np.isnan(fi), "the front's line runs past its last point"
+    assert not np.isnan(front[0]) and front[~np.isnan(front)][-1] == last
     # the trials on that line, where it steps down, are exactly the result's Pareto front
     on_line = {
         (a, b) for i, (a, b) in enumerate(zip(x, y, strict=True)) if b == front[i] and (i == 0 or b < front[i - 1])
     }
     assert on_line == {tuple(t.values) for t in result.best}
+
+
+def test_a_new_run_does_not_show_the_previous_runs_results(noisy_dashboard):
+    """Trial: a 400-trial run showed the previous run's table while it ran."""
+    tune = noisy_dashboard.tune
+    two_objective_run(noisy_dashboard, trials=4)
+    assert "held-out" in tune.table.content and tune.pick.value.startswith("trial ")
+    tune.trials.value = 400
+    tune.run.value = True
+    try:
+        assert tune.table.content == "" and tune.preview.content == "" and tune.apply.disabled
+        assert not tune.pick.value.startswith("trial ")
+    finally:
+        tune._cancel.set()
+        assert tune.wait(600)
+    assert "cancelled" in tune.status.content and "held-out" in tune.table.content  # the new run's own table
+
+
+def test_the_front_line_ends_at_its_last_point():
+    from app.tune_panel import front_line
+
+    second = np.array([5.0, 6.0, 3.0, 4.0, 2.0, 2.5, 7.0])  # sorted by the 1st objective
+    np.testing.assert_array_equal(front_line(second), [5.0, 5.0, 3.0, 3.0, 2.0, np.nan, np.nan])
+    np.testing.assert_array_equal(front_line(np.array([1.0, 2.0])), [1.0, np.nan])
+    np.testing.assert_array_equal(front_line(np.array([2.0, 1.0])), [2.0, 1.0])
 
 
 def test_a_click_on_a_chart_point_previews_that_trial_and_stale_clicks_are_ignored(noisy_dashboard):
@@ -156,6 +188,11 @@ def test_clicking_a_pareto_point_in_the_browser_previews_it_then_apply_and_undo(
         message="the front chart in the page",
     )
     close_toasts(page)
+    legend = page.evaluate(
+        f"() => window.__viserTestpoints.uplots['{uuid}'].chart.root.querySelector('.u-legend').innerText"
+    )
+    assert "trial" in legend and "Pareto front" in legend, legend
+    assert "rms_position_error" not in legend and "--" not in legend, "the legend lists the series, no empty values"
     # a front trial other than the one previewed first (or, with a front of one, any other trial)
     plotted = sorted((t for t in result.trials if t.feasible), key=lambda t: tuple(t.values))
     others = [t for t in result.best if f"trial {t.number}" != tune.pick.value] or [
