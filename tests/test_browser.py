@@ -99,6 +99,31 @@ def close_toasts(page):
     )
 
 
+def test_history_buttons_follow_the_history_and_a_drag_is_one_undo_step(browser_page):
+    """Trial: Undo, Redo, Unpin looked active at the first load; one drag became ~20 undo steps."""
+    dash, page = browser_page
+    undo, redo, unpin = (page.get_by_role("button", name=n, exact=True) for n in ("Undo", "Redo", "Unpin"))
+    if not dash.state.undo_stack and not dash.state.redo_stack:  # the first load (the module's first test)
+        wait_until(lambda: undo.is_disabled() and redo.is_disabled() and unpin.is_disabled(), message="disabled")
+    start, revision, steps = dash.config, dash.state.revision, len(dash.state.undo_stack)
+    page.get_by_role("tab", name="Tune", exact=True).click()
+    thumb = page.locator(f'[id="{dash.controls["cost.R.omega"].log_slider._impl.uuid}"] [role="slider"]')
+    thumb.focus()
+    for _ in range(5):  # one drag: five moves, each sent on its own (the page sends one per ~50 ms)
+        page.keyboard.down("ArrowRight")
+        page.wait_for_timeout(150)
+        page.keyboard.up("ArrowRight")
+    wait_until(lambda: dash.config["cost.R.omega"] == pytest.approx(10**-0.95, rel=1e-3), message="the drag")
+    assert dash.state.revision - revision >= 3, "the drag arrived as several changes"
+    assert len(dash.state.undo_stack) == steps + 1
+    wait_until(lambda: undo.is_enabled() and redo.is_disabled(), message="Undo enabled after the drag")
+    undo.click()
+    wait_until(lambda: dash.config == start, message="one Undo to before the drag")
+    wait_until(lambda: redo.is_enabled(), message="Redo enabled after the undo")
+    assert unpin.is_disabled() == (dash.state.baseline is None)
+    assert dash.wait_idle(60)
+
+
 def test_moving_a_q_slider_in_the_browser_resolves_and_redraws(browser_page):
     dash, page = browser_page
     published, before = dash.published, dash.scene.rollouts["lqr"].points.copy()
