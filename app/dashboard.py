@@ -219,8 +219,9 @@ class Dashboard:
         """A control's value arrived: "live" (slider, checkbox, dropdown), "enter" or "blur" (typed).
 
         A refused typed value stays in its box with the reason under it until the user leaves
-        the box (then the box shows the last good value again, the reason stays); a refused
-        slider or choice goes back to the last good value at once.
+        the box (then the box shows the last good value again, the reason stays until another
+        change is applied); a refused slider or choice goes back to the last good value at once.
+        Live values of one setting in quick succession (a drag) are one undo step.
         """
         with self.state.lock:
             if how == "leave":  # Enter already committed this text: only a refused box shows the last good value
@@ -297,7 +298,7 @@ class Dashboard:
                 if control.visible and key in refused:
                     control.message.visible = True
             if self.state.solution is not None:  # a count that follows from the path, not the config
-                self._show_waypoint_count(self.state.solution)
+                self._show_waypoint_count(self.state.solution, keep_text="path.waypoints" in keep_text)
 
     def _render_status(self) -> None:
         """Write the status line; computed and written under the state lock, so a slow writer
@@ -371,7 +372,7 @@ class Dashboard:
         if moved:  # a new path: frame it in every browser
             self.scene.frame_path()
 
-    def _show_waypoint_count(self, solution: Solution) -> None:
+    def _show_waypoint_count(self, solution: Solution, keep_text: bool = False) -> None:
         """Where `path.waypoints` is not in effect (a file used as given, or `path.speed` set: the
         count follows from the speed), its box shows the count the path has; with a speed it is
         disabled (speed 0 gives it back)."""
@@ -384,7 +385,7 @@ class Dashboard:
         with self.state.lock:
             if (from_speed or config["path.waypoints"] is None) and config == self.state.config:
                 refused = self.state.refused.get("path.waypoints")
-                control.show(solution.scenario.problem.N, DEFAULTS["path.waypoints"], refused)
+                control.show(solution.scenario.problem.N, DEFAULTS["path.waypoints"], refused, keep_text=keep_text)
 
     def _on_mc_progress(self, fraction: float) -> None:
         self.mc_progress.visible = self.mc_cancel.visible = fraction < 1.0
