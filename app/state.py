@@ -47,6 +47,15 @@ class Snapshot:
     baseline: Solution | None
 
 
+@dataclass(frozen=True)
+class Drag:
+    """The live changes of one setting being coalesced into one undo step."""
+
+    key: str
+    last_at: float  # s, clock time of its last change
+    depth: int  # the undo stack's length after its step (another step in between ends the drag)
+
+
 def error_map(exc: Exception) -> dict[str, str]:
     """`{key: message}` of a `ConfigError` (other errors under the key "")."""
     if isinstance(exc, ConfigError):
@@ -72,9 +81,7 @@ class DashboardState:
         self.lock = threading.RLock()
         self._check = check or (lambda config: config)
         self._clock = clock
-        # the drag in progress: (key, time of its last change, undo depth after its step); None when
-        # the next change starts a new undo step
-        self._drag: tuple[str, float, int] | None = None
+        self._drag: Drag | None = None  # None: the next change is a new undo step
         self.config = config
         self.revision = 0
         self.solution: Solution | None = None
@@ -109,12 +116,12 @@ class DashboardState:
             now, one = self._clock(), next(iter(changes)) if len(changes) == 1 else None
             drag = self._drag
             dragging = (
-                live and one is not None and drag is not None and drag[0] == one
-                and now - drag[1] < COALESCE_S and drag[2] == len(self.undo_stack)
+                live and one is not None and drag is not None and drag.key == one
+                and now - drag.last_at < COALESCE_S and drag.depth == len(self.undo_stack)
             )
             if candidate == self.config:
                 if dragging:
-                    self._drag = (one, now, len(self.undo_stack))
+                    self._drag = Drag(one, now, len(self.undo_stack))
                 return Outcome(Verdict.UNCHANGED, self.config, self.revision)
             self.refused.clear()
             outcome = self._accept(candidate, what, record=not dragging)
@@ -122,7 +129,7 @@ class DashboardState:
             if top is not None and top.config == self.config and top.baseline is self.baseline:
                 self.undo_stack.pop()  # dragged back to where it started: no step (the next change makes one)
             elif live and one is not None:
-                self._drag = (one, now, len(self.undo_stack))
+                self._drag = Drag(one, now, len(self.undo_stack))
             return outcome
 
     def replace(self, config: Config, what: str) -> Outcome:

@@ -311,7 +311,7 @@ def _trials_chart(gui: viser.GuiApi, title: str, axes: tuple[str, str], line: st
         axes=({"label": axes[0]}, {"label": axes[1], "size": 60}),
         aspect=1.4,
         padding=CHART_PADDING,
-        legend={"live": False},  # the series' names only: no "x: --" entry (values show on a click)
+        legend={"live": False},  # the series' names only: no "x: --" entry (a click previews a trial)
         visible=visible,
     )
 
