@@ -57,6 +57,12 @@ def _weight(name: str, value, size: int, positive_definite: bool) -> np.ndarray:
     return W
 
 
+def _quadratic_sum(a: np.ndarray, W: np.ndarray, b: np.ndarray) -> np.ndarray | float:
+    """`sum_k a_k' W b_k` of `a, b: (..., K, d)`, `W: (d, d)`, over the last two axes (one
+    matrix product and one reduction: a few times faster than the equivalent `einsum`)."""
+    return np.sum((a @ W) * b, axis=(-2, -1))
+
+
 @dataclass(frozen=True)
 class CostTerms:
     """J's terms at a trajectory: the errors `dX = X - r: (N, n)`, `dU = U - ur: (N-1, m)` and the
@@ -125,20 +131,16 @@ class TrackingProblem:
     def cost(self, X: np.ndarray, U: np.ndarray) -> np.ndarray | float:
         """J of `X: (..., N, n)`, `U: (..., N-1, m)`; batched over leading axes."""
         dX, dU = X - self.r, U - self.ur
-        stage = np.einsum("...ki,ij,...kj->...", dX[..., :-1, :], self.Q, dX[..., :-1, :])
-        stage = stage + np.einsum("...ki,ij,...kj->...", dU, self.R, dU)
-        terminal = np.einsum("...i,ij,...j->...", dX[..., -1, :], self.Qf, dX[..., -1, :])
-        return 0.5 * (stage + terminal)
+        return 0.5 * (_quadratic_sum(dX[..., :-1, :], self.Q, dX[..., :-1, :]) + _quadratic_sum(dU, self.R, dU)
+                      + _quadratic_sum(dX[..., -1:, :], self.Qf, dX[..., -1:, :]))  # fmt: skip
 
     def cost_change(self, X: np.ndarray, U: np.ndarray, X_new: np.ndarray, U_new: np.ndarray) -> np.ndarray | float:
         """`J(X_new, U_new) - J(X, U)`, accurate even when the change is far below J's
         round-off (summed term by term as `(a - b)' W (a + b - 2 ref)`). `X_new: (..., N, n)`."""
         dX, sX = X_new - X, X_new + X - 2.0 * self.r
         dU, sU = U_new - U, U_new + U - 2.0 * self.ur
-        stage = np.einsum("...ki,ij,...kj->...", dX[..., :-1, :], self.Q, sX[..., :-1, :])
-        stage = stage + np.einsum("...ki,ij,...kj->...", dU, self.R, sU)
-        terminal = np.einsum("...i,ij,...j->...", dX[..., -1, :], self.Qf, sX[..., -1, :])
-        return 0.5 * (stage + terminal)
+        return 0.5 * (_quadratic_sum(dX[..., :-1, :], self.Q, sX[..., :-1, :]) + _quadratic_sum(dU, self.R, sU)
+                      + _quadratic_sum(dX[..., -1:, :], self.Qf, sX[..., -1:, :]))  # fmt: skip
 
     def cost_terms(self, X: np.ndarray, U: np.ndarray) -> CostTerms:
         """The errors and first derivatives of J's terms at `X: (N, n)`, `U: (N-1, m)`."""
