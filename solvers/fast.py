@@ -58,9 +58,11 @@ def _signatures() -> SimpleNamespace:
         return types.Array(f8, ndim, "C")
 
     return SimpleNamespace(
-        # A, B, dX, dU, Q, R, Qf, mu, fxx, fxu, fuu, ddp, U, limits -> k_ff, K_fb, gradient
-        backward=(In(3), In(3), In(2), In(2), In(2), In(2), In(2), f8, In(4), In(4), In(4), flag, In(2), In(1))
+        # A, B, dX, dU, Q, R, Qf, mu, hxx, hux, huu, ddp, U, limits -> k_ff, K_fb, gradient
+        backward=(In(3), In(3), In(2), In(2), In(2), In(2), In(2), f8, In(3), In(3), In(3), flag, In(2), In(1))
         + (Out(2), Out(3), Out(2)),
+        # A, lx, lf -> lam
+        costates=(In(3), In(2), In(1), Out(2)),
         # X, U, X_new, U_new, r, ur, Q, R, Qf
         cost_change=(In(2),) * 9,
         # x0, X, U, k_ff, K_fb, alpha, dt, limits -> X_new, U_new
@@ -88,7 +90,7 @@ def setup_time_s() -> float:
 
 
 def kernels() -> SimpleNamespace:
-    """`backward`, `cost_change` and `linear_step`, compiled (or loaded from numba's cache) on first use
+    """`backward`, `costates`, `cost_change` and `linear_step`, compiled (or loaded from numba's cache) on first use
     (the rollouts, one per model: `compiled_rollout`)."""
     global _kernels
     if _kernels is None:
@@ -105,6 +107,7 @@ def _build_kernels() -> SimpleNamespace:
     _clamp_step = jit(_clamp_step_py)
     return SimpleNamespace(
         backward=numba.njit(sig.backward, cache=True)(_backward),
+        costates=numba.njit(sig.costates, cache=True)(_costates),
         cost_change=numba.njit(sig.cost_change, cache=True)(_cost_change),
         linear_step=numba.njit(sig.linear_step, cache=True)(_linear_step),
     )
@@ -158,10 +161,25 @@ def _build_rollout(model: Model) -> Callable:
     return numba.njit(_signatures().rollout, cache=True)(_rollout_with(step))
 
 
-def _backward(A, B, dX, dU, Q, R, Qf, mu, fxx, fxu, fuu, ddp, U, limits, k_ff, K_fb, gradient):
+def _costates(A, lx, lf, lam):
+    """Fill `lam (N, n)` with the costates `lam_t = lx_t + A_t' lam_{t+1}`, `lam_{N-1} = lf` (as
+    `scan.costates`, and summed in the order of `_backward`'s own recursion)."""
+    T, n = lx.shape
+    for i in range(n):
+        lam[T, i] = lf[i]
+    for t in range(T - 1, -1, -1):
+        for i in range(n):
+            s = lx[t, i]
+            for l in range(n):
+                s += A[t, l, i] * lam[t + 1, l]
+            lam[t, i] = s
+
+
+def _backward(A, B, dX, dU, Q, R, Qf, mu, hxx, hux, huu, ddp, U, limits, k_ff, K_fb, gradient):
     """Fill `k_ff (N-1, m)`, `K_fb (N-1, m, n)`, `gradient (N-1, m)`; return (ok, dV1, dV2).
 
-    `fxx, fxu, fuu` (as `Model.hessians`) add the DDP terms when `ddp`. Finite `limits (m,)`
+    `hxx (N-1, n, n)`, `hux (N-1, m, n)`, `huu (N-1, m, m)` (DDP's costate-weighted second
+    derivatives, `Model.hessian_terms`) are added to the Hessians when `ddp`. Finite `limits (m,)`
     bound the controls `U (N-1, m)` + step (two controls): `k` solves the 2x2 box QP as
     `riccati._box_qp_2` does, and the clamped controls get no feedback."""
     T, n, m = B.shape
@@ -221,15 +239,14 @@ def _backward(A, B, dX, dU, Q, R, Qf, mu, fxx, fxu, fuu, ddp, U, limits, k_ff, K
                     s += R[i - n, j - n]
                 H[i, j] = s
         if ddp:  # weighted by the costate lam_{t+1} (Pantoja's Newton step, as riccati.backward_pass)
-            for l in range(n):
-                for i in range(nz):
-                    for j in range(i, nz):
-                        if j < n:
-                            H[i, j] += lam[l] * fxx[t, l, i, j]
-                        elif i < n:
-                            H[i, j] += lam[l] * fxu[t, l, i, j - n]
-                        else:
-                            H[i, j] += lam[l] * fuu[t, l, i - n, j - n]
+            for i in range(n):
+                for j in range(i, n):
+                    H[i, j] += hxx[t, i, j]
+                for a in range(m):
+                    H[i, n + a] += hux[t, a, i]
+            for a in range(m):
+                for b in range(a, m):
+                    H[n + a, n + b] += huu[t, a, b]
         for i in range(nz):
             for j in range(i + 1, nz):
                 H[j, i] = H[i, j]

@@ -26,8 +26,24 @@ class NumbaBackend(BackendBase):
             return f"plans within control limits for two controls only, got {len(limits)}"
         return None
 
+    def __init__(self, limits: np.ndarray | None = None):
+        super().__init__(limits)
+        self._terms: tuple = (None, None)  # (expansion, DDP's second-order terms there): reused while mu is raised
+
     def setup(self, model: Model) -> float:
         return fast.load(model)
+
+    def _second_order(self, expansion: Expansion) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """DDP's terms `hxx: (N-1, n, n)`, `hux: (N-1, m, n)`, `huu: (N-1, m, m)` at the expansion
+        (`Model.hessian_terms`, weighted by the costates of the compiled recursion), once per expansion."""
+        cached, terms = self._terms
+        if cached is not expansion:
+            problem, A = expansion.problem, expansion.A
+            lam = np.empty((A.shape[0] + 1, A.shape[1]))
+            fast.kernels().costates(A, expansion.terms.lx, expansion.terms.lf, lam)
+            terms = problem.model.hessian_terms(expansion.X[:-1], expansion.U, problem.dt, lam[1:])
+            self._terms = (expansion, terms)
+        return terms
 
     def _box(self, m: int) -> np.ndarray:
         """The kernels' control bounds `(m,)`: infinite without limits."""
@@ -36,11 +52,11 @@ class NumbaBackend(BackendBase):
     def backward(self, expansion: Expansion, mu: float, ddp: bool) -> BackwardPass | None:
         problem, A, B, U, terms = expansion.problem, expansion.A, expansion.B, expansion.U, expansion.terms
         T, m, n = U.shape[0], problem.model.m, problem.model.n
-        none = np.zeros((1, 1, 1, 1))
-        fxx, fxu, fuu = expansion.hessians if ddp else (none, none, none)
+        none = np.zeros((1, 1, 1))
+        hxx, hux, huu = self._second_order(expansion) if ddp else (none, none, none)
         k, K, gradient = np.empty((T, m)), np.empty((T, m, n)), np.empty((T, m))
         ok, dV1, dV2 = fast.kernels().backward(
-            A, B, terms.dX, terms.dU, problem.Q, problem.R, problem.Qf, float(mu), fxx, fxu, fuu, ddp, U,
+            A, B, terms.dX, terms.dU, problem.Q, problem.R, problem.Qf, float(mu), hxx, hux, huu, ddp, U,
             self._box(m), k, K, gradient,
         )  # fmt: skip
         if not ok:
