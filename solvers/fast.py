@@ -193,6 +193,8 @@ def _backward(A, B, dX, dU, Q, R, Qf, mu, hxx, hux, huu, ddp, U, limits, k_ff, K
     VxxAB = np.empty((n, nz))
     Quu = np.empty((m, m))
     Quu_inv = np.empty((m, m))
+    Quuk = np.empty(m)  # Quu k
+    QuuK = np.empty((m, n))  # Quu K + Qux
     dV1 = 0.0
     dV2 = 0.0
     Z = np.empty((n, nz))  # [A_t B_t]
@@ -286,30 +288,31 @@ def _backward(A, B, dX, dU, Q, R, Qf, mu, hxx, hux, huu, ddp, U, limits, k_ff, K
         if m == 2 and (np.isfinite(limits[0]) or np.isfinite(limits[1])):
             _clamp_step(Quu, g[n:], H[n:, :n], -limits - U[t], limits - U[t], k_ff[t], K_fb[t])
         # Vx = Qx + K' Quu k + K' Qu + Qux' k;  Vxx = Qxx + K' Quu K + K' Qux + Qux' K
+        for a in range(m):  # Quu k + Qu and Quu K + Qux, once per step
+            qk = 0.0
+            for b in range(m):
+                qk += H[n + a, n + b] * k_ff[t, b]
+            Quuk[a] = qk
+            for j in range(n):
+                qK = 0.0
+                for b in range(m):
+                    qK += H[n + a, n + b] * K_fb[t, b, j]
+                QuuK[a, j] = qK + H[n + a, j]
         for i in range(n):
             s = g[i]
             for a in range(m):
-                qk = 0.0
-                for b in range(m):
-                    qk += H[n + a, n + b] * k_ff[t, b]
-                s += K_fb[t, a, i] * (qk + g[n + a]) + H[n + a, i] * k_ff[t, a]
+                s += K_fb[t, a, i] * (Quuk[a] + g[n + a]) + H[n + a, i] * k_ff[t, a]
             Vx[i] = s
         for i in range(n):
             for j in range(i, n):
                 s = H[i, j]
                 for a in range(m):
-                    qK = 0.0
-                    for b in range(m):
-                        qK += H[n + a, n + b] * K_fb[t, b, j]
-                    s += K_fb[t, a, i] * (qK + H[n + a, j]) + H[n + a, i] * K_fb[t, a, j]
+                    s += K_fb[t, a, i] * QuuK[a, j] + H[n + a, i] * K_fb[t, a, j]
                 Vxx[i, j] = s
                 Vxx[j, i] = s
         for a in range(m):
-            s1 = 0.0
-            for b in range(m):
-                s1 += H[n + a, n + b] * k_ff[t, b]
             dV1 += k_ff[t, a] * g[n + a]
-            dV2 += 0.5 * k_ff[t, a] * s1
+            dV2 += 0.5 * k_ff[t, a] * Quuk[a]
     return True, dV1, dV2
 
 
