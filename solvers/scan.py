@@ -3,9 +3,10 @@
 A recursion over `T` steps costs `T` rounds of small numpy calls when written as a loop, and
 at a few microseconds per call that dominates a solve. Here the horizon is cut into about
 `sqrt(T)` blocks of about `sqrt(T)` steps each, and each recursion runs (1) inside every block at
-once, from a placeholder start, (2) across the block boundaries, one call per block, and
-(3) inside every block again (or in one batched product) from the true boundary values: about
-`3 sqrt(T)` rounds instead of `T`, each vectorized over the blocks. The results are the
+once, from a placeholder start, (2) across the block boundaries (the blocks' maps composed by
+doubling, about `log2(T) / 2` rounds), and (3) inside every block again (or in one batched
+product) from the true boundary values: about `2 sqrt(T)` rounds instead of `T`, each vectorized
+over the blocks. The results are the
 sequential recursions' to round-off.
 
 - `affine_scan`: `y_{k+1} = M_k y_k + c_k` (state rollouts, costates);
@@ -200,17 +201,27 @@ def riccati_scan(
             EC = EAW @ C[j] @ EA.mT + EC
             EJ = Ft[j] @ (EJ - Y.mT @ BtJ) @ F[j] + J[j]
             EA = EAW @ F[j]
-        # (2) the cost-to-go at every block end, last block first: P <- J + A'(I + P C)^{-1} P A
-        EAt = np.ascontiguousarray(EA.mT)
-        P_end = np.empty((blocks, na, na))
-        P = np.zeros((na, na))
-        P[:n, :n], P[:n, n], P[n, :n] = Pf, pf, pf
-        for b in range(blocks - 1, -1, -1):  # a Quu that is not positive definite is found by (3)
-            P_end[b] = P
+        # (2) the cost-to-go at every block end: the maps of all later blocks composed (in the same
+        # closed form as in (1)) onto the terminal cost, for every block at once by doubling:
+        # after the round of d, element i is the composition of the maps i+1 .. i+2d (or to the end),
+        # and the terminal cost is the last map (no dynamics left: A = C = 0, J = [Pf, pf; pf', 0])
+        SA, SC, SJ = np.empty_like(EA), np.empty_like(EC), np.empty_like(EJ)
+        SA[:-1], SC[:-1], SJ[:-1] = EA[1:], EC[1:], EJ[1:]
+        SA[-1], SC[-1], SJ[-1] = 0.0, 0.0, 0.0
+        SJ[-1, :n, :n], SJ[-1, :n, n], SJ[-1, n, :n] = Pf, pf, pf
+        d = 1
+        while d < blocks:  # compose i (earlier) with i + d (later)
+            A_i, C_i, J_i, A_j, C_j, J_j = SA[:-d], SC[:-d], SJ[:-d], SA[d:], SC[d:], SJ[d:]
             try:
-                P = EJ[b] + EAt[b] @ np.linalg.solve(eye_a + P @ EC[b], P @ EA[b])
+                M_inv = np.linalg.inv(eye_a + C_i @ J_j)  # (I + C_i J_j)^{-1}; its transpose is (I + J_j C_i)^{-1}
             except np.linalg.LinAlgError:  # singular only where the problem is not convex
                 return None
+            AM = A_j @ M_inv
+            SJ[:-d] = A_i.mT @ M_inv.mT @ J_j @ A_i + J_i
+            SC[:-d] = AM @ C_i @ A_j.mT + C_j
+            SA[:-d] = AM @ A_i
+            d *= 2
+        P_end = SJ
         if not np.all(np.isfinite(P_end)):
             return None
         # (3) the ordinary recursion inside every block from its true end value, all blocks at once
