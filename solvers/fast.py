@@ -162,8 +162,9 @@ def _build_rollout(model: Model) -> Callable:
 
 
 def _costates(A, lx, lf, lam):
-    """Fill `lam (N, n)` with the costates `lam_t = lx_t + A_t' lam_{t+1}`, `lam_{N-1} = lf` (as
-    `scan.costates`, and summed in the order of `_backward`'s own recursion)."""
+    """Fill `lam (N, n)` with the costates `lam_t = lx_t + A_t' lam_{t+1}`, `lam_{N-1} = lf` from
+    `A (N-1, n, n)`, `lx (N-1, n)`, `lf (n,)`: `scan.costates` one knot at a time (what `_backward`
+    computes on its way, needed before it for DDP's terms)."""
     T, n = lx.shape
     for i in range(n):
         lam[T, i] = lf[i]

@@ -6,8 +6,7 @@ at a few microseconds per call that dominates a solve. Here the horizon is cut i
 once, from a placeholder start, (2) across the block boundaries (the blocks' maps composed by
 doubling, about `log2(T) / 2` rounds), and (3) inside every block again (or in one batched
 product) from the true boundary values: about `2 sqrt(T)` rounds instead of `T`, each vectorized
-over the blocks. The results are the
-sequential recursions' to round-off.
+over the blocks. The results are the sequential recursions' to round-off.
 
 - `affine_scan`: `y_{k+1} = M_k y_k + c_k` (state rollouts, costates);
 - `riccati_scan`: the backward Riccati pass of an LQ subproblem, composed block by block as
