@@ -16,6 +16,8 @@ line (the endpoints kept); what is solved is not.
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import viser
 
@@ -26,7 +28,8 @@ COLORS = {"reference": REFERENCE_COLOR, **{c.key: c.color for c in CONTROLLERS}}
 BASELINE_COLOR = (150, 90, 200)  # the pinned baseline's dashed band
 EDGE_COLOR = (60, 60, 60)
 ITERATE_COLOR = (240, 180, 120)
-LINE_PX = (11.0, 6.5, 2.5)  # screen px per controller, in CONTROLLERS order (nested: each one's border shows)
+LINE_PX = (12.0, 7.5, 4.0)  # screen px per controller, in CONTROLLERS order (nested: each one's border shows)
+REFERENCE_PX = 2.0  # the reference, drawn over the rollouts (the narrowest line, so their borders show around it)
 BASELINE_PX = 17.0
 BUNDLE_PX = 2.0
 BUNDLE_LIGHTEN = 0.35  # Monte Carlo lines: the controller's colour this far towards white
@@ -40,6 +43,17 @@ DASHES = 80  # dashes along the baseline's extent
 DEFAULT_ASPECT = 588 / 900
 FILL = 0.8  # share of the free view (width or height) the framed path's bounding box spans
 PITCH = np.deg2rad(58.0)  # camera elevation when framing the path
+# Drawing heights. Lines drawn `px` wide on screen are flat ribbons facing the camera whose round
+# ends carry their endpoint's depth, so a wider line's ends reach half the width difference past the
+# narrower line's and cover it unless the narrower one lies nearer by the depth that many px span
+# along the ground. Each line of the nested stack is therefore raised over the one below by
+# `DEPTH_MARGIN` x (half the width difference, px) x (depth per screen px), which is proportional to
+# the camera distance: at any scale and density the nesting holds, the whole stack stays within a
+# few px of the ground, and `restack` rebuilds it when the camera distance changes by `RESTACK`.
+DEPTH_MARGIN = 1.2
+CANVAS_PX = 900  # canvas height (px) the depth per px is computed for
+RESTACK = 1.5  # camera distance ratio (either way) that rebuilds the heights
+NEAR, FAR = 1 / 100, 50.0  # clipping planes as multiples of the camera distance
 
 
 def hex_color(rgb: tuple[int, int, int]) -> str:
@@ -55,6 +69,31 @@ def lighten(rgb: tuple[int, int, int], amount: float) -> tuple[int, int, int]:
 def line_px(index: int) -> float:
     """Drawn width (screen px) of the controller at `index` in `CONTROLLERS`."""
     return LINE_PX[min(index, len(LINE_PX) - 1)]
+
+
+def stack_levels() -> dict[str, float]:
+    """Height of each drawn layer in px of half-width difference (see `DEPTH_MARGIN`), bottom to top:
+    track edges, iLQR iterates, the pinned band, the rollouts (wide to narrow), the reference, its
+    waypoints and the Monte Carlo bundles."""
+    levels = {"edges": 0.25, "iterates": 0.5, "baseline": 1.0}
+    z, width = levels["baseline"], BASELINE_PX
+    for i, c in enumerate(CONTROLLERS):
+        z += (width - line_px(i)) / 2
+        levels[c.key], width = z, line_px(i)
+    levels["reference"] = z + (width - REFERENCE_PX) / 2
+    levels["waypoints"] = levels["reference"] + 0.5
+    for j, c in enumerate(CONTROLLERS):
+        levels[f"bundle.{c.key}"] = levels["reference"] + 1.0 + 0.5 * j
+    return levels
+
+
+LEVELS = stack_levels()
+
+
+def depth_per_px(distance: float, fov: float) -> float:
+    """Depth change (m) over one screen px along the ground, seen `distance` (m) away at `PITCH` with
+    vertical field of view `fov` (rad) on a `CANVAS_PX` high canvas."""
+    return distance * 2 * np.tan(fov / 2) / CANVAS_PX / np.tan(PITCH)
 
 
 def draw_indices(n: int, cap: int = MAX_DRAWN) -> np.ndarray:
@@ -78,6 +117,12 @@ def dashed_segments(xy: np.ndarray, z: float, dash: float, cap: int = MAX_DRAWN)
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(middle, axis=0), axis=1))])
     kept = segments[(np.floor(s / max(dash, 1e-9)) % 2) == 0]
     return kept if len(kept) else segments
+
+
+def clip_planes(position: np.ndarray, look_at: np.ndarray) -> tuple[float, float]:
+    """Near and far clipping distances (m) for a camera at `position` looking at `look_at` (m, (3,))."""
+    distance = float(np.linalg.norm(np.asarray(position) - np.asarray(look_at)))
+    return NEAR * distance, FAR * distance
 
 
 def yaw_quaternion(theta: float) -> np.ndarray:
@@ -134,7 +179,7 @@ class TrackScene:
 
         self.grid = scene.add_grid("/grid", 20.0, 20.0, cell_size=0.5, section_size=1.0, shadow_opacity=0.0)
         self.edges = (line("/track/left", EDGE_COLOR, 2.0), line("/track/right", EDGE_COLOR, 2.0))
-        self.reference = line("/reference/path", COLORS["reference"], 2.0)
+        self.reference = line("/reference/path", COLORS["reference"], REFERENCE_PX)
         self.reference.visible = True
         self.waypoints = scene.add_point_cloud(
             "/reference/waypoints",
@@ -159,14 +204,20 @@ class TrackScene:
         self._states: dict[str, np.ndarray] = {}
         self._reference: np.ndarray | None = None
         self._bounds: tuple[np.ndarray, np.ndarray] | None = None  # (lo, hi) xy of what is framed, m
-        self._lift = 1.0  # scale of the drawing heights, from the path's extent over the bell's (~12 m)
+        self._distance: float | None = None  # camera distance (m) the heights are built for
+        self._lock = threading.RLock()  # show / show_bundles / restack from the worker and camera threads
+        self._drawn: tuple = ()  # the arguments of the last `show`
+        self._bundle_paths: dict[str, np.ndarray] | None = None
         self.dt = 0.1
 
+    def level_z(self, layer: str) -> float:
+        """z (m) of `layer` (a key of `LEVELS`) for the current camera distance."""
+        distance = 1.0 if self._distance is None else self._distance
+        return DEPTH_MARGIN * LEVELS[layer] * depth_per_px(distance, self.server.initial_camera.fov)
+
     def height(self, index: int) -> float:
-        """z (m) of the rollout of the controller at `index` in `CONTROLLERS`: later ones on top,
-        the gaps growing with the path's size (`_lift`) so that the depth buffer still tells the
-        lines apart when a long track is seen from afar."""
-        return (0.02 + 0.01 * index) * self._lift
+        """z (m) of the rollout of the controller at `index` in `CONTROLLERS`: later (narrower) ones on top."""
+        return self.level_z(CONTROLLERS[index].key)
 
     def show(
         self,
@@ -178,6 +229,11 @@ class TrackScene:
         """Draw `solution` (reference and every controller's closed loop), the pinned `baseline`'s
         closed loops as a dashed band (None hides it), the iLQR `iterates` (`(N, >=2)` state arrays;
         shown when `set_iterates_visible(True)`) and the track `edges` (left, right `(M, 2)` m)."""
+        with self._lock:
+            self._show(solution, baseline, iterates, edges)
+
+    def _show(self, solution, baseline, iterates, edges) -> None:
+        self._drawn = (solution, baseline, iterates, edges)
         problem = solution.scenario.problem
         reference = problem.r
         self._reference, self.dt = reference, problem.dt
@@ -185,22 +241,21 @@ class TrackScene:
         shown = [xy, *(edges or ())]
         lo = np.min([p.min(axis=0) for p in shown], axis=0)
         hi = np.max([p.max(axis=0) for p in shown], axis=0)
-        self._bounds = (lo, hi)
+        if self._bounds is None or not (np.allclose(self._bounds[0], lo) and np.allclose(self._bounds[1], hi)):
+            self._bounds = (lo, hi)  # a new path: heights for its framing distance (until the camera reports)
+            pose = self.camera_pose(DEFAULT_ASPECT, self.server.initial_camera.fov)
+            self._distance = float(np.linalg.norm(pose[0] - pose[1]))
         extent = float(max(hi - lo))
-        # the depth buffer's resolution falls with the square of the camera distance (~ the extent):
-        # lifting by extent^1.5 keeps the layers apart from afar while moving them < 2 px on screen
-        self._lift = max(1.0, extent / 12.0) ** 1.5
-        lift = self._lift
         results = solution.controllers()
         with self.server.atomic():
-            self.reference.points = polyline_segments(xy, 0.005 * lift)
-            self.waypoints.points = np.column_stack([xy, np.full(len(xy), 0.01 * lift)])[draw_indices(len(xy))].astype(
-                np.float32
-            )
+            self.reference.points = polyline_segments(xy, self.level_z("reference"))
+            self.waypoints.points = np.column_stack([xy, np.full(len(xy), self.level_z("waypoints"))])[
+                draw_indices(len(xy))
+            ].astype(np.float32)
             for handle, edge in zip(self.edges, edges or (None, None), strict=True):
                 handle.visible = edge is not None
                 if edge is not None:
-                    handle.points = polyline_segments(np.asarray(edge, dtype=float), 0.004 * lift)
+                    handle.points = polyline_segments(np.asarray(edge, dtype=float), self.level_z("edges"))
             self._states = {}
             for i, c in enumerate(CONTROLLERS):
                 result = results.get(c.key)
@@ -214,12 +269,14 @@ class TrackScene:
                 dash = extent / DASHES
                 cap = MAX_DRAWN // len(ghosts)
                 self.baseline.points = np.concatenate(
-                    [dashed_segments(r.states[:, :2], 0.012 * lift, dash, cap) for r in ghosts]
+                    [dashed_segments(r.states[:, :2], self.level_z("baseline"), dash, cap) for r in ghosts]
                 )
             if iterates:
                 chosen = iterates[:: max(1, len(iterates) // MAX_ITERATES)][:MAX_ITERATES]
                 cap = max(100, MAX_DRAWN // len(chosen))
-                self.iterates.points = np.concatenate([polyline_segments(X[:, :2], 0.015 * lift, cap) for X in chosen])
+                self.iterates.points = np.concatenate(
+                    [polyline_segments(X[:, :2], self.level_z("iterates"), cap) for X in chosen]
+                )
             self._has_iterates = bool(iterates)
             self.iterates.visible = self._iterates_wanted and self._has_iterates
             scale = max(1.0, extent * ROBOT_FRACTION / ROBOT_LENGTH)
@@ -237,15 +294,35 @@ class TrackScene:
 
     def show_bundles(self, paths: dict[str, np.ndarray] | None) -> None:
         """Draw each controller's Monte Carlo xy paths `(runs, N, 2)` (m) by key; None hides them."""
-        with self.server.atomic():
+        with self._lock, self.server.atomic():
+            self._bundle_paths = paths
             for key, handle in self.bundles.items():
                 xy = None if paths is None else paths.get(key)
                 handle.visible = xy is not None and len(xy) > 0
                 if handle.visible:
                     cap = max(100, MAX_DRAWN // len(xy))
-                    # above the rollouts
-                    z = self.height(len(CONTROLLERS)) + 0.005 * self._lift * list(self.bundles).index(key)
+                    z = self.level_z(f"bundle.{key}")  # above the rollouts and the reference
                     handle.points = np.concatenate([polyline_segments(p, z, cap) for p in xy])
+
+    def restack(self, camera: viser.CameraHandle) -> None:
+        """Follow `camera` (a browser's, after it moved): its clipping planes widened to its distance, the
+        drawing heights when that distance changed by more than `RESTACK` (the stack is shared: the
+        browser that zoomed last sets it)."""
+        distance = float(np.linalg.norm(np.asarray(camera.position) - np.asarray(camera.look_at)))
+        if not np.isfinite(distance) or distance <= 0:
+            return
+        near, far = clip_planes(camera.position, camera.look_at)
+        # only ever widened here (a report can be older than the last framing); `frame_path` sets them
+        if near < camera.near / 2:
+            camera.near = near
+        if far > camera.far:
+            camera.far = far
+        with self._lock:
+            if not self._drawn or self._distance is None or 1 / RESTACK < distance / self._distance < RESTACK:
+                return
+            self._distance = distance
+            self._show(*self._drawn)
+        self.show_bundles(self._bundle_paths)
 
     def set_time(self, t: float) -> int:
         """Move the robots and the reference marker to time `t` (s); returns the knot index."""
@@ -297,13 +374,20 @@ class TrackScene:
         """Point `client`'s camera (None: every connected client's, and the initial camera of
         clients still to come) at the path from above and in front. A client given here has just
         connected: its first reported canvas is the whole window, before the panels dock, so it
-        is framed for the docked canvas (`DEFAULT_ASPECT`); later framings use what it reports."""
+        is framed for the docked canvas (`DEFAULT_ASPECT`); later framings use what it reports.
+        The clipping planes follow the framing distance (`NEAR`, `FAR`), so a km-size track is
+        neither cut off by the far plane nor a blur of depth-fighting lines; dollying in stops
+        short of the near plane."""
         clients = list(self.server.get_clients().values()) if client is None else [client]
+        if client is not None:  # just connected: follow its camera from now on
+            client.camera.on_update(self.restack)
         if client is None:
             pose = self.camera_pose(DEFAULT_ASPECT, self.server.initial_camera.fov)
             if pose is not None:
-                self.server.initial_camera.position, self.server.initial_camera.look_at = pose
-                self.server.initial_camera.up = (0.0, 0.0, 1.0)
+                initial = self.server.initial_camera
+                initial.position, initial.look_at = pose
+                initial.up = (0.0, 0.0, 1.0)
+                initial.near, initial.far = clip_planes(*pose)
         for c in clients:
             camera = c.camera
             try:
@@ -313,6 +397,9 @@ class TrackScene:
             pose = self.camera_pose(aspect, fov)
             if pose is None:
                 return
+            near, far = clip_planes(*pose)
             with c.atomic():
+                camera.near, camera.far = near, far
+                camera.min_orbit_distance = 2 * near
                 camera.up_direction = (0.0, 0.0, 1.0)
                 camera.position, camera.look_at = pose

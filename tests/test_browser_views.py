@@ -8,6 +8,7 @@ import io
 import os
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -260,3 +261,80 @@ def test_monte_carlo_bundles_are_visible(views_page):
     assert all(n >= 800 for n in counts.values()), counts
     dash.controls["montecarlo.enabled"].main.value = False
     assert dash.wait_idle(60)
+
+
+def _loop_csv(path, length: float = 4000.0, n: int = 865) -> None:
+    """A closed ellipse of `length` m (semi-axes 800 x 450 m scaled to it) with 6 m half-widths,
+    `n` waypoints, in the TUM column layout."""
+    a, b = 800.0, 450.0
+    perimeter = np.pi * (3 * (a + b) - np.sqrt((3 * a + b) * (a + 3 * b)))  # Ramanujan
+    a, b = a * length / perimeter, b * length / perimeter
+    t = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    rows = np.column_stack([a * np.cos(t), b * np.sin(t), np.full(n, 6.0), np.full(n, 6.0)])
+    path.write_text("# x_m,y_m,w_tr_right_m,w_tr_left_m\n" + "\n".join(",".join(f"{v:.4f}" for v in r) for r in rows))
+
+
+def _apply(dash, config) -> None:
+    published = dash.published
+    dash._apply_config(config, "test")
+    wait_until(lambda: dash.published > published and dash.worker.idle(), timeout=300, message="the solve")
+
+
+def _lines_only(page, dash, name: str) -> np.ndarray:
+    """A screenshot with the robots hidden (their discs share the lines' colours)."""
+    for robot in dash.scene.robots.values():
+        robot.visible = False
+    try:
+        return screenshot(page, name)
+    finally:
+        for key in dash.solution.controllers():
+            dash.scene.robots[key].visible = True
+
+
+def _assert_every_colour(image: np.ndarray, dash, floor: int, what: str) -> None:
+    """Every solved controller's colour shows at least `floor` px."""
+    counts = {
+        c.key: int(color_pixels(image, c.color).sum()) for c in CONTROLLERS if c.key in dash.solution.controllers()
+    }
+    print(f"pixels per controller colour ({what}):", counts)
+    assert len(counts) >= 2 and all(n >= floor for n in counts.values()), counts
+
+
+@pytest.mark.parametrize("source", ["loop_4km", "spielberg"])
+def test_a_km_size_track_is_framed_and_every_line_shows(views_page, tmp_path, source):
+    from app.session import with_uploaded_path
+
+    dash, page, _ = views_page
+    if source == "spielberg":
+        file = Path("/work/shared/tracks/tum_Spielberg_track.csv")
+        if not file.exists():
+            pytest.skip("the published tracks are absent")
+    else:
+        file = tmp_path / "loop_4km.csv"
+        _loop_csv(file)
+    before = dash.config
+    _apply(dash, with_uploaded_path(dash.config, file.name, file.read_bytes()))
+    try:
+        assert dash.solution.scenario.edges is not None
+        dash.time.value = 0.0
+        image = _lines_only(page, dash, f"views_{source}")
+        _assert_every_colour(image, dash, 300, source)
+        _assert_framed(image)
+        page.get_by_role("button", name="Frame path").click()
+        time.sleep(1.0)
+        _assert_framed(screenshot(page, f"views_{source}_framed"))
+    finally:
+        _apply(dash, before)
+
+
+def test_a_dense_figure_eight_shows_every_line(views_page):
+    dash, page, _ = views_page
+    before = dash.config
+    _apply(dash, dash.config.replace({"path.shape": "figure_eight", "path.waypoints": 5000}))
+    try:
+        dash.time.value = 0.0
+        image = _lines_only(page, dash, "views_figure_eight_5000")
+        _assert_every_colour(image, dash, 800, "figure eight, 5000 waypoints")
+        _assert_framed(image)
+    finally:
+        _apply(dash, before)
