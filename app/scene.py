@@ -9,9 +9,11 @@ Coinciding rollouts stay distinguishable by nesting: the controllers of `CONTROL
 drawn from the widest (first, lowest) to the narrowest (last, highest), so each one shows as a
 coloured border around the next; the pinned baseline is a wider dashed purple band below them
 all, and each robot stands on a disc of its colour whose radius shrinks in the same order
-(concentric rings where robots overlap). Monte Carlo bundles are thin lines above the rollouts,
-so the spread shows over the nominal closed loop. What is drawn is decimated to `MAX_DRAWN` points per
-line (the endpoints kept); what is solved is not.
+(concentric rings where robots overlap). The reference, the narrowest line, lies over the
+rollouts, and the Monte Carlo bundles are thin lines above it, so the spread shows over the
+nominal closed loop. The heights of this stack follow the camera distance (`DEPTH_MARGIN`), and
+so do the clipping planes (`NEAR`, `FAR`): the nesting holds on a 4 km track as on a 10 m one.
+What is drawn is decimated to `MAX_DRAWN` points per line (the endpoints kept); what is solved is not.
 """
 
 from __future__ import annotations

@@ -338,3 +338,57 @@ def test_a_dense_figure_eight_shows_every_line(views_page):
         _assert_framed(image)
     finally:
         _apply(dash, before)
+
+
+def test_zoomed_in_on_a_km_size_track_the_lines_stay_between_its_edges(views_page, tmp_path):
+    from app.session import with_uploaded_path
+
+    dash, page, _ = views_page
+    file = tmp_path / "loop_4km.csv"
+    _loop_csv(file)
+    before = dash.config
+    _apply(dash, with_uploaded_path(dash.config, file.name, file.read_bytes()))
+    try:
+        dash.time.value = 0.0
+        framed = dash.scene._distance
+        left_end = dash.solution.scenario.problem.r[:, 0].min()  # the track runs along y there (up the screen)
+        client = next(iter(dash.server.get_clients().values()))
+        look_at = np.array([left_end, 0.0, 0.0])
+        with client.atomic():
+            client.camera.position = look_at + 120.0 * np.array([0.0, -np.cos(np.deg2rad(58)), np.sin(np.deg2rad(58))])
+            client.camera.look_at = look_at
+        wait_until(lambda: dash.scene._distance < framed / 5, timeout=30, message="the heights to follow the zoom")
+        image = _lines_only(page, dash, "views_loop_4km_zoomed")
+        lines = np.zeros(image.shape[:2], bool)[:, VIEW]
+        for c in CONTROLLERS:
+            lines |= color_pixels(image, c.color)
+        view = image[:, VIEW].astype(int)
+        edges = (view.max(axis=-1) < 100) & (view.max(axis=-1) - view.min(axis=-1) < 20)  # the dark edge lines
+        rows = [r for r in range(80, HEIGHT) if lines[r].any()]  # below the tabs
+        between = [
+            r
+            for r in rows
+            if edges[r].any()
+            and edges[r].nonzero()[0].min() < lines[r].nonzero()[0].min()
+            and lines[r].nonzero()[0].max() < edges[r].nonzero()[0].max()
+        ]
+        print(f"zoomed in: {len(rows)} rows with lines, {len(between)} of them between the track edges")
+        assert len(rows) > 300 and len(between) > 0.8 * len(rows)
+    finally:
+        _apply(dash, before)
+
+
+def test_the_drawing_stack_is_ordered_and_stays_within_a_few_px_of_the_ground():
+    from app.scene import DEPTH_MARGIN, LEVELS, PITCH, depth_per_px, line_px
+
+    order = ["edges", "iterates", "baseline", *(c.key for c in CONTROLLERS), "reference", "waypoints"]
+    assert all(LEVELS[a] < LEVELS[b] for a, b in zip(order[:-1], order[1:], strict=True)), LEVELS
+    for i in range(1, len(CONTROLLERS)):  # each narrower line is raised by its half-width difference
+        step = LEVELS[CONTROLLERS[i].key] - LEVELS[CONTROLLERS[i - 1].key]
+        assert step == pytest.approx((line_px(i - 1) - line_px(i)) / 2)
+    fov = np.deg2rad(75.0)
+    for distance in (10.0, 3000.0):
+        top = DEPTH_MARGIN * max(LEVELS.values()) * depth_per_px(distance, fov)
+        # the top of the stack seen from `distance`: its shift on a 900 px canvas, px
+        shift = top * np.cos(PITCH) / distance * (HEIGHT / 2) / np.tan(fov / 2)
+        assert 0 < shift < 6, (distance, shift)
