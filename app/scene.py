@@ -310,10 +310,10 @@ class TrackScene:
         """Follow `camera` (a browser's, after it moved): its clipping planes widened to its distance, the
         drawing heights when that distance changed by more than `RESTACK` (the stack is shared: the
         browser that zoomed last sets it)."""
-        distance = float(np.linalg.norm(np.asarray(camera.position) - np.asarray(camera.look_at)))
+        near, far = clip_planes(camera.position, camera.look_at)
+        distance = near / NEAR
         if not np.isfinite(distance) or distance <= 0:
             return
-        near, far = clip_planes(camera.position, camera.look_at)
         # only ever widened here (a report can be older than the last framing); `frame_path` sets them
         if near < camera.near / 2:
             camera.near = near

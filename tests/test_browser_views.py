@@ -320,6 +320,7 @@ def test_a_km_size_track_is_framed_and_every_line_shows(views_page, tmp_path, so
         image = _lines_only(page, dash, f"views_{source}")
         _assert_every_colour(image, dash, 300, source)
         _assert_framed(image)
+        page.get_by_role("tab", name="Results", exact=True).click()  # the Playback folder's tab
         page.get_by_role("button", name="Frame path").click()
         time.sleep(1.0)
         _assert_framed(screenshot(page, f"views_{source}_framed"))
