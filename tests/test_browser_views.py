@@ -318,7 +318,7 @@ def test_a_km_size_track_is_framed_and_every_line_shows(views_page, tmp_path, so
         assert dash.solution.scenario.edges is not None
         dash.time.value = 0.0
         image = _lines_only(page, dash, f"views_{source}")
-        _assert_every_colour(image, dash, 300, source)
+        _assert_every_colour(image, dash, 1500, source)
         _assert_framed(image)
         page.get_by_role("tab", name="Results", exact=True).click()  # the Playback folder's tab
         page.get_by_role("button", name="Frame path").click()
@@ -335,7 +335,7 @@ def test_a_dense_figure_eight_shows_every_line(views_page):
     try:
         dash.time.value = 0.0
         image = _lines_only(page, dash, "views_figure_eight_5000")
-        _assert_every_colour(image, dash, 800, "figure eight, 5000 waypoints")
+        _assert_every_colour(image, dash, 1500, "figure eight, 5000 waypoints")
         _assert_framed(image)
     finally:
         _apply(dash, before)
