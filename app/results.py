@@ -119,19 +119,31 @@ def results_markdown(solution: Solution, baseline: Solution | None, threshold: f
     if not controllers:
         return "\n\n".join(title)
     keys = _order(k for v in values.values() for k in v)
+    # J weighs the errors by the weights it was solved with: a pin solved with other weights is not compared on J
+    other_weights = baseline is not None and not _same_weights(solution.scenario.problem, baseline.scenario.problem)
     rows = []
     for key in keys:
         m = metric(key)
         per = {c: values[c][key] for c in controllers if key in values[c]}
         pin = {c: pins[c][key] for c in pins if key in pins[c]} if pins is not None else None
+        if other_weights and key.startswith("cost"):
+            pin = None
         rows.append((m.title, m, per, pin))
     lines = _table(rows, controllers, pins is not None, threshold)
+    if other_weights:
+        lines += ["", "<small>vs pin: the J rows are not compared: the pin was solved with other weights Q, R, Qf "
+                  "(each J weighs the errors by its own); the error and effort rows are.</small>"]
     status = " · ".join(f"{BY_KEY[k].label}: {r.status}" for k, r in solution.controllers().items() if r is not None)
     lines += ["", f"<small>status: {status}</small>", "", _caption(threshold)]
     undefined = list(solution.lqr.stats.lqr.undefined_knots) if solution.lqr else None
     if undefined:
         lines.append(f"\nLQR undefined at knots {undefined} (held the previous gain)")
     return "\n".join(title + lines)
+
+
+def _same_weights(a: TrackingProblem, b: TrackingProblem) -> bool:
+    """Whether two problems' costs weigh errors alike (Q, R, Qf equal)."""
+    return all(x.shape == y.shape and np.array_equal(x, y) for x, y in ((a.Q, b.Q), (a.R, b.R), (a.Qf, b.Qf)))
 
 
 def monte_carlo_markdown(

@@ -93,7 +93,13 @@ def test_pinned_baseline_adds_delta_columns(default):
         now, pinned = getattr(changed, key), getattr(default, key)
         cell = rows["RMS position error [m]"][f"{label} vs pin"]
         assert cell == expected_delta(now.metrics["rms_position_error"], pinned.metrics["rms_position_error"], ".4f")
-        assert rows["cost J"][f"{label} vs pin"] == expected_delta(now.cost, pinned.cost, ".4g")
+        # J of other weights measures other things: not compared against the pin, and the table says so
+        assert rows["cost J"][f"{label} vs pin"] == "" and rows["J: state error"][f"{label} vs pin"] == ""
+    assert "the J rows are not compared: the pin was solved with other weights" in results_markdown(changed, default)
+    moved = solved(**{"initial_offset.dx": 0.2})  # the same weights: J is compared
+    rows = table(results_markdown(moved, default))
+    assert rows["cost J"]["iLQR vs pin"] == expected_delta(moved.ilqr.cost, default.ilqr.cost, ".4g")
+    assert "not compared" not in results_markdown(moved, default)
     same = table(results_markdown(default, default))
     assert same["cost J"]["iLQR vs pin"] == "="
 
