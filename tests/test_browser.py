@@ -330,9 +330,12 @@ def test_pin_change_shows_the_delta_and_undo_restores(browser_page):
     type_into(page, dash.controls["cost.Q.x"], "80")
     wait_until(lambda: dash.solution.scenario.config["cost.Q.x"] == 80.0 and dash.worker.idle(), message="re-solve")
     page.get_by_text("iLQR vs pin").first.wait_for()
-    now, pinned = dash.solution.ilqr.cost, dash.state.baseline.ilqr.cost
+    now = dash.solution.ilqr.metrics["rms_position_error"]
+    pinned = dash.state.baseline.ilqr.metrics["rms_position_error"]
     assert now != pinned
-    page.get_by_text(f"{100 * (now - pinned) / pinned:+.1f}%").first.wait_for()  # the cost's relative change
+    page.get_by_text(f"{100 * (now - pinned) / pinned:+.1f}%").first.wait_for()  # the error's relative change
+    # other weights: J is not compared against the pin, and the table says so
+    page.get_by_text("the J rows are not compared").first.wait_for()
     page.get_by_role("button", name="Undo").click()  # leaving the box after Enter must not commit 80 again
     wait_until(lambda: dash.config["cost.Q.x"] == 10.0, message="undo")
     assert dash.wait_idle(60) and dash.jobs.wait_idle(5)
