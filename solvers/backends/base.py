@@ -212,6 +212,34 @@ def acceptable(reduction: np.ndarray, alphas: np.ndarray, dV: tuple[float, float
     return (reduction > 0.0) & (reduction >= armijo * np.maximum(expected, 0.0))
 
 
+def one_at_a_time(
+    X: np.ndarray,
+    U: np.ndarray,
+    bp: BackwardPass,
+    alphas: np.ndarray,
+    armijo: float,
+    best: bool,
+    roll: Callable[[float, np.ndarray, np.ndarray], bool],
+    cost_change: Callable[[np.ndarray, np.ndarray], float],
+) -> LineSearch:
+    """A line search that rolls out one step size at a time, largest first: `roll(alpha, X_out,
+    U_out)` writes the rollout `(N, n)`, `(N-1, m)` and says whether it has one; a rollout is
+    judged by `faithful` and its reduction `-cost_change(X_new, U_new)`, and the search stops at
+    the first `acceptable` step (with `best` it rolls out every size), then `choose`s."""
+    Xs, Us = np.empty((len(alphas), *X.shape)), np.empty((len(alphas), *U.shape))
+    reduction = np.full(len(alphas), -np.inf)
+    for i, alpha in enumerate(alphas):
+        if not roll(float(alpha), Xs[i], Us[i]) or not faithful(Xs[i : i + 1], X, alphas[i : i + 1], bp.step[0])[0]:
+            continue
+        with np.errstate(all="ignore"):
+            change = cost_change(Xs[i], Us[i])
+        if np.isfinite(change):
+            reduction[i] = -change
+        if not best and acceptable(reduction[i : i + 1], alphas[i : i + 1], bp.dV, armijo)[0]:
+            break
+    return choose(reduction, alphas, bp.dV, armijo, best, Xs, Us, X, U)
+
+
 def choose(
     reduction: np.ndarray,
     alphas: np.ndarray,

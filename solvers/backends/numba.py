@@ -9,7 +9,7 @@ from .. import fast
 from ..models import Model
 from ..problem import TrackingProblem
 from ..riccati import BackwardPass
-from .base import BackendBase, Expansion, LineSearch, acceptable, choose, faithful
+from .base import BackendBase, Expansion, LineSearch, one_at_a_time
 
 
 class NumbaBackend(BackendBase):
@@ -70,17 +70,14 @@ class NumbaBackend(BackendBase):
         armijo: float, best: bool,
     ) -> LineSearch:  # fmt: skip
         rollout_kernel, kernels, box = fast.compiled_rollout(problem.model), fast.kernels(), self._box(U.shape[1])
-        Xs, Us = np.empty((len(alphas), *X.shape)), np.empty((len(alphas), *U.shape))
-        reduction = np.full(len(alphas), -np.inf)
-        for i, alpha in enumerate(alphas):
-            rolled = rollout_kernel(problem.x0, X, U, bp.k, bp.K, float(alpha), problem.dt, box, Xs[i], Us[i])
-            if rolled and faithful(Xs[i : i + 1], X, alphas[i : i + 1], bp.step[0])[0]:
-                reduction[i] = -kernels.cost_change(
-                    X, U, Xs[i], Us[i], problem.r, problem.ur, problem.Q, problem.R, problem.Qf
-                )
-                if not best and acceptable(reduction[i : i + 1], alphas[i : i + 1], bp.dV, armijo)[0]:
-                    break
-        return choose(reduction, alphas, bp.dV, armijo, best, Xs, Us, X, U)
+
+        def roll(alpha: float, X_out: np.ndarray, U_out: np.ndarray) -> bool:
+            return rollout_kernel(problem.x0, X, U, bp.k, bp.K, alpha, problem.dt, box, X_out, U_out)
+
+        def cost_change(X_new: np.ndarray, U_new: np.ndarray) -> float:
+            return kernels.cost_change(X, U, X_new, U_new, problem.r, problem.ur, problem.Q, problem.R, problem.Qf)
+
+        return one_at_a_time(X, U, bp, alphas, armijo, best, roll, cost_change)
 
     def closed_loop(
         self, problem: TrackingProblem, x0: np.ndarray, plan_states: np.ndarray, plan_controls: np.ndarray,

@@ -11,10 +11,8 @@ from .base import (
     BackendBase,
     Expansion,
     LineSearch,
-    acceptable,
-    choose,
-    faithful,
     linear_step,
+    one_at_a_time,
     plain_loop,
     tolerated,
 )
@@ -89,25 +87,22 @@ class ParallelBackend(BackendBase):
         """Closed-loop rollouts by Newton (the plain loop where that diverges), largest step size
         first (all of them with `best`)."""
         step_X = bp.step[0]
-        Xs, Us = np.empty((len(alphas), *X.shape)), np.empty((len(alphas), *U.shape))
-        reduction = np.full(len(alphas), -np.inf)
-        for i, alpha in enumerate(alphas):
+
+        def roll(alpha: float, X_out: np.ndarray, U_out: np.ndarray) -> bool:
             guess = X + alpha * step_X  # the linearized prediction
-            surely = 1.001 * tolerated(X, alphas[i : i + 1], step_X)[0]  # beyond it surely not `faithful`
+            surely = 1.001 * tolerated(X, np.array([alpha]), step_X)[0]  # beyond it surely not `faithful`
             rolled, plain = scan.faithful_rollout(
                 problem.model, problem.dt, problem.x0, X, U, bp.K, alpha * bp.k, guess, surely
             )
             self.sequential_rollouts += plain  # Newton did not converge (a large step far from the optimum)
-            if rolled is None:
-                continue
-            Xs[i], Us[i] = rolled
-            with np.errstate(all="ignore"):
-                change = problem.cost_change(X, U, Xs[i], Us[i])
-            if np.isfinite(change) and faithful(Xs[i : i + 1], X, alphas[i : i + 1], step_X)[0]:
-                reduction[i] = -change
-            if not best and acceptable(reduction[i : i + 1], alphas[i : i + 1], bp.dV, armijo)[0]:
-                break
-        return choose(reduction, alphas, bp.dV, armijo, best, Xs, Us, X, U)
+            if rolled is not None:
+                X_out[:], U_out[:] = rolled
+            return rolled is not None
+
+        def cost_change(X_new: np.ndarray, U_new: np.ndarray) -> float:
+            return problem.cost_change(X, U, X_new, U_new)
+
+        return one_at_a_time(X, U, bp, alphas, armijo, best, roll, cost_change)
 
     def closed_loop(
         self, problem: TrackingProblem, x0: np.ndarray, plan_states: np.ndarray, plan_controls: np.ndarray,
