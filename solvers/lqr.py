@@ -10,6 +10,7 @@ from .backends import Backend, BackendChoice
 from .problem import Plant, ProblemError, Status, TrackingProblem, linearize
 from .results import AffineLaw, ControllerResult, LQRStats, SolverStats, measured_result
 from .riccati import backward_pass
+from .scan import log_growth
 from .sim import DEFAULT_CHOICE, closed_loop, plant_loop
 
 STABLE_RADIUS = 1.0 - 1e-9  # a closed loop at or above this spectral radius is not stabilizing
@@ -157,22 +158,19 @@ def closed_loop_sensitivity(
     problem: TrackingProblem, states: np.ndarray, controls: np.ndarray, gains: np.ndarray
 ) -> float:
     """`max_k max |d x_k / d x_0|` of the closed loop `states: (N, n)`, `controls: (N-1, m)` of the
-    law with `gains: (N-1, m, n)`: the product of `A_j + B_j G_j` along the trajectory,
-    renormalized as it grows (a finite-time Lyapunov measure). A perturbation of x0 (or
-    round-off) is amplified by up to this factor."""
+    law with `gains: (N-1, m, n)`: the product of `A_j + B_j G_j` along the trajectory
+    (`scan.log_growth`, renormalized as it grows: a finite-time Lyapunov measure), at least 1.
+    A perturbation of x0 (or round-off) is amplified by up to this factor; inf where the
+    product stops being finite (before it is zero)."""
     A, B = linearize(problem, states, controls)
-    M = A + B @ gains
-    P, log_scale, worst = np.eye(problem.model.n), 0.0, 0.0
-    with np.errstate(all="ignore"):
-        for k in range(M.shape[0]):
-            P = M[k] @ P
-            scale = np.abs(P).max()
-            if not np.isfinite(scale) or scale == 0.0:
-                return np.inf if not np.isfinite(scale) else float(np.exp(worst))
-            log_scale += np.log(scale)
-            P /= scale
-            worst = max(worst, log_scale)
-    return float(np.exp(min(worst, 700.0)))
+    logs = log_growth(A + B @ gains)
+    unusable = ~np.isfinite(logs)
+    if unusable.any():
+        first = int(np.argmax(unusable))
+        if logs[first] != -np.inf:  # not finite: diverged
+            return np.inf
+        logs = logs[:first]  # zero from here on: nothing is amplified any more
+    return float(np.exp(min(max(0.0, logs.max(initial=0.0)), 700.0)))
 
 
 def _lqr_result(

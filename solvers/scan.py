@@ -86,6 +86,50 @@ def affine_scan(M: np.ndarray, c: np.ndarray, y0: np.ndarray) -> np.ndarray:
     return out
 
 
+def log_growth(M: np.ndarray) -> np.ndarray:
+    """`log max|M_k ... M_1 M_0|` (max-norm of the product) for every `k`: how much the linear
+    recursion `y_{k+1} = M_k y_k` has amplified `y_0` by step `k+1`.
+
+    `M: (T, n, n)` -> `(T,)`: -inf where the product is zero, nan or inf from the first step where
+    it is not finite. Blocked as `affine_scan` ((1) the products inside every block, (2) along the
+    block starts, (3) every product at once), each product renormalized by its largest entry as it
+    grows (its logarithm kept apart), so that no product over- or underflows.
+    """
+    T, n = M.shape[:2]
+    L = _block_length(T)
+    blocks = -(-T // L)
+    maps = np.empty((L, blocks, n, n))
+    _by_steps(maps, M, np.eye(n))
+    with np.errstate(all="ignore"):
+        # (1) inside every block: the products from the block start, renormalized, and their log scales
+        inside, inside_log = np.empty_like(maps), np.empty((L, blocks))
+        product, log = np.broadcast_to(np.eye(n), (blocks, n, n)), np.zeros(blocks)
+        for j in range(L):
+            product = maps[j] @ product
+            product, log = _renormalized(product, log)
+            inside[j], inside_log[j] = product, log
+        # (2) the product up to every block start, one block at a time (about sqrt(T) rounds)
+        before, before_log = np.empty((blocks, n, n)), np.zeros(blocks)
+        before[0] = np.eye(n)
+        for b in range(1, blocks):
+            before[b], before_log[b] = _renormalized(
+                inside[-1, b - 1] @ before[b - 1], before_log[b - 1] + inside_log[-1, b - 1]
+            )
+        # (3) every product at once
+        full = inside @ before
+        logs = np.log(np.abs(full).max(axis=(2, 3))) + inside_log + before_log
+    return np.swapaxes(logs, 0, 1).reshape(-1)[:T]
+
+
+def _renormalized(P: np.ndarray, log: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`P: (..., n, n)` divided by its largest entry `s` (where `0 < s < inf`), and `log + log s`
+    (-inf where `P` is zero, nan or inf where it is not finite)."""
+    scale = np.abs(P).max(axis=(-2, -1))
+    usable = (scale > 0.0) & np.isfinite(scale)
+    divided = P / np.where(usable, scale, 1.0)[..., None, None]
+    return divided, log + np.log(scale)
+
+
 def costates(A: np.ndarray, lx: np.ndarray, terminal: np.ndarray) -> np.ndarray:
     """The adjoint recursion `lam_k = lx_k + A_k' lam_{k+1}`, `lam_T = terminal`.
 

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from solvers import ILQROptions, closed_loop, cost_gradient, ilqr, linearize, per_waypoint_gains, rollout
 from solvers.backends import BackendChoice, Expansion, NumpyBackend, ParallelBackend
 from solvers.riccati import backward_pass
-from solvers.scan import affine_scan, closed_loop_scan, costates, riccati_scan
+from solvers.scan import affine_scan, closed_loop_scan, costates, log_growth, riccati_scan
 
 from conftest import load_reference
 from test_solvers import _small_problem
@@ -61,6 +61,31 @@ def test_affine_scan_is_the_recursion(seed, T, n):
     expected = np.array(y)
     scale = np.abs(expected).max() + 1.0
     np.testing.assert_allclose(affine_scan(M, c, y0), expected, rtol=0, atol=1e-12 * scale)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), T=st.integers(1, 400), n=st.integers(1, 8), spread=st.floats(0.01, 3.0))
+def test_log_growth_is_the_log_of_the_products(seed, T, n, spread):
+    """Against the plain loop: multiply one matrix at a time, renormalize, add up the logarithms."""
+    rng = np.random.default_rng(seed)
+    M = np.eye(n) + spread * rng.normal(size=(T, n, n))
+    P, log, expected = np.eye(n), 0.0, []
+    for k in range(T):
+        P = M[k] @ P
+        scale = np.abs(P).max()
+        log, P = log + np.log(scale), P / scale
+        expected.append(log)
+    np.testing.assert_allclose(log_growth(M), expected, rtol=0, atol=1e-10 * (1.0 + np.abs(expected).max()))
+
+
+def test_log_growth_neither_overflows_nor_hides_a_zero_or_a_nan():
+    M = np.broadcast_to(3.0 * np.eye(3), (2000, 3, 3)).copy()  # 3^2000 overflows a float
+    np.testing.assert_allclose(log_growth(M), np.log(3.0) * np.arange(1, 2001), rtol=1e-12)
+    M[700] = 0.0
+    zero = log_growth(M)
+    assert np.isfinite(zero[:700]).all() and np.all(zero[700:] == -np.inf)
+    M[700] = np.nan
+    assert np.isfinite(log_growth(M)[:700]).all() and np.isnan(log_growth(M)[700:]).all()
 
 
 def test_costates_are_the_adjoint_recursion():
