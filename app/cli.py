@@ -275,6 +275,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
                 )
             ]
         )
+    port = getattr(args, "port", 8080)
+    if not 0 <= port <= 65535:
+        raise ConfigError([("--port", f"{port} is out of range; allowed: [0, 65535] (0: any free port)")])
+    refusal = _cannot_listen(host)
+    if refusal is not None:
+        raise ConfigError([("--host", refusal)])
     for flag in ("save_dir", "data_dir"):
         folder = getattr(args, flag, None)
         if folder is not None and not Path(folder).is_dir():
@@ -283,7 +289,21 @@ def cmd_serve(args: argparse.Namespace) -> int:
     access = FileAccess.remote() if remote else FileAccess.local(Path(save_dir), getattr(args, "data_dir", None))
     from .dashboard import serve
 
-    return serve(config_path=config_path, host=host, port=getattr(args, "port", 8080), access=access)
+    return serve(config_path=config_path, host=host, port=port, access=access)
+
+
+def _cannot_listen(host: str) -> str | None:
+    """Why this machine cannot listen on `host` (not an address, or not one of its own), or None:
+    checked by binding a socket to a free port there, before the server's thread would fail."""
+    import socket
+
+    try:
+        family, kind, proto, _, address = socket.getaddrinfo(host, 0, type=socket.SOCK_STREAM)[0]
+        with socket.socket(family, kind, proto) as probe:
+            probe.bind(address)
+    except OSError as exc:
+        return f"cannot listen on {host!r}: {exc.strerror or exc}"
+    return None
 
 
 def cmd_export(args: argparse.Namespace) -> int:

@@ -138,6 +138,23 @@ def test_serve_on_a_non_loopback_host_without_consent_exits_2_at_once():
     assert "Traceback" not in proc.stderr and "tracktune dashboard:" not in proc.stdout  # no server started
 
 
+@pytest.mark.parametrize(
+    "args, field, says",
+    [
+        (("--port", "99999"), "--port", "allowed: [0, 65535]"),
+        (("--port", "-5"), "--port", "allowed: [0, 65535]"),
+        (("--host", "192.0.2.1", "--allow-remote"), "--host", "cannot listen on '192.0.2.1'"),  # not this machine's
+        (("--host", "no-such-host.invalid", "--allow-remote"), "--host", "cannot listen on"),
+    ],
+)
+def test_serve_where_it_cannot_listen_exits_2_at_once(args, field, says):
+    """The server's own thread would fail to bind and leave a process that ignores SIGTERM."""
+    proc = subprocess.run(tracktune_command("serve", *args), capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert f"tracktune: {field}: " in proc.stderr and says in proc.stderr
+    assert "Traceback" not in proc.stderr and "tracktune dashboard:" not in proc.stdout
+
+
 def test_serve_with_a_missing_save_dir_exits_2(tmp_path):
     proc = subprocess.run(
         tracktune_command("serve", "--port", "0", "--save-dir", str(tmp_path / "nope")), capture_output=True, text=True
