@@ -170,7 +170,12 @@ class Config(Mapping[str, Any]):
         return f"Config({changed})"
 
     def replace(self, updates: Mapping[str, Any]) -> Config:
-        """A new config with `updates` applied (validated together)."""
+        """A new config with `updates` applied (validated together). Updates that switch
+        `path.shape` to 'file' use the file as given (`path.waypoints` null, as an upload does)
+        unless they set `path.waypoints` too: the previous shape's count is not the file's."""
+        switched = updates.get("path.shape") == FILE_SHAPE and self["path.shape"] != FILE_SHAPE
+        if switched and "path.waypoints" not in updates:
+            updates = {**updates, "path.waypoints": None}
         return Config({**self._values, **updates})
 
     def section(self, prefix: str) -> dict[str, Any]:
@@ -256,12 +261,21 @@ def parse_yaml(data: bytes | str, source: str = "config") -> Config:
     try:
         doc = yaml.load(data, Loader=NoAliasLoader)  # noqa: S506 - a SafeLoader subclass
     except yaml.YAMLError as exc:
-        raise ConfigError([(source, f"not valid YAML: {exc}")]) from None
+        raise ConfigError([(source, f"not valid YAML: {_yaml_problem(exc)}")]) from None
     except RecursionError:
         raise ConfigError([(source, "nested too deeply")]) from None
     if doc is None:
         raise ConfigError([(source, "is empty: no settings (an empty config is not applied)")])
+    if not isinstance(doc, dict):  # e.g. a CSV given as a config: say which file
+        raise ConfigError([(source, f"expected a mapping of sections, got {type(doc).__name__}")])
     return Config.from_nested(doc)
+
+
+def _yaml_problem(exc: yaml.YAMLError) -> str:
+    """What the parser found wrong and where (line, column), without quoting the text."""
+    mark = getattr(exc, "problem_mark", None)
+    problem = getattr(exc, "problem", None) or getattr(exc, "context", None) or "unreadable"
+    return problem if mark is None else f"{problem} at line {mark.line + 1}, column {mark.column + 1}"
 
 
 def load_yaml(path: str | Path) -> Config:

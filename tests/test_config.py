@@ -141,6 +141,34 @@ def test_waypoint_file_is_used_as_given_unless_N_is_set(tmp_path):
     assert len(resampled.waypoints) == 9
 
 
+def test_switching_to_a_file_uses_it_as_given_unless_N_is_set_too(tmp_path):
+    """`--set path.shape=file --set path.file=F` on the defaults (100 waypoints for the bell) drives the
+    file's own points, as an upload in the dashboard does; N set alongside resamples it."""
+    (tmp_path / "w.csv").write_text("".join(f"{i},{0.1 * i * i}\n" for i in range(37)))
+    switched = Config().replace({"path.shape": "file", "path.file": "w.csv"})
+    assert Config()["path.waypoints"] == 100 and switched["path.waypoints"] is None
+    assert len(build_scenario(switched, base_dir=tmp_path).waypoints) == 37
+    with_n = Config().replace({"path.shape": "file", "path.file": "w.csv", "path.waypoints": 50})
+    assert len(build_scenario(with_n, base_dir=tmp_path).waypoints) == 50
+    # a config that already drives a file keeps its N when other settings change
+    assert with_n.replace({"path.shape": "file", "dt": 0.05})["path.waypoints"] == 50
+    printed = parse_yaml(dump_yaml(switched))  # `tracktune config` / the dashboard's export round-trip
+    assert printed["path.waypoints"] is None
+
+
+def test_a_file_that_is_not_a_yaml_config_is_named_and_not_quoted(tmp_path):
+    csv = tmp_path / "track.csv"
+    csv.write_text("x,y\n1,2\n3,4\n")
+    with pytest.raises(ConfigError, match=r"track\.csv: expected a mapping of sections, got str"):
+        load_yaml(csv)
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("cost:\n  Q: {x: [1, 2 secret\n")
+    with pytest.raises(ConfigError) as info:
+        load_yaml(broken)
+    (key, message), = info.value.errors
+    assert key.endswith("broken.yaml") and "line 3, column 1" in message and "secret" not in message
+
+
 def test_missing_path_file_names_the_field(tmp_path):
     config = Config({"path.shape": "file", "path.file": str(tmp_path / "nope.csv")})
     with pytest.raises(ConfigError, match="path.file: .*cannot read"):
