@@ -5,6 +5,7 @@ of every other value). No GUI imports: the CLI loads it without viser."""
 from __future__ import annotations
 
 import re
+from collections.abc import Collection
 from dataclasses import dataclass
 
 from .controllers import BY_KEY
@@ -48,7 +49,8 @@ METRICS: dict[str, Metric] = {
     "solve_time_s": Metric("solve time", "ms", ".1f", None, scale=1e3),
 }
 _WORDS = {"rms": "RMS", "k0": "knot 0", "ilqr": "iLQR", "lqr": "LQR", "mpc": "MPC", "p95": "p95"}
-NOT_SHOWN = ("status", "error", "reason")  # words, shown beside the table
+NOT_SHOWN = ("status", "error", "reason", "closed_loop", "closed_loop_reason")  # words, shown beside the table
+LARGE = 1e7  # values this large are shown in 4 significant digits (a runaway's effort: no 30-digit fixed point)
 
 
 def metric(key: str) -> Metric:
@@ -65,15 +67,27 @@ def metric(key: str) -> Metric:
 def fmt(m: Metric, value: float, spec: str | None = None) -> str:
     """`value` as `m` shows it (in its unit; `spec` instead of `m.spec` where given)."""
     spec = spec or m.spec
-    return format(int(value), spec) if spec.endswith("d") else format(value * m.scale, spec)
+    if spec.endswith("d"):
+        return format(int(value), spec)
+    shown = value * m.scale
+    return format(shown, ".4g") if spec.endswith("f") and abs(shown) >= LARGE else format(shown, spec)
 
 
-def better(m: Metric, values: dict[str, float], threshold: float = BETTER_THRESHOLD) -> str:
+def better(
+    m: Metric, values: dict[str, float], threshold: float = BETTER_THRESHOLD, ran_away: Collection[str] = ()
+) -> str:
     """The labels of the controllers with the lowest value (those within `threshold` (relative) of
     it or printing equal to it tie), when they beat every other value by more than `threshold` and
-    do not print equal to it; "≈" when no controller does; "" when the metric is not compared."""
+    do not print equal to it; "≈" when no controller does; "" when the metric is not compared.
+    A controller in `ran_away` (its closed loop diverged) is never better: the others are compared
+    among themselves and each is better than it; where all ran away, none is."""
     if m.lower_is_better is None or len(values) < 2:
         return ""
+    kept = {key: value for key, value in values.items() if key not in ran_away}
+    if len(kept) < len(values):
+        if len(kept) < 2:
+            return ", ".join(BY_KEY[key].label for key in kept)
+        values = kept
     lowest = min(values.values())
 
     def close(value: float) -> bool:

@@ -39,6 +39,7 @@ def comparison_rows(solution: Solution, threshold: float = BETTER_THRESHOLD) -> 
     order; `better` as in the dashboard (`app.metrics.better`): the controller(s) lowest by more
     than `threshold` of every other value, "≈" where none is, blank where not compared."""
     results = solution.results()
+    ran_away = {name for name, res in results.items() if "closed_loop" in res}
     rows = []
     for key in TABLE_KEYS:
         if all(key not in res for res in results.values()):
@@ -46,8 +47,10 @@ def comparison_rows(solution: Solution, threshold: float = BETTER_THRESHOLD) -> 
         m = metric(key)
         cells = [fmt(m, res[key]) if key in res else "-" for res in results.values()]
         comparable = {name: float(res[key]) for name, res in results.items() if key in res}
-        rows.append((m.title, *cells, better(m, comparable, threshold)))
+        rows.append((m.title, *cells, better(m, comparable, threshold, ran_away)))
     rows.append(("status", *(str(res.get("status", "-")) for res in results.values()), ""))
+    if ran_away:
+        rows.append(("closed loop", *(res.get("closed_loop", "ok") for res in results.values()), ""))
     return rows
 
 
@@ -76,6 +79,9 @@ def format_table(solution: Solution) -> str:
         if i == 0:
             lines.append("  ".join("-" * w for w in widths))
     lines.append(f"better: lowest by more than {100 * BETTER_THRESHOLD:g}% of every other value (≈: all within it)")
+    for name, res in solution.results().items():
+        if "closed_loop" in res:
+            lines.append(f"{LABELS[name]}: closed loop diverged: {res['closed_loop_reason']}; never better")
     return "\n".join(lines)
 
 
@@ -89,9 +95,12 @@ def _controller_json(result: ControllerResult, with_iterations: bool) -> dict[st
         "cost": float(result.cost),
         "metrics": {k: float(v) for k, v in result.metrics.items()},
         "status": str(result.status),
+        "closed_loop": str(result.closed_loop),
     }
     if result.reason:
         doc["reason"] = result.reason
+    if result.closed_loop_reason:
+        doc["closed_loop_reason"] = result.closed_loop_reason
     if result.stats.mpc is not None:
         doc["windows_at_max_iterations"] = result.stats.mpc.windows_at_max_iterations
     if result.commands is not None:  # on a plant: what was commanded (`controls` is what was applied)

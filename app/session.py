@@ -20,6 +20,7 @@ from solvers import (
     ControllerResult,
     ILQROptions,
     LQRUndefinedError,
+    Status,
     TrackingProblem,
     get_model,
     ilqr,
@@ -298,6 +299,8 @@ class Solution:
             }
             if result.reason:
                 out[name]["reason"] = result.reason
+            if result.closed_loop != Status.OK:  # ran away from the path: its numbers are a runaway's
+                out[name] |= {"closed_loop": str(result.closed_loop), "closed_loop_reason": result.closed_loop_reason}
             if result.stats.mpc is not None:
                 out[name]["windows_at_max_iterations"] = result.stats.mpc.windows_at_max_iterations
         return out

@@ -210,6 +210,36 @@ def tracking_metrics(problem: TrackingProblem, X: np.ndarray, U: np.ndarray) -> 
     }
 
 
+ESCAPE_CONTROL_FACTOR = 1000.0  # a control this many times the reference's largest (at least 1 unit) ran away
+
+
+def closed_loop_escape(problem: TrackingProblem, X: np.ndarray, U: np.ndarray) -> str | None:
+    """Why the closed loop `X: (N, n)`, `U: (N-1, m)` (true states, applied controls) ran away
+    from the path, or None where it did not: a value that is not finite, the robot farther from
+    its reference point than the path is large (the diagonal of the reference positions'
+    bounding box, m) plus the initial position error, or a control beyond
+    `ESCAPE_CONTROL_FACTOR` times the reference's largest of that control (at least 1 m/s or
+    rad/s). Its J and errors are then those of a runaway, not of tracking."""
+    if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U))):
+        return "the closed loop is not finite"
+    error = np.hypot(X[:, 0] - problem.r[:, 0], X[:, 1] - problem.r[:, 1])
+    positions = problem.r[:, :2]
+    bound = float(np.hypot(*np.ptp(positions, axis=0)) + error[0])
+    if error.max() > bound:
+        return (
+            f"the robot ran {error.max():.3g} m from the path, farther than the path is large plus the "
+            f"initial offset ({bound:.3g} m)"
+        )
+    limit = ESCAPE_CONTROL_FACTOR * np.maximum(np.abs(problem.ur).max(axis=0), 1.0)
+    over = np.abs(U).max(axis=0) > limit
+    if over.any():
+        i = int(np.argmax(over))
+        name = problem.model.control_names[i]
+        peak = np.abs(U[:, i]).max()
+        return f"control {name} reached {peak:.3g}, over {limit[i]:.3g} ({ESCAPE_CONTROL_FACTOR:g}x the reference's)"
+    return None
+
+
 class Status(str, Enum):
     """How a controller's solve ended; a `str`, so JSON and YAML hold the plain value.
 
@@ -221,6 +251,7 @@ class Status(str, Enum):
     (by the caller), `failed` (no descent direction up to `mu_max`).
     LQR: `ok`, or `diverged` (the closed loop ran away: `closed_loop_diverged`).
     MPC: the worst of its windows' statuses (`worst_status`).
+    A closed loop as run (`ControllerResult.closed_loop`): `ok`, or `diverged` (`closed_loop_escape`).
     """
 
     CONVERGED_GRADIENT = "converged_gradient"

@@ -12,7 +12,7 @@ from enum import Enum
 import numpy as np
 
 from .policy import AffinePolicy
-from .problem import Status, TrackingProblem, tracking_metrics
+from .problem import Status, TrackingProblem, closed_loop_escape, tracking_metrics
 
 
 class Signal(str, Enum):
@@ -149,7 +149,9 @@ class ControllerResult:
     `controls: (N-1, m)` are its closed loop on the plant (the true states and the applied
     controls: what the robot ran), `cost` its J, `metrics` its `tracking_metrics`; on a plant
     `commands: (N-1, m)` is what the controller commanded. `status` (`Status`) says which test
-    stopped the solve (`ok` or `diverged` for LQR, MPC's worst window), `stats.reason` why.
+    stopped the solve (`ok` or `diverged` for LQR, MPC's worst window), `stats.reason` why;
+    `closed_loop` whether the closed loop as run stayed with the path (`ok`) or ran away
+    (`diverged`, `problem.closed_loop_escape`; why in `closed_loop_reason`), whatever the solve's status.
     """
 
     name: str
@@ -161,6 +163,8 @@ class ControllerResult:
     status: Status = Status.OK
     stats: SolverStats = SolverStats()
     commands: np.ndarray | None = None
+    closed_loop: Status = Status.OK
+    closed_loop_reason: str = ""
 
     @property
     def plan_states(self) -> np.ndarray:
@@ -201,9 +205,10 @@ def measured_result(
     status: Status = Status.OK,
     stats: SolverStats = SolverStats(),
 ) -> ControllerResult:
-    """The `ControllerResult` of a closed loop of `law`: cost and metrics measured on the true
-    `states: (N, n)` and the applied `controls: (N-1, m)`."""
+    """The `ControllerResult` of a closed loop of `law`: cost, metrics and the closed loop's verdict
+    measured on the true `states: (N, n)` and the applied `controls: (N-1, m)`."""
+    escape = closed_loop_escape(problem, states, controls)
     return ControllerResult(
         name, law, states, controls, float(problem.cost(states, controls)), tracking_metrics(problem, states, controls),
-        status, stats, commands,
+        status, stats, commands, Status.OK if escape is None else Status.DIVERGED, escape or "",
     )  # fmt: skip

@@ -37,7 +37,7 @@ from solvers import (
 from solvers.backends import Expansion
 from solvers.lqr import DIVERGED_SENSITIVITY
 from solvers.mpc import mpc
-from solvers.problem import GRADIENT_SLACK
+from solvers.problem import GRADIENT_SLACK, closed_loop_escape
 from solvers.riccati import backward_pass
 from solvers.starts import CAREFUL, careful_mu, initial_guesses
 
@@ -292,6 +292,38 @@ def test_a_chaotic_lqr_closed_loop_is_reported_as_diverged():
     problem = scenario().problem
     nudged = per_waypoint_lqr(problem.with_x0(problem.x0 + np.r_[1e-9, np.zeros(problem.model.n - 1)]))
     assert np.abs(nudged.states - calm.states).max() <= 1.01e-9 * calm.stats.lqr.sensitivity
+
+
+# a closed loop that runs away on the plant says so, whatever the solve's status (new-user trial, 2026-12-15)
+def test_a_closed_loop_that_runs_away_on_the_plant_is_reported_and_never_better(capsys):
+    sets = {"plant.delay_steps": 3, "cost.Q.x": 1000, "cost.Q.y": 1000}  # 0.3 s of delay against stiff gains
+    solution = solve(scenario(**sets))
+    for result in (solution.lqr, solution.ilqr):
+        assert result.closed_loop == Status.DIVERGED and "ran" in result.closed_loop_reason
+        # independently of the verdict: farther from the path than the path is large
+        error = np.hypot(*(result.states[:, :2] - solution.scenario.problem.r[:, :2]).T)
+        size = np.hypot(*np.ptp(solution.scenario.problem.r[:, :2], axis=0))
+        assert error.max() > size
+    assert solution.ilqr.status.converged  # the solve itself converged: only the closed loop ran away
+    rows = {row[0]: row for row in comparison_rows(solution)}
+    assert rows["closed loop"][1:3] == ("diverged", "diverged")
+    assert all(row[-1] == "" for label, row in rows.items() if label not in ("status", "closed loop"))
+    args = ["solve", *itertools.chain.from_iterable(("--set", f"{k}={v}") for k, v in sets.items())]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "LQR: closed loop diverged: the robot ran" in printed and "e+" in printed  # 4 digits, not 30
+    calm = solve(scenario())
+    assert calm.lqr.closed_loop == calm.ilqr.closed_loop == Status.OK and "closed loop" not in calm.results()["ilqr"]
+
+
+def test_closed_loop_escape_names_what_ran_away():
+    problem = scenario().problem
+    X, U = problem.r.copy(), problem.ur.copy()
+    assert closed_loop_escape(problem, X, U) is None
+    U[5, 1] = 2000.0 * max(1.0, np.abs(problem.ur[:, 1]).max())
+    assert "control omega reached" in closed_loop_escape(problem, X, U)
+    X[7, 0] = np.nan
+    assert closed_loop_escape(problem, X, problem.ur) == "the closed loop is not finite"
 
 
 # item 12: the small ones
