@@ -294,7 +294,25 @@ def dump_yaml(config: Config, results: Mapping[str, Any] | None = None) -> str:
     doc = config.nested()
     if results is not None:
         doc["results"] = dict(results)
-    return yaml.safe_dump(doc, sort_keys=False, default_flow_style=False)
+    return yaml_text(doc)
+
+
+class _Dumper(yaml.SafeDumper):
+    """Block style, but a list of plain numbers (a point `[x, y, ...]`, a pair of limits) on one line."""
+
+
+def _represent_list(dumper: yaml.SafeDumper, data: list) -> yaml.Node:
+    numbers = all(isinstance(v, int | float) and not isinstance(v, bool) for v in data)
+    return dumper.represent_sequence("tag:yaml.org,2002:seq", data, flow_style=bool(data) and numbers)
+
+
+_Dumper.add_representer(list, _represent_list)
+
+
+def yaml_text(doc: Mapping[str, Any]) -> str:
+    """A config document as YAML, in the order given: sections in block style, each list of
+    numbers on one line (a track of 4,000 points is 4,000 lines, not 16,000)."""
+    return yaml.dump(dict(doc), Dumper=_Dumper, sort_keys=False, default_flow_style=False)
 
 
 def _existing_mode(path: Path) -> int:

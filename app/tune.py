@@ -37,12 +37,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from solvers.montecarlo import run_block
 from solvers.problem import tracking_metrics
 
-from .config import Config, ConfigError
+from .config import Config, ConfigError, yaml_text
 from .params import PARAMS
 
 STATS = ("mean", "p95", "worst")
@@ -585,7 +584,7 @@ def tuned_yaml(result: TuneResult) -> str:
     """TUNED.yaml: the full config with the tuned values and a `provenance` section (ignored on load)."""
     doc = tuned_config(result).nested()
     doc["provenance"] = provenance(result)
-    return yaml.safe_dump(doc, sort_keys=False, default_flow_style=False)
+    return yaml_text(doc)
 
 
 def result_json(result: TuneResult) -> dict[str, Any]:

@@ -156,6 +156,15 @@ def test_switching_to_a_file_uses_it_as_given_unless_N_is_set_too(tmp_path):
     assert printed["path.waypoints"] is None
 
 
+def test_inline_points_are_written_one_line_each_and_read_back_exactly():
+    points = tuple((0.1 * i, (0.1 * i) ** 2 / 7.0) for i in range(300))
+    config = Config({"path.shape": "file", "path.points": points, "path.waypoints": None})
+    text = dump_yaml(config)
+    assert sum(line.lstrip().startswith("- [") for line in text.splitlines()) == len(points)
+    assert len(text.splitlines()) < len(points) + 150
+    assert parse_yaml(text) == config
+
+
 def test_a_file_that_is_not_a_yaml_config_is_named_and_not_quoted(tmp_path):
     csv = tmp_path / "track.csv"
     csv.write_text("x,y\n1,2\n3,4\n")
