@@ -66,6 +66,12 @@ def format_table(solution: Solution) -> str:
     rows = [header_row(solution), *comparison_rows(solution)]
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
     lines = [solution.scenario.describe()]
+    spec = plant_spec(solution.scenario.config)
+    if spec.noisy:
+        lines.append(
+            f"one closed loop per controller on the noisy plant (seed {spec.seed}): one draw of the noise; "
+            "`tracktune compare` gives means over many seeds"
+        )
     if solution.lqr_error:
         lines.append(f"LQR: {solution.lqr_error}")
     if solution.setup_time_s > 0:

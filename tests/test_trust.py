@@ -316,6 +316,13 @@ def test_a_closed_loop_that_runs_away_on_the_plant_is_reported_and_never_better(
     assert calm.lqr.closed_loop == calm.ilqr.closed_loop == Status.OK and "closed loop" not in calm.results()["ilqr"]
 
 
+def test_the_table_of_a_noisy_plant_says_it_is_one_draw(capsys):
+    assert main(["solve", "--set", "plant.sensor_noise.x=0.03", "--set", "plant.seed=7"]) == 0
+    assert "one closed loop per controller on the noisy plant (seed 7)" in capsys.readouterr().out
+    assert main(["solve"]) == 0
+    assert "noisy plant" not in capsys.readouterr().out
+
+
 def test_closed_loop_escape_names_what_ran_away():
     problem = scenario().problem
     X, U = problem.r.copy(), problem.ur.copy()
