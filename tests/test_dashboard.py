@@ -107,7 +107,7 @@ def test_an_unusable_path_file_is_refused_and_keeps_the_last_good_result(dashboa
     d.controls["path.shape"].main.value = "file"
     assert d.wait_idle(30) and d.solution is not solution
     assert d.solution.scenario.config["path.shape"] == "file"
-    assert d.solution.scenario.problem.N == 100, "the waypoint count resamples the file"
+    assert d.solution.scenario.problem.N == 6, "switching to a file drives its own points (as --set and an upload do)"
     np.testing.assert_allclose(d.solution.scenario.waypoints[[0, -1]], [[0, 0], [5, 0]], atol=1e-12)
 
 
