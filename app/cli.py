@@ -235,13 +235,14 @@ def cmd_compare(args: argparse.Namespace) -> int:
     print(f"better: lowest by more than {100 * BETTER_THRESHOLD:g}% of every other value (≈: all within it)")
     names = list(summary)
     header = ["metric", "stat", *(LABELS[n] for n in names), "better"]
+    ran_away = {n for n in names if summary[n].get("ran_away", {}).get("mean", 0.0) == 1.0}  # every run
     rows = []
     for key in summary[names[0]]:
         m = metric(key)
         for i, stat in enumerate(("mean", "p95", "worst")):
             per = {n: summary[n][key][stat] for n in names if key in summary[n]}
             cells = [fmt(m, per[n]) if n in per else "-" for n in names]
-            rows.append([m.title if i == 0 else "", stat, *cells, better(m, per)])
+            rows.append([m.title if i == 0 else "", stat, *cells, better(m, per, ran_away=ran_away)])
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
     for r in [header, *rows]:
         print("  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True))))

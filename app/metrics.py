@@ -45,6 +45,7 @@ METRICS: dict[str, Metric] = {
     "control_effort": Metric("control effort Σu²·dt", "m²/s, rad²/s", ".3f"),
     "max_track_fraction": Metric("max lateral error / half-width", "", ".3f"),  # with track bounds only
     "knots_outside_track": Metric("knots outside the track", "", "d"),
+    "ran_away": Metric("ran away from the path (share of runs)", "", ".2f"),  # Monte Carlo: closed_loop_escape
     "iterations": Metric("iterations", "", "d", None),
     "solve_time_s": Metric("solve time", "ms", ".1f", None, scale=1e3),
 }

@@ -22,7 +22,7 @@ import numpy as np
 from . import fast
 from .models import POSE
 from .plants import PLANT_KINDS, PlantSpec, draw_noise, feedback, move, saturate_and_scale
-from .problem import TrackingProblem, tracking_metrics
+from .problem import TrackingProblem, run_measures
 
 BACKENDS = ("auto", "numpy", "numba")
 
@@ -38,11 +38,8 @@ class ClosedLoops:
     commands: np.ndarray
 
     def measures(self, problem: TrackingProblem) -> dict[str, np.ndarray]:
-        """`{"cost": (S,), metric: (S,) ...}`: J and `tracking_metrics` of each loop, applied controls."""
-        rows = [
-            {"cost": float(problem.cost(X, U)), **tracking_metrics(problem, X, U)}
-            for X, U in zip(self.states, self.controls, strict=True)
-        ]
+        """`{"cost": (S,), metric: (S,) ...}`: `run_measures` of each loop (true states, applied controls)."""
+        rows = [run_measures(problem, X, U) for X, U in zip(self.states, self.controls, strict=True)]
         return {key: np.array([row[key] for row in rows]) for key in rows[0]}
 
 

@@ -22,7 +22,7 @@ from .closedloops import closed_loops
 from .ilqr import ILQROptions
 from .mpc import mpc
 from .plants import Plant, PlantSpec
-from .problem import TrackingProblem, tracking_metrics
+from .problem import TrackingProblem, run_measures
 from .results import ControllerResult, Signal
 
 MAX_BLOCK = 50  # seeds per task at most
@@ -60,7 +60,7 @@ def run_block(
                     replace(spec, seed=seed)), U_init=controller.U_init)
                 for seed in seeds
             ]  # fmt: skip
-            rows = [{"cost": r.cost, **tracking_metrics(problem, r.states, r.controls)} for r in runs]
+            rows = [run_measures(problem, r.states, r.controls) for r in runs]
             values = {key: np.array([row[key] for row in rows]) for key in rows[0]}
             states = np.array([r.states for r in runs])
         else:

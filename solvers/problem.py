@@ -240,6 +240,14 @@ def closed_loop_escape(problem: TrackingProblem, X: np.ndarray, U: np.ndarray) -
     return None
 
 
+def run_measures(problem: TrackingProblem, X: np.ndarray, U: np.ndarray) -> dict[str, float]:
+    """One closed loop's row of a Monte Carlo table: J, `tracking_metrics` and `ran_away` (1.0
+    where `closed_loop_escape` finds that it ran away from the path, else 0.0: its mean over the
+    runs is the share that did)."""
+    ran_away = closed_loop_escape(problem, X, U) is not None
+    return {"cost": float(problem.cost(X, U)), **tracking_metrics(problem, X, U), "ran_away": float(ran_away)}
+
+
 class Status(str, Enum):
     """How a controller's solve ended; a `str`, so JSON and YAML hold the plain value.
 

@@ -316,6 +316,21 @@ def test_a_closed_loop_that_runs_away_on_the_plant_is_reported_and_never_better(
     assert calm.lqr.closed_loop == calm.ilqr.closed_loop == Status.OK and "closed loop" not in calm.results()["ilqr"]
 
 
+def test_monte_carlo_counts_the_runs_that_ran_away(capsys):
+    runaway = ["--set", "plant.delay_steps=3", "--set", "cost.Q.x=1000", "--set", "cost.Q.y=1000"]
+    noisy = ["--set", "plant.sensor_noise.x=0.01", "--runs", "4", "--jobs", "1", "--quiet"]
+    assert main(["compare", *runaway, *noisy]) == 0
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()]
+    share = next(r for r in rows if r[:3] == ["ran", "away", "from"])
+    assert share[share.index("mean") + 1 :] == ["1.00", "1.00"]  # LQR, iLQR: every run; no "better" (empty)
+    cost = next(r for r in rows if r[:3] == ["cost", "J", "mean"])
+    assert len(cost) == 5, "no controller is better when every run of each ran away"
+    assert main(["compare", *noisy]) == 0
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()]
+    share = next(r for r in rows if r[:3] == ["ran", "away", "from"])
+    assert share[share.index("mean") + 1 :] == ["0.00", "0.00", "≈"]
+
+
 def test_the_table_of_a_noisy_plant_says_it_is_one_draw(capsys):
     assert main(["solve", "--set", "plant.sensor_noise.x=0.03", "--set", "plant.seed=7"]) == 0
     assert "one closed loop per controller on the noisy plant (seed 7)" in capsys.readouterr().out
