@@ -239,9 +239,7 @@ class Dashboard:
     def _after(self, outcome: Outcome, keys: list[str], keep_text: set[str] = frozenset()) -> None:
         """Show an outcome; an accepted one is solved. The boxes of `keep_text` keep what was typed."""
         if outcome.verdict is Verdict.ACCEPTED:
-            self.jobs.solve(
-                SolveRequest(outcome.config, outcome.revision, time.perf_counter(), warm=self.state.solution)
-            )
+            self.jobs.solve(SolveRequest(outcome.config, outcome.revision, time.perf_counter()))
             keys = list(self.controls)
         self._render_inputs(keys, keep_text)
         self._render_status()

@@ -33,7 +33,6 @@ class SolveRequest:
     config: Config
     revision: int
     changed_at: float  # time.perf_counter() when the change arrived (for latency)
-    warm: Solution | None = None  # the solution shown when the change arrived (warm start)
 
 
 @dataclass(frozen=True)
@@ -131,10 +130,6 @@ class Jobs:
             if not stale():
                 self._on_failure(request, "; ".join(f"`{k}`: {m}" for k, m in exc.errors))
             return
-        warm = None
-        previous = request.warm
-        if previous is not None and previous.scenario.problem.model is scenario.problem.model:
-            warm = previous.ilqr.plan_controls
         iterates: list[np.ndarray] = []
         max_iterations = request.config["ilqr.max_iterations"]
         last = [0.0]
@@ -160,9 +155,9 @@ class Jobs:
             return None
 
         try:
-            solution = solve(
-                scenario, warm_start=warm, callback=callback, mpc_progress=mpc_progress, backends=self.backends
-            )
+            # from the config alone (never from the plan on screen): the answer does not depend on the
+            # slider history and is the one `tracktune solve` gives
+            solution = solve(scenario, callback=callback, mpc_progress=mpc_progress, backends=self.backends)
         except Exception as exc:  # a solver bug must not take the dashboard down
             log.exception("solve failed")
             if not stale():

@@ -24,7 +24,6 @@ from solvers import (
     get_model,
     ilqr,
     per_waypoint_lqr,
-    rollout,
     tvlqr,
     wrap_angle,
 )
@@ -323,14 +322,15 @@ def mpc_law(solution: Solution) -> RecedingHorizon:
 
 def solve(
     scenario: Scenario,
-    warm_start: np.ndarray | None = None,
     callback: Callback | None = None,
     mpc_progress: Callable[[int, int], object] | None = None,
     backends: BackendChoice = BackendChoice(),
 ) -> Solution:
-    """Solve LQR (the config's mode) and iLQR on `backends`; iLQR warm-starts from `warm_start`
-    `(N-1, m)` when it fits the problem (else from the config's `ilqr.init`). `mpc_progress(k, N-1)`
-    is MPC's per-window callback (returning `Signal.STOP` cancels it: its status is then "stopped")."""
+    """Solve LQR (the config's mode) and iLQR on `backends`; iLQR starts from the config's
+    `ilqr.init` and from nothing else, so the solution is a function of the scenario alone: the
+    dashboard, whatever its slider history, shows what `tracktune solve` prints for that config.
+    `mpc_progress(k, N-1)` is MPC's per-window callback (returning `Signal.STOP` cancels it: its
+    status is then "stopped")."""
     config, problem = scenario.config, scenario.problem
     options = ilqr_options(config, backends)
     limits = None if options.control_limits is None else np.asarray(options.control_limits)
@@ -347,17 +347,7 @@ def solve(
     # the plans come from the model; each controller's closed loop then runs on its own plant
     # (same seed: both see the same noise)
     on_plant = not plant_spec(config).exact
-    init_note = None
-    if warm_start is not None and warm_start.shape == problem.ur.shape:
-        # never start worse than the LQR closed loop: iLQR's cost then stays <= LQR's
-        if lqr is not None and lqr.cost < problem.cost(rollout(problem, warm_start, backend=backends), warm_start):
-            warm_start, init_note = lqr.controls, "lqr (better than the warm start)"
-    else:
-        warm_start = None
-    result = ilqr(problem, U_init=warm_start, options=options, callback=callback, lqr=lqr)
-    if warm_start is not None:  # the start iLQR was given: say which
-        facts = replace(result.stats.ilqr, init=init_note or "warm start")
-        result = replace(result, stats=replace(result.stats, ilqr=facts))
+    result = ilqr(problem, options=options, callback=callback, lqr=lqr)
     if on_plant:
         result = rerun_on_plant(scenario, result)
         lqr = rerun_on_plant(scenario, lqr) if lqr is not None else None

@@ -58,11 +58,35 @@ def test_a_slider_change_resolves_and_redraws(dashboard):
     assert d.latencies[-1] > 0
 
 
-def test_warm_start_after_a_weight_change(dashboard):
+def test_the_solution_is_a_function_of_the_config_alone(dashboard):
+    """Trial: iLQR was warm-started from the plan on screen, so a slider moved away and back showed
+    another J than before (with one iteration allowed: 4.641857 against 4.641869), and another
+    than `tracktune solve`. Now every solve starts from the config's `ilqr.init`: the same config
+    gives the same solution whatever came before."""
+    from app.session import build_scenario, solve
+
     d = dashboard
-    d.controls["ilqr.tolerance"].main.value = 1e-9
-    assert d.wait_idle(60)
-    assert d.solution.ilqr.stats.ilqr.init in ("warm start", "lqr (better than the warm start)")
+
+    def move(key: str, value) -> float:
+        published = d.published
+        d.controls[key].main.value = PARAMS[key].default if value is None else value
+        assert d.wait_idle(60) and d.published == published + 1, d.status.content
+        return d.solution.ilqr.cost
+
+    move("ilqr.max_iterations", 1)  # where the start shows in J
+    first = d.solution
+    history = [("cost.Q.x", 12.0), ("cost.Q.x", None), ("initial_offset.dtheta", 1.0), ("initial_offset.dtheta", None)]
+    shown = [move(key, value) for key, value in history]
+    assert d.config == first.scenario.config  # away and back
+    assert shown[0] != first.ilqr.cost and shown[2] != first.ilqr.cost  # each away is another problem
+    for again in (shown[1], shown[3]):
+        assert again == first.ilqr.cost
+    np.testing.assert_array_equal(d.solution.ilqr.controls, first.ilqr.controls)
+    assert d.solution.lqr.cost == first.lqr.cost
+    assert d.solution.ilqr.stats.ilqr.init in ("lqr", "nominal (careful)")  # a start of the config's, not the plan
+    cli = solve(build_scenario(d.config))  # what `tracktune solve` runs
+    assert d.solution.ilqr.cost == pytest.approx(cli.ilqr.cost, rel=1e-9)
+    assert d.solution.lqr.cost == pytest.approx(cli.lqr.cost, rel=1e-12)
     assert d.solution.ilqr.cost <= d.solution.lqr.cost
 
 
