@@ -37,7 +37,7 @@ from .jobs import Jobs, MonteCarloResult, SolveRequest, monte_carlo_refusal
 from .panel import Panel, format_value
 from .params import DEFAULTS, FILE_SHAPE, PARAMS
 from .plots import Plots
-from .results import legend_html, monte_carlo_markdown, results_markdown, trajectories_csv
+from .results import legend_html, monte_carlo_markdown, results_markdown, table_style_html, trajectories_csv
 from .scene import TrackScene
 from .session import Solution, config_waypoints, with_uploaded_path
 from .state import DashboardState, Outcome, Verdict
@@ -97,7 +97,7 @@ class Dashboard:
         with self.results_panel.add_tab("Results", viser.Icon.TABLE):
             self.status = gui.add_markdown("Starting…")
             self.progress = gui.add_progress_bar(0.0, animated=True, visible=False)
-            gui.add_html(legend_html())
+            gui.add_html(legend_html() + table_style_html())
             # buttons, not a button group: a group's buttons cannot be disabled
             self.history = {name: gui.add_button(name, disabled=name != "Pin baseline") for name in HISTORY}
             self.results = gui.add_markdown("")

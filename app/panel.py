@@ -255,10 +255,17 @@ class Control:
             self.message.visible = False
 
 
+# While a box has the focus no tooltip shows: a tooltip opens over the row above the hovered
+# control, which is where the box being edited is when the pointer rests below it.
+PAGE_CSS = "body:has(#root input:focus) .mantine-Tooltip-tooltip { display: none !important; }"
+
 COMMIT_JS = r"""
 (function () {
-  var IDS = %(ids)s, CHANNEL = %(channel)s, SLIDERS = %(sliders)s;
-  var css = SLIDERS.map(function (id) { return '[id="' + id + '"] ~ div { display: none !important; }'; }).join('\n');
+  var PAGE_CSS = %(page_css)s;
+  var IDS = %(ids)s, CHANNEL = %(channel)s, SLIDERS = %(sliders)s, CROWDED = %(crowded)s;
+  var css = SLIDERS.map(function (id) { return '[id="' + id + '"] ~ div { display: none !important; }'; })
+    .concat(CROWDED.map(function (id) { return '[id="' + id + '"] { margin-bottom: 0.9rem; }'; }))
+    .concat([PAGE_CSS]).join('\n');
   var style = document.getElementById('tt-style') || document.head.appendChild(document.createElement('style'));
   style.id = 'tt-style'; style.textContent = css;
   if (window.__ttCommit) { window.__ttCommit.ids = new Set(IDS); window.__ttCommit.channel = CHANNEL; return; }
@@ -338,6 +345,14 @@ def _attr(js: str) -> str:
     return js.replace("&", "&amp;").replace('"', "&quot;").replace("<", "&lt;").replace(">", "&gt;")
 
 
+NOTHING_MODIFIED = "*Every setting is at its default.*"
+
+
+def modified_title(count: int) -> str:
+    """The title of the "Modified settings" folder for `count` modified settings."""
+    return f"Modified settings ({count or 'none'})"
+
+
 class Panel:
     """All controls, in tabs and folders, plus the commit channel."""
 
@@ -349,10 +364,13 @@ class Panel:
         for p in PARAMS.values():
             if p.kind != "points":  # inline points come from an upload
                 by_folder.setdefault(display(p).folder, []).append(p)
-        with gui.add_folder("Modified settings", expand_by_default=False, visible=False) as self.modified:
-            self.modified_list = gui.add_markdown("")
-            self.modified_pick = gui.add_dropdown("setting", ("-",), initial_value="-")
-            self.modified_reset = gui.add_button("Reset it to its default", icon=viser.Icon.ARROW_BACK_UP)
+        # always shown (collapsed), its count in the title: the tabs below never move when a setting changes
+        with gui.add_folder(modified_title(0), expand_by_default=False) as self.modified:
+            self.modified_list = gui.add_markdown(NOTHING_MODIFIED)
+            self.modified_pick = gui.add_dropdown("setting", ("-",), initial_value="-", visible=False)
+            self.modified_reset = gui.add_button(
+                "Reset it to its default", icon=viser.Icon.ARROW_BACK_UP, visible=False
+            )
         listed = {f for folders in TABS.values() for f in folders}
         extra = tuple(f for f in by_folder if f not in listed)
         self.tabs = gui.add_tab_group()
@@ -381,21 +399,44 @@ class Panel:
         self._by_uuid = {c.uuid: c for c in self.controls.values() if c.typed}
         ids = json.dumps(sorted(self._by_uuid))
         sliders = json.dumps(sorted(c.log_slider._impl.uuid for c in self.controls.values() if c.log_slider))
-        js = COMMIT_JS % {"ids": ids, "channel": json.dumps(self.channel._impl.uuid), "sliders": sliders}
+        crowded = json.dumps(sorted(c.log_slider._impl.uuid for c in self.crowded()))
+        js = COMMIT_JS % {
+            "ids": ids, "channel": json.dumps(self.channel._impl.uuid), "sliders": sliders, "crowded": crowded,
+            "page_css": json.dumps(PAGE_CSS),
+        }
         self.script = gui.add_html(script_html(js))
         self.reverts = gui.add_html("")  # server -> page: show the last good value in a left box
         self._revert_n = 0
 
+    def crowded(self) -> list[Control]:
+        """The settings whose log slider is followed, in its folder, by a slider row (`max iterations`
+        after `gradient tolerance`): a slider row's track sits high in its row, against the tick labels
+        that hang under the log slider, so those log sliders get room below them."""
+        out, previous = [], None
+        for control in self.controls.values():
+            folder = control.display.folder
+            if previous is not None and previous.display.folder == folder and previous.log_slider is not None:
+                if control.log_slider is None and control.param.kind in ("int", "float"):
+                    out.append(previous)
+            previous = control
+        return out
+
     def show_modified(self, config: Config) -> None:
         """List the settings that differ from their defaults (each can be reset from here)."""
         keys = [key for key in self.controls if config[key] != PARAMS[key].default]
-        self.modified.visible = bool(keys)
+        if self.modified.label != modified_title(len(keys)):
+            self.modified.label = modified_title(len(keys))
+        for handle in (self.modified_pick, self.modified_reset):
+            if handle.visible != bool(keys):
+                handle.visible = bool(keys)
         lines = [
             f"- {self.controls[k].display.folder} › {self.controls[k].label}: {format_value(PARAMS[k], config[k])} "
             f"(default {format_value(PARAMS[k], PARAMS[k].default)})"
             for k in keys
         ]
-        self.modified_list.content = "\n".join(lines)
+        text = "\n".join(lines) or NOTHING_MODIFIED
+        if self.modified_list.content != text:
+            self.modified_list.content = text
         options = tuple(keys) or ("-",)
         if tuple(self.modified_pick.options) != options:
             self.modified_pick.options = options

@@ -81,7 +81,7 @@ def _table(
     header += [f"{BY_KEY[key].label} − {BY_KEY[base].label}" for key in controllers[1:]]
     header.append("better")
     align = "|" + "---|" * len(first_header) + "---:|" * (len(header) - len(first_header) - 1) + ":---:|"
-    lines = ["| " + " | ".join(header) + " |", align]
+    lines = [f'<div class="{TABLE_CLASS}">', "", "| " + " | ".join(header) + " |", align]
     for lead, m, values, pins in rows:
         cells = [lead] if isinstance(lead, str) else list(lead)
         for key in controllers:
@@ -94,7 +94,26 @@ def _table(
             cells.append(_delta(m, values[key], values[base]) if compared and key in values else "")
         cells.append(better(m, {k: v for k, v in values.items() if k in controllers}, threshold))
         lines.append("| " + " | ".join(cells) + " |")
-    return lines
+    return [*lines, "", "</div>"]
+
+
+TABLE_CLASS = "tt-table"
+# the tables' look: numbers in tabular figures, right-aligned and never broken inside, each cell
+# padded so that adjacent columns keep apart; the row labels (first column) wrap instead
+TABLE_CSS = f"""
+.{TABLE_CLASS} table {{ font-size: 0.78rem; font-variant-numeric: tabular-nums; border-collapse: collapse; }}
+.{TABLE_CLASS} th, .{TABLE_CLASS} td {{ padding: 2px 5px !important; vertical-align: top; }}
+.{TABLE_CLASS} td:first-child, .{TABLE_CLASS} th:first-child {{ padding-left: 0 !important; }}
+.{TABLE_CLASS} td:not(:first-child) {{ white-space: nowrap; }}
+.{TABLE_CLASS} th {{ white-space: normal; text-align: right !important; line-height: 1.2; }}
+.{TABLE_CLASS} th:first-child {{ text-align: left !important; }}
+.{TABLE_CLASS} th:last-child {{ text-align: center !important; }}
+"""
+
+
+def table_style_html() -> str:
+    """A style element for the page (viser's `add_html`): how every table of this module looks."""
+    return f"<style>{TABLE_CSS}</style>"
 
 
 def _caption(threshold: float) -> str:

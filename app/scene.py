@@ -10,8 +10,9 @@ drawn from the widest (first, lowest) to the narrowest (last, highest), so each 
 coloured border around the next; the pinned baseline is a wider dashed purple band below them
 all, and each robot stands on a disc of its colour whose radius shrinks in the same order
 (concentric rings where robots overlap). The reference, the narrowest line, lies over the
-rollouts, and the Monte Carlo bundles are thin lines above it, so the spread shows over the
-nominal closed loop. The heights of this stack follow the camera distance (`DEPTH_MARGIN`), and
+rollouts, drawn whole (its waypoint dots lie under the rollouts: over them they read as dashes),
+and the Monte Carlo bundles are thin lines above it, so the spread shows over the nominal
+closed loop. The heights of this stack follow the camera distance (`DEPTH_MARGIN`), and
 so do the clipping planes (`NEAR`, `FAR`): the nesting holds on a 4 km track as on a 10 m one.
 What is drawn is decimated to `MAX_DRAWN` points per line (the endpoints kept); what is solved is not.
 """
@@ -75,15 +76,18 @@ def line_px(index: int) -> float:
 
 def stack_levels() -> dict[str, float]:
     """Height of each drawn layer in px of half-width difference (see `DEPTH_MARGIN`), bottom to top:
-    track edges, iLQR iterates, the pinned band, the rollouts (wide to narrow), the reference, its
-    waypoints and the Monte Carlo bundles."""
+    track edges, iLQR iterates, the pinned band, the reference's waypoints, the rollouts (wide to
+    narrow), the reference line and the Monte Carlo bundles."""
     levels = {"edges": 0.25, "iterates": 0.5, "baseline": 1.0}
     z, width = levels["baseline"], BASELINE_PX
     for i, c in enumerate(CONTROLLERS):
         z += (width - line_px(i)) / 2
         levels[c.key], width = z, line_px(i)
     levels["reference"] = z + (width - REFERENCE_PX) / 2
-    levels["waypoints"] = levels["reference"] + 0.5
+    # the waypoint dots under the rollouts: wider than the 2 px reference line, over it (or just under
+    # it) they cut it into beads that read as a dashed line over the iLQR one; under the rollouts they
+    # show where the closed loops leave the reference, and the reference line is drawn whole
+    levels["waypoints"] = (levels["baseline"] + levels[CONTROLLERS[0].key]) / 2
     for j, c in enumerate(CONTROLLERS):
         levels[f"bundle.{c.key}"] = levels["reference"] + 1.0 + 0.5 * j
     return levels

@@ -382,7 +382,7 @@ def test_zoomed_in_on_a_km_size_track_the_lines_stay_between_its_edges(views_pag
 def test_the_drawing_stack_is_ordered_and_stays_within_a_few_px_of_the_ground():
     from app.scene import DEPTH_MARGIN, LEVELS, PITCH, depth_per_px, line_px
 
-    order = ["edges", "iterates", "baseline", *(c.key for c in CONTROLLERS), "reference", "waypoints"]
+    order = ["edges", "iterates", "baseline", "waypoints", *(c.key for c in CONTROLLERS), "reference"]
     assert all(LEVELS[a] < LEVELS[b] for a, b in zip(order[:-1], order[1:], strict=True)), LEVELS
     for i in range(1, len(CONTROLLERS)):  # each narrower line is raised by its half-width difference
         step = LEVELS[CONTROLLERS[i].key] - LEVELS[CONTROLLERS[i - 1].key]

@@ -195,11 +195,14 @@ def test_concurrent_commits_leave_the_last_one(dashboard):
 
 def test_modified_settings_are_marked_and_reset_one_by_one(dashboard):
     d = dashboard
-    assert not d.panel.modified.visible and "●" not in d.controls["cost.Q.x"].main.label
+    assert d.panel.modified.label == "Modified settings (none)" and "●" not in d.controls["cost.Q.x"].main.label
+    assert not d.panel.modified_pick.visible and not d.panel.modified_reset.visible
     d.controls["cost.Q.x"].commit("70")
     d.controls["dt"].commit("0.2")
     assert d.wait_idle(60)
-    assert d.panel.modified.visible and set(d.panel.modified_pick.options) == {"cost.Q.x", "dt"}
+    assert d.panel.modified.label == "Modified settings (2)"
+    assert set(d.panel.modified_pick.options) == {"cost.Q.x", "dt"}
+    assert d.panel.modified.visible and d.panel.modified_pick.visible and d.panel.modified_reset.visible
     assert d.controls["cost.Q.x"].main.label.endswith("●") and "(default 10)" in d.panel.modified_list.content
     d.panel.modified_pick.value = "cost.Q.x"
     d.panel.modified_reset.value = True
