@@ -556,3 +556,67 @@ def test_an_uploaded_config_naming_etc_passwd_is_refused_in_the_browser(browser_
     page.get_by_text("only files inside").first.wait_for()
     shown = page.inner_text("body")  # nothing of the file reaches the page
     assert "root:x:" not in shown and "/bin/" not in shown and dash.config == config and dash.solution is solution
+
+
+# the cost J row of the results table (the first table: the Monte Carlo one has cost J rows too), as shown
+SHOWN_J_JS = """() => {
+  const table = document.querySelector('.tt-table table');
+  const row = table && [...table.rows].find(r => r.cells[0].innerText.trim() === 'cost J');
+  return row ? [...row.cells].slice(1, 3).map(c => c.innerText.trim()) : null;
+}"""
+
+
+def shown_final_j(page, dash) -> list[str]:
+    """The LQR and iLQR J the page shows once the final solve of the current config is on it."""
+    from app.metrics import fmt, metric
+
+    wait_until(
+        lambda: dash.worker.idle() and dash.solution.scenario.config == dash.config, timeout=60, message="the solve"
+    )
+    expected = [fmt(metric("cost"), r.cost) for r in (dash.solution.lqr, dash.solution.ilqr)]
+    wait_until(lambda: page.evaluate(SHOWN_J_JS) == expected, timeout=30, message=f"the page to show J {expected}")
+    return expected
+
+
+def test_a_setting_moved_away_and_back_shows_the_same_j_as_tracktune_solve(browser_page, tmp_path):
+    """Trial: iLQR was warm-started from the plan on screen, so moving a weight away and back showed
+    another J (with one iteration allowed: 4.64186 against 4.64187 at first), and another than
+    `tracktune solve` for the exported config. Now the shown J is a function of the config alone."""
+    import json
+    import subprocess
+
+    from app.metrics import fmt, metric
+
+    from conftest import tracktune_command
+
+    dash, page = browser_page
+    start = dash.config
+    type_into(page, dash.controls["ilqr.max_iterations"], "1")  # where the start shows in J
+    wait_until(lambda: dash.config["ilqr.max_iterations"] == 1, message="max iterations = 1")
+    first = shown_final_j(page, dash)
+    q_x = dash.controls["cost.Q.x"]
+    back = format(dash.config["cost.Q.x"], "g")
+    for how in ("type", "fill"):  # typed with a 90 ms delay between keys, then filled
+        for text in ("12", back):
+            type_into(page, q_x, text, how)
+            wait_until(lambda: dash.config["cost.Q.x"] == float(text), message=f"Q.x = {text}")
+            away = shown_final_j(page, dash)
+            assert (away != first) == (text != back), (how, text, away, first)
+    thumb = page.locator(f'[id="{q_x.log_slider._impl.uuid}"] [role="slider"]')
+    thumb.focus()
+    for key in ["ArrowRight"] * 5 + ["ArrowLeft"] * 5:  # the slider itself, away and back
+        page.keyboard.press(key)
+        page.wait_for_timeout(120)
+    wait_until(lambda: dash.config["cost.Q.x"] == float(back), message="Q.x back on the slider")
+    assert shown_final_j(page, dash) == first
+    config = tmp_path / "exported.yaml"
+    config.write_text(export(page))
+    out = tmp_path / "solve.json"
+    command = tracktune_command("solve", str(config), "--json", str(out), "--quiet")
+    proc = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    cli = json.loads(out.read_text())["controllers"]
+    assert [fmt(metric("cost"), cli[k]["cost"]) for k in ("lqr", "ilqr")] == first
+    assert dash.solution.ilqr.cost == pytest.approx(cli["ilqr"]["cost"], rel=1e-9)
+    dash._apply_config(start, "back to the start")
+    assert dash.wait_idle(60)
