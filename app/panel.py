@@ -290,14 +290,15 @@ COMMIT_JS = r"""
     m.sendMessage({ type: 'GuiUpdateMessage', uuid: st.channel,
       updates: { value: JSON.stringify({ id: b.id, text: b.input.value, how: how, n: st.n, at: Date.now() }) } });
   }
+  function setText(input, text) {
+    Object.getOwnPropertyDescriptor(HTMLInputElement.prototype, 'value').set.call(input, text);
+  }
   st.revert = function (id, text) {
     var l = document.querySelector('label[for="' + id + '"]');
     for (var e = l; e; e = e.parentElement) {
       var input = e.querySelector('input:not([type=checkbox]):not([type=hidden])');
       if (input) {
-        if (document.activeElement !== input) {
-          Object.getOwnPropertyDescriptor(HTMLInputElement.prototype, 'value').set.call(input, text);
-        }
+        if (document.activeElement !== input) setText(input, text);
         return;
       }
     }
@@ -313,7 +314,7 @@ COMMIT_JS = r"""
     var b = box(ev);
     if (!b) return;
     if (ev.key === 'Enter') { send(b, 'enter'); st.sent.set(b.input, b.input.value); }
-    else if (ev.key === 'Escape' && st.orig.has(b.input)) { st.revert(b.id, st.orig.get(b.input)); }
+    else if (ev.key === 'Escape' && st.orig.has(b.input)) { setText(b.input, st.orig.get(b.input)); }
     else if (ev.key === 'ArrowUp' || ev.key === 'ArrowDown') { ev.stopImmediatePropagation(); }
   }, true);
   window.addEventListener('focusout', function (ev) {

@@ -172,6 +172,38 @@ def test_default_view_shows_every_controller_and_frames_the_path(views_page):
     _assert_framed(screenshot(page, "views_framed"))
 
 
+def test_the_reference_line_is_drawn_whole_over_the_ilqr_line(views_page):
+    """Trial: the grey reference looked dashed where it lies over the orange iLQR line: the waypoint
+    dots, wider than the 2 px line, were drawn over it and cut it into beads. Now they lie under the
+    rollouts: with the LQR line and the robots hidden, showing the waypoints changes (almost) no
+    pixel along the iLQR line."""
+    from app.controllers import BY_KEY, REFERENCE_COLOR
+
+    dash, page, _ = views_page
+    scene = dash.scene
+    hidden = [scene.rollouts["lqr"], *scene.robots.values()]
+    for handle in hidden:
+        handle.visible = False
+    try:
+        shown = screenshot(page, "views_reference_over_ilqr")[:, VIEW].astype(int)
+        scene.waypoints.visible = False
+        bare = screenshot(page)[:, VIEW].astype(int)
+    finally:
+        scene.waypoints.visible = True
+        for key in dash.solution.controllers():
+            scene.rollouts[key].visible = scene.robots[key].visible = True
+    grey = np.abs(bare - np.array(REFERENCE_COLOR)).max(axis=2) < 18
+    orange = np.abs(bare - np.array(BY_KEY["ilqr"].color)).max(axis=2) < 40
+    along = np.zeros_like(orange)  # within 4 px (vertically) of the orange line
+    for shift in range(-4, 5):
+        along |= np.roll(orange, shift, axis=0)
+    line = grey & along
+    changed = (np.abs(shown - bare).max(axis=2) > 24) & along
+    print(f"reference px along the iLQR line: {line.sum()}, changed by the waypoint dots: {changed.sum()}")
+    assert line.sum() >= 300, "the reference line shows over the iLQR line"
+    assert changed.sum() <= 0.1 * line.sum()  # before: 337 of 594
+
+
 def test_robots_are_large_at_the_default_zoom(views_page):
     dash, page, _ = views_page
     dash.time.value = dash.time.max / 2
