@@ -33,7 +33,7 @@ from .access import AccessError, FileAccess, read_path_file
 from .config import Config, ConfigError, dump_yaml, load_yaml, parse_yaml, save_yaml
 from .controllers import BY_KEY, CONTROLLERS
 from .export import FORMATS, render_policy
-from .jobs import Jobs, MonteCarloResult, SolveRequest, monte_carlo_refusal
+from .jobs import PREVIEW_AFTER_S, Jobs, MonteCarloResult, SolveRequest, monte_carlo_refusal
 from .panel import Panel, format_value
 from .params import DEFAULTS, FILE_SHAPE, PARAMS
 from .plots import Plots
@@ -68,16 +68,20 @@ class Dashboard:
         warmup: Callable[[], None] | None = None,
         access: FileAccess | None = None,
         backends: BackendChoice = BackendChoice(),
+        preview_after_s: float | None = PREVIEW_AFTER_S,
     ):
         """`warmup()` runs on the solver thread before the first solve (see `serve`); `access`
         is what the browser may do with this machine's files (default: save and read path files
-        in `base_dir`, else the working directory); every solve runs on `backends`."""
+        in `base_dir`, else the working directory); every solve runs on `backends`; a change
+        whose last solve took longer than `preview_after_s` shows a labelled preview first (None:
+        never; see `app.jobs`)."""
         self.server = server
         self.base_dir = base_dir
         self.access = access or FileAccess.local(base_dir or Path.cwd())
         self.state = DashboardState(config or Config(), self._check_path)
-        self.latencies: list[float] = []  # change -> views updated, s
-        self.published = 0
+        self.latencies: list[float] = []  # change -> views updated with the config's solution, s
+        self.preview_latencies: list[float] = []  # change -> views updated with a preview, s
+        self.published = 0  # solutions of a config drawn (previews not counted)
         self.mc_summary: dict | None = None  # the last finished Monte Carlo (tests)
         # one render at a time; reentrant: moving the time slider inside a render runs its callback
         # (`_on_time`) in the same thread
@@ -163,6 +167,8 @@ class Dashboard:
             self._on_mc_progress,
             warmup,
             backends,
+            on_preview=self._on_preview,
+            preview_after_s=preview_after_s,
         )
         self.mc_cancel.on_click(lambda _: self.jobs.cancel_monte_carlo())
         for name, button in self.history.items():
@@ -239,7 +245,7 @@ class Dashboard:
     def _after(self, outcome: Outcome, keys: list[str], keep_text: set[str] = frozenset()) -> None:
         """Show an outcome; an accepted one is solved. The boxes of `keep_text` keep what was typed."""
         if outcome.verdict is Verdict.ACCEPTED:
-            self.jobs.solve(SolveRequest(outcome.config, outcome.revision, time.perf_counter()))
+            self.jobs.solve(SolveRequest(outcome.config, outcome.revision, time.perf_counter(), self.state.shown))
             keys = list(self.controls)
         self._render_inputs(keys, keep_text)
         self._render_status()
@@ -318,9 +324,19 @@ class Dashboard:
         self._render_status()
 
     def _on_failure(self, request: SolveRequest, message: str) -> None:
-        self.state.fail(request.revision, message)
+        dropped_preview = self.state.fail(request.revision, message)
         self.progress.visible = False
+        if dropped_preview:
+            self._render_views()
         self._render_status()
+
+    def _on_preview(self, solution: Solution, iterates: list[np.ndarray], request: SolveRequest) -> None:
+        """Draw a preview (labelled in the status and the table) until the config's solution comes."""
+        if not self.state.accept_preview(solution, request.revision):
+            return
+        self._iterates = iterates
+        self._render_views()
+        self.preview_latencies.append(time.perf_counter() - request.changed_at)
 
     def _on_solution(self, solution: Solution, iterates: list[np.ndarray], request: SolveRequest) -> None:
         if not self.state.accept_solution(solution, request.revision):
@@ -344,7 +360,7 @@ class Dashboard:
     def _render_views(self) -> None:
         """Scene, plots, results, status and time slider from the shown solution and baseline."""
         with self.state.lock:
-            solution, baseline = self.state.solution, self.state.baseline
+            solution, baseline = self.state.shown, self.state.baseline
         if solution is None:
             return
         problem = solution.scenario.problem
@@ -365,7 +381,7 @@ class Dashboard:
             self.results.content = results_markdown(solution, baseline) + (pin_note if other_path else "")
             self.derived.content = f"*{solution.scenario.describe()}*"
             self._show_waypoint_count(solution)
-            self.progress.visible = False
+            self.progress.visible = solution.preview  # the config's solve still runs
             self._render_status()
         if moved:  # a new path: frame it in every browser
             self.scene.frame_path()

@@ -2,6 +2,12 @@
 own latest-wins worker. A newer request cancels the running one: iLQR through its iteration
 callback, MPC through its per-window callback, Monte Carlo through its progress callback.
 Monte Carlo starts only once the inputs have been still for `MC_QUIET_S`.
+
+Every solution reported to `on_solution` is the config's own (`session.solve`: from the config's
+`ilqr.init`, whatever was shown before). Where that solve is slow (the last one took more than
+`preview_after_s`) and MPC is off, a preview comes first (`session.preview`: iLQR warm-started
+from the plan on screen, reported to `on_preview`, labelled as such); the config's solve then
+replaces it.
 """
 
 from __future__ import annotations
@@ -19,13 +25,14 @@ from solvers import BackendChoice, Signal
 from solvers.montecarlo import monte_carlo, summarize
 
 from .config import Config, ConfigError
-from .session import Solution, build_scenario, closed_loop_laws, plant_spec, solve
+from .session import Solution, build_scenario, closed_loop_laws, plant_spec, preview, solve
 from .worker import LatestWinsWorker
 
 log = logging.getLogger(__name__)
 MC_PATHS = 20  # Monte Carlo paths drawn per controller
 MC_QUIET_S = 0.8  # inputs still this long before a Monte Carlo starts
 PROGRESS_S = 0.1  # at most this often a progress report
+PREVIEW_AFTER_S = 0.1  # a preview first when the last solve of the config took longer than this (s)
 
 
 @dataclass(frozen=True)
@@ -33,6 +40,7 @@ class SolveRequest:
     config: Config
     revision: int
     changed_at: float  # time.perf_counter() when the change arrived (for latency)
+    shown: Solution | None = None  # the solution on screen when the change arrived: a preview starts from its plan
 
 
 @dataclass(frozen=True)
@@ -57,13 +65,14 @@ def monte_carlo_refusal(config: Config) -> str | None:
 
 class Jobs:
     """`solve(request)` and `monte_carlo(solution, revision)`; results go to the callbacks:
-    `on_solution(solution, iterates, request)`, `on_failure(request, message)`,
+    `on_solution(solution, iterates, request)` (the config's answer), `on_preview(solution, iterates,
+    request)` (a preview, see the module's docstring), `on_failure(request, message)`,
     `on_progress(revision, text, fraction)`, `on_monte_carlo(result)`, `on_mc_progress(fraction)`.
     `is_current(revision)` says whether a revision is still the newest input. `warmup()` runs
     once on the solver thread before the first solve (the server's kernel preload: every solve,
     the first edit's included, then runs on the compiled kernels instead of competing with
     their compilation for the GIL); every solve runs on `backends` (the server's:
-    `BackendChoice.preloaded()`)."""
+    `BackendChoice.preloaded()`). `preview_after_s`: None never previews."""
 
     def __init__(
         self,
@@ -76,8 +85,12 @@ class Jobs:
         on_mc_progress: Callable,
         warmup: Callable[[], None] | None = None,
         backends: BackendChoice = BackendChoice(),
+        on_preview: Callable | None = None,
+        preview_after_s: float | None = PREVIEW_AFTER_S,
     ):
         self.base_dir = base_dir
+        self._on_preview, self.preview_after_s = on_preview, preview_after_s
+        self._last_solve_s: float | None = None  # the last solve of a config (not a preview), s
         self._warmup = warmup
         self.backends = backends
         self._is_current = is_current
@@ -154,6 +167,18 @@ class Jobs:
             report(f"MPC window {k + 1} of {total}", k / total)
             return None
 
+        plan = self._preview_start(request, scenario)
+        if plan is not None:
+            try:
+                quick = preview(scenario, plan, callback=callback, backends=self.backends)
+            except Exception:  # the full solve below still runs (and reports its error)
+                log.exception("preview failed")
+            else:
+                if stale():
+                    return
+                if self._unusable(quick) is None:
+                    self._on_preview(quick, list(iterates), request)
+            iterates.clear()
         try:
             # from the config alone (never from the plan on screen): the answer does not depend on the
             # slider history and is the one `tracktune solve` gives
@@ -166,16 +191,36 @@ class Jobs:
         stopped = solution.ilqr.status == "stopped" or (solution.mpc is not None and solution.mpc.status == "stopped")
         if stale() or stopped:
             return
+        self._last_solve_s = solution.solve_time_s
+        reason = self._unusable(solution)
+        if reason is not None:
+            self._on_failure(request, reason)
+            return
+        self._on_solution(solution, iterates, request)
+
+    def _preview_start(self, request: SolveRequest, scenario) -> np.ndarray | None:
+        """The plan a preview starts from (the shown iLQR plan), or None: no preview (off, no
+        previous solve slower than `preview_after_s`, MPC on, or the shown plan does not fit)."""
+        shown = request.shown
+        if self._on_preview is None or self.preview_after_s is None or shown is None:
+            return None
+        if self._last_solve_s is None or self._last_solve_s <= self.preview_after_s or request.config["mpc.enabled"]:
+            return None
+        plan = shown.ilqr.plan_controls
+        fits = shown.scenario.problem.model is scenario.problem.model and plan.shape == scenario.problem.ur.shape
+        return plan if fits else None
+
+    @staticmethod
+    def _unusable(solution: Solution) -> str | None:
+        """Why `solution` cannot be shown (iLQR failed, a non-finite closed loop), or None."""
         finite = all(
             np.all(np.isfinite(r.states)) and np.all(np.isfinite(r.controls))
             for r in solution.controllers().values()
             if r is not None
         )
         if solution.ilqr.status == "failed" or not finite:
-            reason = solution.ilqr.reason if finite else "non-finite rollout"
-            self._on_failure(request, f"iLQR failed ({reason})")
-            return
-        self._on_solution(solution, iterates, request)
+            return f"iLQR failed ({solution.ilqr.reason if finite else 'non-finite rollout'})"
+        return None
 
     # ---- Monte Carlo -------------------------------------------------------------------------
 

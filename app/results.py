@@ -124,6 +124,12 @@ def _caption(threshold: float) -> str:
     )
 
 
+PREVIEW_NOTE = (
+    "**Preview**: iLQR warm-started from the plan shown before this change, so its J depends on that "
+    "history; the solve of the config (what `tracktune solve` gives) replaces it."
+)
+
+
 def results_markdown(solution: Solution, baseline: Solution | None, threshold: float = BETTER_THRESHOLD) -> str:
     """The results table of `solution`: per metric (every key of the controllers' metrics, plus
     J split by term) the value per controller, the difference and relative difference from the
@@ -133,6 +139,8 @@ def results_markdown(solution: Solution, baseline: Solution | None, threshold: f
     pins = _values(baseline) if baseline is not None else None
     controllers = list(values)
     title = []
+    if solution.preview:
+        title.append(PREVIEW_NOTE)
     if solution.lqr_error:
         title.append(f"⚠ LQR: {solution.lqr_error}")
     if not controllers:

@@ -24,6 +24,7 @@ from solvers import (
     get_model,
     ilqr,
     per_waypoint_lqr,
+    rollout,
     tvlqr,
     wrap_angle,
 )
@@ -267,6 +268,7 @@ class Solution:
     timings: dict[str, float] = field(default_factory=dict)
     setup_time_s: float = 0.0  # loading (or, the first time on a machine, compiling) the numba kernels
     backends: BackendChoice = BackendChoice()  # what the solves ran on (MPC on a new plant runs on it too)
+    preview: bool = False  # a dashboard preview (`preview`): iLQR warm-started, not the config's answer
 
     def __post_init__(self) -> None:
         # the track-bound metrics of each closed loop, where the path file has half-widths
@@ -331,6 +333,32 @@ def solve(
     dashboard, whatever its slider history, shows what `tracktune solve` prints for that config.
     `mpc_progress(k, N-1)` is MPC's per-window callback (returning `Signal.STOP` cancels it: its
     status is then "stopped")."""
+    return _solve(scenario, None, callback, mpc_progress, backends)
+
+
+def preview(
+    scenario: Scenario,
+    plan_controls: np.ndarray,
+    callback: Callback | None = None,
+    backends: BackendChoice = BackendChoice(),
+) -> Solution:
+    """A quick look for the dashboard while `solve` runs, NOT the config's answer (`Solution.preview`
+    is True): iLQR warm-started from `plan_controls: (N-1, m)` (the plan on screen before the
+    change; LQR's controls where its closed loop costs less), no MPC. Its J depends on the plan it
+    started from; `solve`'s replaces it."""
+    if plan_controls.shape != scenario.problem.ur.shape:
+        raise ValueError(f"plan_controls: expected shape {scenario.problem.ur.shape}, got {plan_controls.shape}")
+    return _solve(scenario, plan_controls, callback, None, backends)
+
+
+def _solve(
+    scenario: Scenario,
+    warm_start: np.ndarray | None,
+    callback: Callback | None,
+    mpc_progress: Callable[[int, int], object] | None,
+    backends: BackendChoice,
+) -> Solution:
+    """`solve` (`warm_start` None) or `preview` (from `warm_start`: no MPC)."""
     config, problem = scenario.config, scenario.problem
     options = ilqr_options(config, backends)
     limits = None if options.control_limits is None else np.asarray(options.control_limits)
@@ -347,13 +375,21 @@ def solve(
     # the plans come from the model; each controller's closed loop then runs on its own plant
     # (same seed: both see the same noise)
     on_plant = not plant_spec(config).exact
-    result = ilqr(problem, options=options, callback=callback, lqr=lqr)
+    if warm_start is None:
+        result = ilqr(problem, options=options, callback=callback, lqr=lqr)
+    else:
+        note = "warm start (preview)"
+        # never start worse than the LQR closed loop: iLQR's cost then stays <= LQR's
+        if lqr is not None and lqr.cost < problem.cost(rollout(problem, warm_start, backend=backends), warm_start):
+            warm_start, note = lqr.controls, "lqr (preview: better than the warm start)"
+        result = ilqr(problem, U_init=warm_start, options=options, callback=callback, lqr=lqr)
+        result = replace(result, stats=replace(result.stats, ilqr=replace(result.stats.ilqr, init=note)))
     if on_plant:
         result = rerun_on_plant(scenario, result)
         lqr = rerun_on_plant(scenario, lqr) if lqr is not None else None
     ilqr_done = time.perf_counter()
     closed_mpc = None
-    if config["mpc.enabled"]:
+    if config["mpc.enabled"] and warm_start is None:
         closed_mpc = mpc(
             problem,
             config["mpc.horizon"],
@@ -364,4 +400,6 @@ def solve(
         )
     total = time.perf_counter() - start
     timings = {"lqr_s": lqr_time, "ilqr_s": ilqr_done - start - lqr_time, "mpc_s": total - (ilqr_done - start)}
-    return Solution(scenario, lqr, result, lqr_error, closed_mpc, total, timings, setup_s, backends)
+    return Solution(
+        scenario, lqr, result, lqr_error, closed_mpc, total, timings, setup_s, backends, preview=warm_start is not None
+    )

@@ -3,7 +3,9 @@ undo/redo and the status line. One lock guards it all; every method takes it.
 
 Inputs are *proposed* (`propose`, `replace`); a proposal is accepted (a new revision, to be
 solved) or refused (the errors name the keys; nothing changes). The solver publishes a
-solution with `accept_solution`, which keeps it only while it belongs to the newest revision.
+solution with `accept_solution`, which keeps it only while it belongs to the newest revision,
+and a preview (iLQR warm-started, not the config's answer) with `accept_preview`: `shown` is
+the preview until a solution of the config replaces it. A preview is never pinned nor exported.
 """
 
 from __future__ import annotations
@@ -84,8 +86,10 @@ class DashboardState:
         self._drag: Drag | None = None  # None: the next change is a new undo step
         self.config = config
         self.revision = 0
-        self.solution: Solution | None = None
+        self.solution: Solution | None = None  # the last solution of a config (what exports and pins use)
         self.solution_revision = -1
+        self.preview: Solution | None = None  # a preview newer than `solution` (shown until replaced), else None
+        self.preview_revision = -1
         self.baseline: Solution | None = None
         self.undo_stack: list[Snapshot] = []
         self.redo_stack: list[Snapshot] = []
@@ -202,9 +206,13 @@ class DashboardState:
     # ---- baseline ----------------------------------------------------------------------------
 
     def pin(self) -> bool:
-        """Pin the shown solution as the baseline (an undo step); False when there is none."""
+        """Pin the shown solution as the baseline (an undo step); False when there is none or
+        it is a preview (its J is not the config's)."""
         with self.lock:
             if self.solution is None:
+                return False
+            if self.preview is not None:
+                self.notice = "not pinned: the result shown is a preview; pin once the solve of the config is shown"
                 return False
             self.undo_stack.append(Snapshot(self.config, self.baseline))
             self.redo_stack.clear()
@@ -234,17 +242,37 @@ class DashboardState:
             if revision != self.revision:
                 return False
             self.solution, self.solution_revision = solution, revision
+            self.preview, self.preview_revision = None, -1
             self.progress = ""
             return True
 
-    def fail(self, revision: int, message: str) -> None:
-        """The solve of `revision` failed: say so, keep the last good solution."""
+    def accept_preview(self, solution: Solution, revision: int) -> bool:
+        """Show the preview `solution` if it is of the newest revision and that revision's own
+        solution has not arrived yet."""
+        with self.lock:
+            if revision != self.revision or self.solution_revision == revision:
+                return False
+            self.preview, self.preview_revision = solution, revision
+            return True
+
+    @property
+    def shown(self) -> Solution | None:
+        """What the views draw: the preview when there is one, else the last solution."""
+        with self.lock:
+            return self.preview if self.preview is not None else self.solution
+
+    def fail(self, revision: int, message: str) -> bool:
+        """The solve of `revision` failed: say so, keep the last good solution (a preview shown
+        is dropped: True, the views must be drawn again)."""
         with self.lock:
             if revision != self.revision:
-                return
+                return False
             kept = " Kept the last good result." if self.solution is not None else ""
             self.notice = f"⚠ {message}.{kept}"
             self.progress = ""
+            dropped = self.preview is not None
+            self.preview, self.preview_revision = None, -1
+            return dropped
 
     def set_progress(self, revision: int, text: str) -> None:
         with self.lock:
@@ -265,7 +293,12 @@ class DashboardState:
         """The status line: solving / solved (with times as in the results table) and the last notice."""
         with self.lock:
             s, lines = self.solution, []
-            if self.progress:
+            if self.preview is not None:
+                lines.append(
+                    "**Preview** (iLQR warm-started from the plan shown before: not the config's J), "
+                    f"{'solving the config…' if not self.progress else self.progress}"
+                )
+            elif self.progress:
                 lines.append(f"**Solving…** {self.progress}")
             elif s is not None and self.solution_revision == self.revision:
                 lines.append(solved_line(s))

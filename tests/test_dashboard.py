@@ -58,14 +58,29 @@ def test_a_slider_change_resolves_and_redraws(dashboard):
     assert d.latencies[-1] > 0
 
 
-def test_the_solution_is_a_function_of_the_config_alone(dashboard):
+@pytest.fixture(params=[None, 0.0], ids=["no previews", "previews"])
+def any_dashboard(request):
+    """A dashboard without previews, and one that previews every change (`preview_after_s=0`)."""
+    import viser
+
+    from app.dashboard import Dashboard
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    dash = Dashboard(server, preview_after_s=request.param)
+    assert dash.wait_idle(60) and dash.published == 1
+    yield dash
+    dash.close()
+    server.stop()
+
+
+def test_the_solution_is_a_function_of_the_config_alone(any_dashboard):
     """Trial: iLQR was warm-started from the plan on screen, so a slider moved away and back showed
     another J than before (with one iteration allowed: 4.641857 against 4.641869), and another
     than `tracktune solve`. Now every solve starts from the config's `ilqr.init`: the same config
-    gives the same solution whatever came before."""
+    gives the same solution whatever came before (a preview, where there is one, is replaced)."""
     from app.session import build_scenario, solve
 
-    d = dashboard
+    d = any_dashboard
 
     def move(key: str, value) -> float:
         published = d.published
@@ -88,6 +103,52 @@ def test_the_solution_is_a_function_of_the_config_alone(dashboard):
     assert d.solution.ilqr.cost == pytest.approx(cli.ilqr.cost, rel=1e-9)
     assert d.solution.lqr.cost == pytest.approx(cli.lqr.cost, rel=1e-12)
     assert d.solution.ilqr.cost <= d.solution.lqr.cost
+    assert len(d.preview_latencies) == (len(history) + 1 if d.jobs.preview_after_s == 0.0 else 0)
+    assert d.state.shown is d.solution and not d.solution.preview
+
+
+def test_a_preview_is_labelled_and_replaced_by_the_solve_of_the_config():
+    """Where the solve is slow a preview (iLQR warm-started from the plan shown) comes first; it is
+    said to be one, and the config's solve replaces it."""
+    import viser
+
+    from app.dashboard import Dashboard
+    from app.results import PREVIEW_NOTE, results_markdown
+    from app.session import build_scenario, solve
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    d = Dashboard(server, preview_after_s=0.0)
+    try:
+        assert d.wait_idle(60)
+        shown_before = d.solution
+        previews = []
+        accept = d.state.accept_preview
+
+        def spy(solution, revision):
+            accepted = accept(solution, revision)
+            if accepted:
+                previews.append((solution, d.state.status_markdown(), d.state.pin()))
+            return accepted
+
+        d.state.accept_preview = spy
+        d.controls["ilqr.max_iterations"].main.value = 1  # one iteration: the start decides J
+        assert d.wait_idle(60)
+        (quick, status, pinned), = previews
+        assert quick.preview and quick.ilqr.stats.ilqr.init == "warm start (preview)"
+        assert quick.scenario.config == d.config and quick.mpc is None
+        assert "**Preview**" in status and not pinned and d.state.baseline is None
+        assert PREVIEW_NOTE in results_markdown(quick, None)
+        final = d.solution
+        assert not final.preview and d.state.shown is final and "Preview" not in d.results.content
+        assert PREVIEW_NOTE not in results_markdown(final, None)
+        fresh = solve(build_scenario(d.config))
+        assert final.ilqr.cost == pytest.approx(fresh.ilqr.cost, rel=1e-9)
+        # the preview started from the converged plan shown before: one more iteration stays there
+        assert quick.ilqr.cost == pytest.approx(shown_before.ilqr.cost, rel=1e-9)
+        assert quick.ilqr.cost != pytest.approx(final.ilqr.cost, rel=1e-7)
+    finally:
+        d.close()
+        server.stop()
 
 
 def test_fifty_rapid_changes_coalesce_to_the_last(dashboard):

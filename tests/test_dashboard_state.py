@@ -400,3 +400,40 @@ def test_the_monte_carlo_refusal_names_every_noise_source_and_sensor_noise_alone
     message = d.mc_results.content
     assert all(word in message for word in ("process", "actuator", "sensor")), message
     assert monte_carlo_refusal(d.config.replace({"plant.sensor_noise.x": 0.01})) is None
+
+
+def test_a_preview_is_shown_until_the_solution_of_its_config_and_never_pinned():
+    from app.session import build_scenario, preview, solve
+
+    state = DashboardState(Config({"path.waypoints": 40}))
+    first = solve(build_scenario(state.config))
+    assert state.accept_solution(first, state.revision)
+    outcome = state.propose({"cost.Q.x": 30.0})
+    scenario = build_scenario(outcome.config)
+    quick = preview(scenario, first.ilqr.plan_controls)
+    assert quick.preview and not first.preview
+    assert not state.accept_preview(quick, outcome.revision - 1), "a preview of an older revision is dropped"
+    assert state.accept_preview(quick, outcome.revision)
+    assert state.shown is quick and state.solution is first  # exports and pins use the solution, never a preview
+    assert "**Preview**" in state.status_markdown()
+    assert not state.pin() and state.baseline is None and "preview" in state.notice
+    assert state.shown_results() is None  # the solution shown before is of another config
+    final = solve(scenario)
+    assert state.accept_solution(final, outcome.revision)
+    assert state.shown is final and state.preview is None and "Preview" not in state.status_markdown()
+    assert not state.accept_preview(quick, outcome.revision), "its solution is already shown"
+    assert state.pin() and state.baseline is final
+    with pytest.raises(ValueError, match="plan_controls"):
+        preview(scenario, first.ilqr.plan_controls[:-1])
+
+
+def test_a_failed_solve_drops_the_preview_and_keeps_the_last_solution():
+    from app.session import build_scenario, preview, solve
+
+    state = DashboardState(Config({"path.waypoints": 40}))
+    first = solve(build_scenario(state.config))
+    state.accept_solution(first, state.revision)
+    outcome = state.propose({"cost.Q.x": 30.0})
+    state.accept_preview(preview(build_scenario(outcome.config), first.ilqr.plan_controls), outcome.revision)
+    assert state.fail(outcome.revision, "iLQR failed (test)")
+    assert state.shown is first and "Kept the last good result" in state.status_markdown()
