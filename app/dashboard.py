@@ -330,20 +330,21 @@ class Dashboard:
             self._render_views()
         self._render_status()
 
+    def _draw(self, accepted: bool, iterates: list[np.ndarray], request: SolveRequest, latencies: list) -> bool:
+        """Draw what the state `accepted` (with its iLQR `iterates`), timed into `latencies`."""
+        if accepted:
+            self._iterates = iterates
+            self._render_views()
+            latencies.append(time.perf_counter() - request.changed_at)
+        return accepted
+
     def _on_preview(self, solution: Solution, iterates: list[np.ndarray], request: SolveRequest) -> None:
         """Draw a preview (labelled in the status and the table) until the config's solution comes."""
-        if not self.state.accept_preview(solution, request.revision):
-            return
-        self._iterates = iterates
-        self._render_views()
-        self.preview_latencies.append(time.perf_counter() - request.changed_at)
+        self._draw(self.state.accept_preview(solution, request.revision), iterates, request, self.preview_latencies)
 
     def _on_solution(self, solution: Solution, iterates: list[np.ndarray], request: SolveRequest) -> None:
-        if not self.state.accept_solution(solution, request.revision):
+        if not self._draw(self.state.accept_solution(solution, request.revision), iterates, request, self.latencies):
             return
-        self._iterates = iterates
-        self._render_views()
-        self.latencies.append(time.perf_counter() - request.changed_at)
         self.published += 1
         config = solution.scenario.config
         if config["montecarlo.enabled"]:

@@ -89,7 +89,6 @@ class DashboardState:
         self.solution: Solution | None = None  # the last solution of a config (what exports and pins use)
         self.solution_revision = -1
         self.preview: Solution | None = None  # a preview newer than `solution` (shown until replaced), else None
-        self.preview_revision = -1
         self.baseline: Solution | None = None
         self.undo_stack: list[Snapshot] = []
         self.redo_stack: list[Snapshot] = []
@@ -242,7 +241,7 @@ class DashboardState:
             if revision != self.revision:
                 return False
             self.solution, self.solution_revision = solution, revision
-            self.preview, self.preview_revision = None, -1
+            self.preview = None
             self.progress = ""
             return True
 
@@ -252,7 +251,7 @@ class DashboardState:
         with self.lock:
             if revision != self.revision or self.solution_revision == revision:
                 return False
-            self.preview, self.preview_revision = solution, revision
+            self.preview = solution
             return True
 
     @property
@@ -270,8 +269,7 @@ class DashboardState:
             kept = " Kept the last good result." if self.solution is not None else ""
             self.notice = f"⚠ {message}.{kept}"
             self.progress = ""
-            dropped = self.preview is not None
-            self.preview, self.preview_revision = None, -1
+            dropped, self.preview = self.preview is not None, None
             return dropped
 
     def set_progress(self, revision: int, text: str) -> None:
