@@ -558,11 +558,14 @@ def test_an_uploaded_config_naming_etc_passwd_is_refused_in_the_browser(browser_
     assert "root:x:" not in shown and "/bin/" not in shown and dash.config == config and dash.solution is solution
 
 
-# the cost J row of the results table (the first table: the Monte Carlo one has cost J rows too), as shown
+# the LQR and iLQR cells of the cost J row of the results table (the first table: the Monte Carlo one has
+# cost J rows too), as shown
 SHOWN_J_JS = """() => {
   const table = document.querySelector('.tt-table table');
   const row = table && [...table.rows].find(r => r.cells[0].innerText.trim() === 'cost J');
-  return row ? [...row.cells].slice(1, 3).map(c => c.innerText.trim()) : null;
+  if (!row) return null;
+  const header = [...table.rows[0].cells].map(c => c.innerText.trim());
+  return ['LQR', 'iLQR'].map(name => row.cells[header.indexOf(name)].innerText.trim());
 }"""
 
 
