@@ -172,36 +172,57 @@ def test_default_view_shows_every_controller_and_frames_the_path(views_page):
     _assert_framed(screenshot(page, "views_framed"))
 
 
-def test_the_reference_line_is_drawn_whole_over_the_ilqr_line(views_page):
-    """Trial: the grey reference looked dashed where it lies over the orange iLQR line: the waypoint
-    dots, wider than the 2 px line, were drawn over it and cut it into beads. Now they lie under the
-    rollouts: with the LQR line and the robots hidden, showing the waypoints changes (almost) no
-    pixel along the iLQR line."""
+def test_every_line_is_drawn_whole_where_the_lines_coincide(views_page):
+    """Trial: the grey reference looked dashed where it lies over the orange iLQR line. Two causes,
+    each measured here on the default view with the robots hidden: the waypoint dots, wider than the
+    2 px line, were drawn over it (now under the rollouts: showing them changes almost no pixel along
+    the iLQR line), and the round caps at the knots of each wider line below came through as ticks
+    (now each line is lifted by the half-width of the one below, the reference too: showing the LQR
+    line changes no orange pixel)."""
     from app.controllers import BY_KEY, REFERENCE_COLOR
-
     dash, page, _ = views_page
     scene = dash.scene
-    hidden = [scene.rollouts["lqr"], *scene.robots.values()]
-    for handle in hidden:
-        handle.visible = False
+
+    def shot(name: str | None = None) -> np.ndarray:
+        return screenshot(page, name)[:, VIEW].astype(int)
+
+    def changed(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return np.abs(a - b).max(axis=2) > 24
+
+    def show(*names: str) -> None:
+        for name in ("waypoints", "reference", "lqr", "ilqr"):
+            handle = getattr(scene, name) if name in ("waypoints", "reference") else scene.rollouts[name]
+            handle.visible = name in names
+
+    for robot in scene.robots.values():
+        robot.visible = False
     try:
-        shown = screenshot(page, "views_reference_over_ilqr")[:, VIEW].astype(int)
-        scene.waypoints.visible = False
-        bare = screenshot(page)[:, VIEW].astype(int)
+        show("waypoints", "reference", "lqr", "ilqr")
+        every = shot("views_lines_whole")
+        show("reference", "lqr", "ilqr")
+        no_dots = shot()
+        show("lqr", "ilqr")
+        rollouts = shot()
+        show("ilqr")
+        ilqr_alone = shot()
     finally:
-        scene.waypoints.visible = True
+        show("waypoints", "reference", *dash.solution.controllers())
         for key in dash.solution.controllers():
-            scene.rollouts[key].visible = scene.robots[key].visible = True
-    grey = np.abs(bare - np.array(REFERENCE_COLOR)).max(axis=2) < 18
-    orange = np.abs(bare - np.array(BY_KEY["ilqr"].color)).max(axis=2) < 40
+            scene.robots[key].visible = True
+    orange = np.abs(ilqr_alone - np.array(BY_KEY["ilqr"].color)).max(axis=2) < 40
     along = np.zeros_like(orange)  # within 4 px (vertically) of the orange line
     for shift in range(-4, 5):
         along |= np.roll(orange, shift, axis=0)
-    line = grey & along
-    changed = (np.abs(shown - bare).max(axis=2) > 24) & along
-    print(f"reference px along the iLQR line: {line.sum()}, changed by the waypoint dots: {changed.sum()}")
-    assert line.sum() >= 300, "the reference line shows over the iLQR line"
-    assert changed.sum() <= 0.1 * line.sum()  # before: 337 of 594
+    grey = (np.abs(no_dots - np.array(REFERENCE_COLOR)).max(axis=2) < 18) & along
+    by_dots = changed(every, no_dots) & along
+    by_lqr = changed(rollouts, ilqr_alone) & orange
+    print(
+        f"reference px along the iLQR line {grey.sum()}, changed by the dots {by_dots.sum()}; orange px "
+        f"{orange.sum()}, changed by the LQR line {by_lqr.sum()}"
+    )
+    assert grey.sum() >= 300, "the reference line shows over the iLQR line"
+    assert by_dots.sum() <= 0.1 * grey.sum()  # before: 337 of 594
+    assert by_lqr.sum() <= 0.01 * orange.sum()  # before: 511 of 3573 (the reference over it: the same rule)
 
 
 def test_robots_are_large_at_the_default_zoom(views_page):
@@ -416,12 +437,13 @@ def test_the_drawing_stack_is_ordered_and_stays_within_a_few_px_of_the_ground():
 
     order = ["edges", "iterates", "baseline", "waypoints", *(c.key for c in CONTROLLERS), "reference"]
     assert all(LEVELS[a] < LEVELS[b] for a, b in zip(order[:-1], order[1:], strict=True)), LEVELS
-    for i in range(1, len(CONTROLLERS)):  # each narrower line is raised by its half-width difference
+    for i in range(1, len(CONTROLLERS)):  # each narrower line is raised by the half-width of the one below
         step = LEVELS[CONTROLLERS[i].key] - LEVELS[CONTROLLERS[i - 1].key]
-        assert step == pytest.approx((line_px(i - 1) - line_px(i)) / 2)
+        assert step == pytest.approx(line_px(i - 1) / 2)
+    assert LEVELS["reference"] - LEVELS[CONTROLLERS[-1].key] == pytest.approx(line_px(len(CONTROLLERS) - 1) / 2)
     fov = np.deg2rad(75.0)
     for distance in (10.0, 3000.0):
         top = DEPTH_MARGIN * max(LEVELS.values()) * depth_per_px(distance, fov)
         # the top of the stack seen from `distance`: its shift on a 900 px canvas, px
         shift = top * np.cos(PITCH) / distance * (HEIGHT / 2) / np.tan(fov / 2)
-        assert 0 < shift < 6, (distance, shift)
+        assert 0 < shift < 9, (distance, shift)  # lifts that beat the round caps: 8.6 px at the top
