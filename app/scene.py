@@ -47,18 +47,15 @@ DEFAULT_ASPECT = 588 / 900
 FILL = 0.8  # share of the free view (width or height) the framed path's bounding box spans
 PITCH = np.deg2rad(58.0)  # camera elevation when framing the path
 # Drawing heights. Lines drawn `px` wide on screen are flat ribbons facing the camera whose round
-# ends carry their endpoint's depth, so at every knot a wider line's round cap reaches its half-width
-# along the line and covers a narrower line there (ticks across it, where the line recedes from the
-# camera) unless the narrower one lies nearer by the depth that many px span along the ground. Each
-# line of the nested stack is therefore raised over the one below by `DEPTH_MARGIN` x (the lower
-# line's half-width, px) x (depth per screen px), which is proportional to the camera distance: at
-# any scale and density the nesting holds, the whole stack stays within a few px of the ground, and
-# `restack` rebuilds it when the camera distance changes by `RESTACK`. The margin covers a camera up
-# to `RESTACK` farther than the stack was built for and the caps' antialiased edge (at 1.2 the LQR
-# line's caps came through the iLQR line with the camera 1.1x farther).
-RESTACK = 1.2  # camera distance ratio (either way) that rebuilds the heights
-DEPTH_MARGIN = 1.5
+# ends carry their endpoint's depth, so a wider line's ends reach half the width difference past the
+# narrower line's and cover it unless the narrower one lies nearer by the depth that many px span
+# along the ground. Each line of the nested stack is therefore raised over the one below by
+# `DEPTH_MARGIN` x (half the width difference, px) x (depth per screen px), which is proportional to
+# the camera distance: at any scale and density the nesting holds, the whole stack stays within a
+# few px of the ground, and `restack` rebuilds it when the camera distance changes by `RESTACK`.
+DEPTH_MARGIN = 1.2
 CANVAS_PX = 900  # canvas height (px) the depth per px is computed for
+RESTACK = 1.5  # camera distance ratio (either way) that rebuilds the heights
 NEAR, FAR = 1 / 100, 50.0  # clipping planes as multiples of the camera distance
 
 
@@ -78,21 +75,15 @@ def line_px(index: int) -> float:
 
 
 def stack_levels() -> dict[str, float]:
-    """Height of each drawn layer in screen px of depth (see `DEPTH_MARGIN`), bottom to top:
+    """Height of each drawn layer in px of half-width difference (see `DEPTH_MARGIN`), bottom to top:
     track edges, iLQR iterates, the pinned band, the reference's waypoints, the rollouts (wide to
     narrow), the reference line and the Monte Carlo bundles."""
     levels = {"edges": 0.25, "iterates": 0.5, "baseline": 1.0}
-    # a line drawn over a wider one is raised by the wider one's half-width: the round cap at each of
-    # the wider line's knots reaches that far along the line, and where the line recedes from the
-    # camera a lower lift lets the caps through as ticks across the line above (a grey reference
-    # over the orange iLQR line looked dashed). The dashed pinned band below keeps the lift of the
-    # half-width difference.
-    z = levels["baseline"] + (BASELINE_PX - line_px(0)) / 2
+    z, width = levels["baseline"], BASELINE_PX
     for i, c in enumerate(CONTROLLERS):
-        if i:
-            z += line_px(i - 1) / 2
-        levels[c.key] = z
-    levels["reference"] = z + line_px(len(CONTROLLERS) - 1) / 2
+        z += (width - line_px(i)) / 2
+        levels[c.key], width = z, line_px(i)
+    levels["reference"] = z + (width - REFERENCE_PX) / 2
     # the waypoint dots under the rollouts: wider than the 2 px reference line, over it (or just under
     # it) they cut it into beads that read as a dashed line over the iLQR one; under the rollouts they
     # show where the closed loops leave the reference, and the reference line is drawn whole
