@@ -388,6 +388,7 @@ def test_every_line_is_drawn_whole_where_the_lines_coincide(views_page):
     rollout by the half-width of the one below removes them but hides the pinned band and the upper
     half of the nested borders (parallax)."""
     from app.controllers import BY_KEY, REFERENCE_COLOR
+
     dash, page, _ = views_page
     scene = dash.scene
 
