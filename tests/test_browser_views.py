@@ -379,10 +379,72 @@ def test_zoomed_in_on_a_km_size_track_the_lines_stay_between_its_edges(views_pag
         _apply(dash, before)
 
 
+def test_every_line_is_drawn_whole_where_the_lines_coincide(views_page):
+    """Trial: the grey reference looked dashed where it lies over the orange iLQR line: the waypoint
+    dots, wider than the 2 px line, were drawn over it and cut it into beads. Now they lie under the
+    rollouts: with the robots hidden, showing them changes almost no pixel along the iLQR line, and
+    showing the LQR line takes no pixel from the reference either. The LQR line's round caps still tick
+    the orange line itself where it recedes from the camera (printed, not asserted): lifting each
+    rollout by the half-width of the one below removes them but hides the pinned band and the upper
+    half of the nested borders (parallax)."""
+    from app.controllers import BY_KEY, REFERENCE_COLOR
+
+    dash, page, _ = views_page
+    scene = dash.scene
+
+    def shot(name: str | None = None) -> np.ndarray:
+        return screenshot(page, name)[:, VIEW].astype(int)
+
+    def changed(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return np.abs(a - b).max(axis=2) > 24
+
+    def show(*names: str) -> None:
+        for name in ("waypoints", "reference", "lqr", "ilqr"):
+            handle = getattr(scene, name) if name in ("waypoints", "reference") else scene.rollouts[name]
+            handle.visible = name in names
+
+    for robot in scene.robots.values():
+        robot.visible = False
+    try:
+        show("waypoints", "reference", "lqr", "ilqr")
+        every = shot("views_lines_whole")
+        show("reference", "lqr", "ilqr")
+        no_dots = shot()
+        show("reference", "ilqr")
+        no_lqr = shot()
+        show("lqr", "ilqr")
+        rollouts = shot()
+        show("ilqr")
+        ilqr_alone = shot()
+    finally:
+        show("waypoints", "reference", *dash.solution.controllers())
+        dash._render_views()
+        for key in dash.solution.controllers():
+            scene.robots[key].visible = True
+    orange = np.abs(ilqr_alone - np.array(BY_KEY["ilqr"].color)).max(axis=2) < 40
+    along = np.zeros_like(orange)  # within 4 px (vertically) of the orange line
+    for shift in range(-4, 5):
+        along |= np.roll(orange, shift, axis=0)
+    def grey(image: np.ndarray) -> np.ndarray:
+        return (np.abs(image - np.array(REFERENCE_COLOR)).max(axis=2) < 18) & along
+
+    line, line_without_lqr = grey(no_dots), grey(no_lqr)
+    by_dots = changed(every, no_dots) & along
+    by_lqr = changed(rollouts, ilqr_alone) & orange
+    print(
+        f"reference px along the iLQR line {line.sum()} ({line_without_lqr.sum()} without the LQR line), changed "
+        f"by the dots {by_dots.sum()}; orange px {orange.sum()}, changed by the LQR line {by_lqr.sum()}"
+    )
+    assert line.sum() >= 300, "the reference line shows over the iLQR line"
+    # before: 337 of 594; now 14-79 (depending on the zoom), where the closed loops leave the reference
+    assert by_dots.sum() <= 0.2 * line.sum()
+    assert line.sum() >= 0.97 * line_without_lqr.sum(), "the LQR line's caps come through the reference"
+
+
 def test_the_drawing_stack_is_ordered_and_stays_within_a_few_px_of_the_ground():
     from app.scene import DEPTH_MARGIN, LEVELS, PITCH, depth_per_px, line_px
 
-    order = ["edges", "iterates", "baseline", *(c.key for c in CONTROLLERS), "reference", "waypoints"]
+    order = ["edges", "iterates", "baseline", "waypoints", *(c.key for c in CONTROLLERS), "reference"]
     assert all(LEVELS[a] < LEVELS[b] for a, b in zip(order[:-1], order[1:], strict=True)), LEVELS
     for i in range(1, len(CONTROLLERS)):  # each narrower line is raised by its half-width difference
         step = LEVELS[CONTROLLERS[i].key] - LEVELS[CONTROLLERS[i - 1].key]
