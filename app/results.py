@@ -10,10 +10,11 @@ does not know.
 from __future__ import annotations
 
 import io
+from collections.abc import Collection
 
 import numpy as np
 
-from solvers import TrackingProblem
+from solvers import Status, TrackingProblem
 
 from .controllers import BY_KEY, CONTROLLERS, REFERENCE_COLOR
 from .metrics import BETTER_THRESHOLD, METRICS, NOT_SHOWN, Metric, better, fmt, metric
@@ -69,9 +70,11 @@ def _table(
     pinned: bool,
     threshold: float,
     first_header: tuple[str, ...] = ("metric",),
+    ran_away: Collection[str] = (),
 ) -> list[str]:
     """Markdown rows: per row its leading cells, each controller's value (and delta against the
-    pin), the difference of each later controller from the first, and "better"."""
+    pin), the difference of each later controller from the first, and "better" (never a
+    controller in `ran_away`, whose closed loop ran away from the path)."""
     base = controllers[0]
     header = [*first_header]
     for key in controllers:
@@ -92,7 +95,7 @@ def _table(
         compared = m.lower_is_better is not None and base in values
         for key in controllers[1:]:
             cells.append(_delta(m, values[key], values[base]) if compared and key in values else "")
-        cells.append(better(m, {k: v for k, v in values.items() if k in controllers}, threshold))
+        cells.append(better(m, {k: v for k, v in values.items() if k in controllers}, threshold, ran_away))
         lines.append("| " + " | ".join(cells) + " |")
     return [*lines, "", "</div>"]
 
@@ -156,12 +159,21 @@ def results_markdown(solution: Solution, baseline: Solution | None, threshold: f
         if other_weights and key.startswith("cost"):
             pin = None
         rows.append((m.title, m, per, pin))
-    lines = _table(rows, controllers, pins is not None, threshold)
+    ran_away = [k for k, r in solution.controllers().items() if r is not None and r.closed_loop != Status.OK]
+    lines = _table(rows, controllers, pins is not None, threshold, ran_away=ran_away)
     if other_weights:
         lines += ["", "<small>vs pin: the J rows are not compared: the pin was solved with other weights Q, R, Qf "
                   "(each J weighs the errors by its own); the error and effort rows are.</small>"]
-    status = " · ".join(f"{BY_KEY[k].label}: {r.status}" for k, r in solution.controllers().items() if r is not None)
+    status = " · ".join(
+        f"{BY_KEY[k].label}: {r.status}" + (", closed loop diverged" if k in ran_away else "")
+        for k, r in solution.controllers().items()
+        if r is not None
+    )
     lines += ["", f"<small>status: {status}</small>", "", _caption(threshold)]
+    for key in ran_away:
+        reason = solution.controllers()[key].closed_loop_reason
+        label = BY_KEY[key].label
+        lines.append(f"\n⚠ {label}'s closed loop ran away: {reason}; its numbers are a runaway's, never better")
     undefined = list(solution.lqr.stats.lqr.undefined_knots) if solution.lqr else None
     if undefined:
         lines.append(f"\nLQR undefined at knots {undefined} (held the previous gain)")
@@ -198,7 +210,8 @@ def monte_carlo_markdown(
                 pin = {c: baseline_summary[c][key][stat] for c in baseline_summary if key in baseline_summary[c]}
             rows.append(((m.title if i == 0 else "", stat), m, per, pin))
     head = f"**Monte Carlo**: {runs} runs on the noisy plant, seeds {seeds[0]}..{seeds[1]}"
-    lines = _table(rows, controllers, baseline_summary is not None, threshold, ("metric", "stat"))
+    every_run = [c for c in controllers if summary[c].get("ran_away", {}).get("mean", 0.0) == 1.0]
+    lines = _table(rows, controllers, baseline_summary is not None, threshold, ("metric", "stat"), every_run)
     return "\n".join([head, "", *lines, "", _caption(threshold)])
 
 

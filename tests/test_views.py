@@ -278,3 +278,17 @@ def test_monte_carlo_table(default):
 def test_legend_names_every_controller_and_the_pin():
     html = legend_html()
     assert all(label in html for label in ("reference", "LQR", "iLQR", "MPC", "pinned"))
+
+
+def test_a_closed_loop_that_ran_away_is_flagged_on_the_dashboard_and_never_better(default):
+    from app.state import solved_line
+
+    away = solved(**{"plant.delay_steps": 3, "cost.Q.x": 1000, "cost.Q.y": 1000})
+    text = results_markdown(away, None)
+    assert "LQR: ok, closed loop diverged" in text and "iLQR: converged_gradient, closed loop diverged" in text
+    assert "⚠ iLQR's closed loop ran away: the robot ran" in text
+    rows = [line.split("|") for line in text.splitlines() if line.startswith("| ") and "---" not in line][1:]
+    assert rows and all(row[-2].strip() == "" for row in rows), "no 'better' between two runaways"
+    assert "ran away from the path" in solved_line(away)
+    calm = results_markdown(default, None)
+    assert "diverged" not in calm and "ran away" not in calm and "ran away" not in solved_line(default)
