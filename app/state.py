@@ -157,6 +157,7 @@ class DashboardState:
 
     def _refuse(self, exc: Exception, changes: dict[str, Any]) -> Outcome:
         errors = error_map(exc)
+        self.refused.clear()  # only the latest refusal is marked: older ones do not pile up under their boxes
         for key in changes:  # a refused input is marked at its control (a refused file: in the status only)
             # its own error, or what it clashes with (path.shape 'file' without a path names path.file)
             self.refused[key] = errors.get(key) or "; ".join(f"`{k}`: {m}" for k, m in errors.items())

@@ -14,6 +14,15 @@ from app.state import DashboardState, Verdict
 from conftest import wait_until
 
 
+def test_only_the_latest_refusal_is_marked():
+    """Trial: three bad values typed into three boxes left three "not applied" messages."""
+    state = DashboardState(Config())
+    for key, bad in (("path.waypoints", 99999), ("initial_offset.dtheta", 4.0), ("cost.R.v", 0.0)):
+        assert state.propose({key: bad}).verdict is Verdict.REFUSED
+        assert list(state.refused) == [key]
+    assert state.config == Config()
+
+
 def test_propose_accepts_refuses_and_undoes():
     state = DashboardState(Config())
     assert state.propose({"cost.R.v": 0.05}).verdict is Verdict.ACCEPTED and state.config["cost.R.v"] == 0.05
