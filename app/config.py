@@ -289,11 +289,15 @@ def load_yaml(path: str | Path) -> Config:
     return parse_yaml(data, str(path))
 
 
-def dump_yaml(config: Config, results: Mapping[str, Any] | None = None) -> str:
-    """The full resolved config as YAML, with a `results` section when given."""
+def dump_yaml(
+    config: Config, results: Mapping[str, Any] | None = None, provenance: Mapping[str, Any] | None = None
+) -> str:
+    """The full resolved config as YAML, with a `results` and a `provenance` section when given."""
     doc = config.nested()
     if results is not None:
         doc["results"] = dict(results)
+    if provenance is not None:
+        doc["provenance"] = dict(provenance)
     return yaml_text(doc)
 
 
@@ -360,6 +364,11 @@ def write_atomically(path: str | Path, text: str | bytes, backup: bool = True) -
         raise
 
 
-def save_yaml(path: str | Path, config: Config, results: Mapping[str, Any] | None = None) -> Path | None:
-    """Save the config (and results) atomically; returns the backup path if one was made."""
-    return write_atomically(path, dump_yaml(config, results))
+def save_yaml(
+    path: str | Path,
+    config: Config,
+    results: Mapping[str, Any] | None = None,
+    provenance: Mapping[str, Any] | None = None,
+) -> Path | None:
+    """Save the config (and results, provenance) atomically; returns the backup path if one was made."""
+    return write_atomically(path, dump_yaml(config, results, provenance))

@@ -34,8 +34,8 @@ from .config import Config, ConfigError, dump_yaml, load_yaml, parse_yaml, save_
 from .controllers import BY_KEY, CONTROLLERS
 from .export import FORMATS, render_policy
 from .jobs import PREVIEW_AFTER_S, Jobs, MonteCarloResult, SolveRequest, monte_carlo_refusal
-from .panel import Panel, format_value
-from .params import DEFAULTS, FILE_SHAPE, PARAMS
+from .panel import CheckedSlider, Panel, format_value
+from .params import DEFAULTS, FILE_SHAPE, PARAMS, Param
 from .plots import Plots
 from .results import legend_html, monte_carlo_markdown, results_markdown, table_style_html, trajectories_csv
 from .scene import TrackScene
@@ -48,6 +48,15 @@ PLAYBACK_HZ = 15.0
 MARK_INTERVAL_S = 0.25  # how often playback re-sends the plots' "now" marker
 RESULTS_WIDTH = 460  # px, the right panel
 HISTORY = ("Undo", "Redo", "Pin baseline", "Unpin")
+PLAYBACK_SPEED = Param("speed", "float", 1.0, "Playback", "seconds of the run per second", 0.1, 5.0, 0.1)
+
+
+@dataclass(frozen=True)
+class Tuned:
+    """Applied tuned weights (`key -> value`) and what the tuning was (`app.tune.provenance`)."""
+
+    weights: dict[str, Any]
+    provenance: dict[str, Any]
 
 
 @dataclass
@@ -92,6 +101,7 @@ class Dashboard:
         self._iterates: list[np.ndarray] = []
         self._framed: np.ndarray | None = None  # the reference path the cameras were last framed on
         self._closed = threading.Event()
+        self._tuned: Tuned | None = None  # the last applied tuning (exported while its weights are on screen)
         gui = server.gui
         gui.configure_theme(show_share_button=False, control_width="large")
         self.scene = TrackScene(server)
@@ -113,7 +123,7 @@ class Dashboard:
             with gui.add_folder("Playback"):
                 self.play = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
                 self.time = gui.add_slider("time [s]", 0.0, 1.0, 0.01, 0.0)
-                self.speed = gui.add_slider("speed ×", 0.1, 5.0, 0.1, 1.0)
+                self.speed = CheckedSlider(gui, PLAYBACK_SPEED, "speed ×", PLAYBACK_SPEED.help)
                 self.show_iterates = gui.add_checkbox("show iLQR iterates", False)
                 self.frame = gui.add_button("Frame path", icon=viser.Icon.FOCUS_CENTERED)
         with self.results_panel.add_tab("Plots", viser.Icon.CHART_LINE):
@@ -132,6 +142,7 @@ class Dashboard:
             )
         with self.panel.tabs.add_tab("Auto-tune"):
             self.tune = TunePanel(gui, lambda: self.state.config, self._apply_config)
+        self.panel.add_checked(self.speed, self.tune.runs, self.tune.trials)  # typed like the settings
         with self.panel.tabs.add_tab("File"):
             self.export = gui.add_button("Export YAML", icon=viser.Icon.DOWNLOAD)
             self.upload = gui.add_upload_button("Load YAML", icon=viser.Icon.UPLOAD, mime_type="*/*")
@@ -256,9 +267,22 @@ class Dashboard:
             with self.state.lock:
                 self._after(self.state.propose({key: DEFAULTS[key]}, f"reset `{key}` to its default"), [key])
 
-    def _apply_config(self, config: Config, what: str) -> None:
+    def _apply_config(self, config: Config, what: str, provenance: dict | None = None) -> None:
+        """Apply a whole config (a load, a reset, tuned weights with their `provenance`), undoably."""
         with self.state.lock:
-            self._after(self.state.replace(config, f"**{what}**"), list(self.controls))
+            outcome = self.state.replace(config, f"**{what}**")
+            if outcome.verdict is Verdict.ACCEPTED:
+                weights = {k: config[k] for k in provenance["free"]} if provenance is not None else {}
+                self._tuned = Tuned(weights, provenance) if provenance is not None else None
+            self._after(outcome, list(self.controls))
+
+    def tuned_provenance(self) -> dict | None:
+        """The applied tuning's provenance while the weights on screen are its weights, else None."""
+        with self.state.lock:
+            tuned, config = self._tuned, self.state.config
+        if tuned is None or any(config[k] != v for k, v in tuned.weights.items()):
+            return None
+        return tuned.provenance
 
     def _on_history(self, action: str) -> None:
         with self.state.lock:
@@ -460,7 +484,7 @@ class Dashboard:
     def export_text(self) -> str:
         """The YAML export: the current config, with results when they belong to it."""
         with self.state.lock:
-            return dump_yaml(self.state.config, self.state.shown_results())
+            return dump_yaml(self.state.config, self.state.shown_results(), self.tuned_provenance())
 
     def _send(self, event: viser.GuiEvent, name: str, payload: bytes) -> None:
         target = event.client if event.client is not None else self.server
@@ -500,7 +524,7 @@ class Dashboard:
             return
         try:
             with self.state.lock:
-                backup = save_yaml(path, self.state.config, self.state.shown_results())
+                backup = save_yaml(path, self.state.config, self.state.shown_results(), self.tuned_provenance())
         except OSError as exc:
             self.state.note(f"⚠ Not applied. save to {path} failed: {exc.strerror or exc}; nothing was written")
         else:

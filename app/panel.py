@@ -24,7 +24,7 @@ from typing import Any
 
 import viser
 
-from .config import Config
+from .config import Config, coerce
 from .params import PARAMS, Param
 
 LOG_STEP = 0.01  # log10 units per log-slider step
@@ -162,7 +162,7 @@ class Control:
             self.main = gui.add_checkbox(label, bool(value), hint=hint)
         elif p.kind == "choice":
             self.main = gui.add_dropdown(label, p.choices, initial_value=value, hint=hint)
-        elif p.kind == "text" or p.log:
+        elif p.kind == "text" or p.log or p.box:
             self.main = gui.add_text(label, format_value(p, value), hint=hint)
             if p.log:
                 lo, hi = log_bounds(p)
@@ -218,7 +218,7 @@ class Control:
         self._quiet.on = True
         try:
             p = self.param
-            if p.kind in ("text",) or p.log:
+            if p.kind == "text" or p.log or p.box:
                 shown: Any = format_value(p, value)
             elif p.kind == "int":
                 shown = int(value if value is not None else p.min)
@@ -255,6 +255,75 @@ class Control:
             self.message.visible = False
 
 
+class CheckedSlider:
+    """A slider outside the config (the Auto-tune budget, the playback speed) that refuses a value
+    out of `param`'s range the way a setting does: the reason under it, naming the field and its
+    range, and the last good value kept (viser's box alone clamps silently on blur, or takes a value
+    past its slider's end). Its box commits through the panel's page script once registered with
+    `Panel.add_checked`; `value` is the last good value."""
+
+    def __init__(self, gui: viser.GuiApi, param: Param, label: str, hint: str = ""):
+        self.param, self.label = param, label
+        self._lock = threading.RLock()
+        self._quiet = threading.local()
+        self._good = coerce(param, param.default)
+        self.revert: Callable[[str], None] | None = None  # show a text in the box (set by the panel)
+        allowed = f"Allowed: {param.range_text()}"
+        self.main = gui.add_slider(
+            label, param.min, param.max, param.step, self._good, hint=f"{hint}. {allowed}" if hint else allowed
+        )
+        self.message = gui.add_markdown("", visible=False)
+        self.main.on_update(lambda _: self._changed())
+
+    @property
+    def uuid(self) -> str:
+        return self.main._impl.uuid
+
+    @property
+    def value(self) -> Any:
+        return self._good
+
+    @value.setter
+    def value(self, value: Any) -> None:
+        self._take(value, "live")
+
+    def _changed(self) -> None:
+        if not getattr(self._quiet, "on", False):
+            self._take(self.main.value, "live")
+
+    def commit(self, text: str, how: str = "enter") -> None:
+        """Typed `text` (see `Control.commit`)."""
+        if how == "leave":
+            if self.message.visible and self.revert is not None:
+                self.revert(format_value(self.param, self._good))
+            return
+        self._take(parse_text(self.param, text), how)
+
+    def _take(self, raw: Any, how: str) -> None:
+        with self._lock:
+            try:
+                value = coerce(self.param, raw)
+            except ValueError as exc:
+                self.message.content = f"<span style='color:#c92a2a'>⚠ not applied: `{self.label}`: {exc}</span>"
+                self.message.visible = True
+                if how == "live":  # a slider or a value from Python: back to the last good value at once
+                    self._show(self._good)
+                elif how == "blur" and self.revert is not None:
+                    self.revert(format_value(self.param, self._good))
+                return
+            self._good = value
+            self._show(value)
+            self.message.visible = False
+
+    def _show(self, value: Any) -> None:
+        self._quiet.on = True
+        try:
+            if self.main.value != value:
+                self.main.value = value
+        finally:
+            self._quiet.on = False
+
+
 # While a box has the focus no tooltip shows: a tooltip opens over the row above the hovered
 # control, which is where the box being edited is when the pointer rests below it.
 PAGE_CSS = "body:has(#root input:focus) .mantine-Tooltip-tooltip { display: none !important; }"
@@ -263,7 +332,11 @@ COMMIT_JS = r"""
 (function () {
   var PAGE_CSS = %(page_css)s;
   var IDS = %(ids)s, CHANNEL = %(channel)s, SLIDERS = %(sliders)s, CROWDED = %(crowded)s;
-  var css = SLIDERS.map(function (id) { return '[id="' + id + '"] ~ div { display: none !important; }'; })
+  // a log slider: no number box beside it (the box above is the weight) and no value label while
+  // dragged (it would show the exponent, 3.01, while the box reads 1023)
+  var css = SLIDERS.map(function (id) {
+    return '[id="' + id + '"] ~ div, [id="' + id + '"] .mantine-Slider-label { display: none !important; }';
+  })
     .concat(CROWDED.map(function (id) { return '[id="' + id + '"] { margin-bottom: 0.9rem; }'; }))
     .concat([PAGE_CSS]).join('\n');
   var style = document.getElementById('tt-style') || document.head.appendChild(document.createElement('style'));
@@ -397,7 +470,13 @@ class Panel:
             self._commits.submit(self._on_commit, event.target.value)
 
         self.channel.on_update(read_commit)
-        self._by_uuid = {c.uuid: c for c in self.controls.values() if c.typed}
+        # the boxes the page script commits: the settings' and the checked sliders' (`add_checked`)
+        self._by_uuid: dict[str, Control | CheckedSlider] = {c.uuid: c for c in self.controls.values() if c.typed}
+        self.script = gui.add_html(self._script())
+        self.reverts = gui.add_html("")  # server -> page: show the last good value in a left box
+        self._revert_n = 0
+
+    def _script(self) -> str:
         ids = json.dumps(sorted(self._by_uuid))
         sliders = json.dumps(sorted(c.log_slider._impl.uuid for c in self.controls.values() if c.log_slider))
         crowded = json.dumps(sorted(c.log_slider._impl.uuid for c in self.crowded()))
@@ -405,9 +484,14 @@ class Panel:
             "ids": ids, "channel": json.dumps(self.channel._impl.uuid), "sliders": sliders, "crowded": crowded,
             "page_css": json.dumps(PAGE_CSS),
         }
-        self.script = gui.add_html(script_html(js))
-        self.reverts = gui.add_html("")  # server -> page: show the last good value in a left box
-        self._revert_n = 0
+        return script_html(js)
+
+    def add_checked(self, *sliders: CheckedSlider) -> None:
+        """Commit the boxes of `sliders` (built anywhere on this GUI) through the page script too."""
+        for slider in sliders:
+            self._by_uuid[slider.uuid] = slider
+            slider.revert = lambda text, uuid=slider.uuid: self._revert_box(uuid, text)
+        self.script.content = self._script()
 
     def crowded(self) -> list[Control]:
         """The settings whose log slider is followed, in its folder, by a slider row (`max iterations`
@@ -459,7 +543,10 @@ class Panel:
 
     def revert(self, key: str, text: str) -> None:
         """Show `text` in the box of `key` in every page where it does not have the focus."""
+        self._revert_box(self.controls[key].uuid, text)
+
+    def _revert_box(self, uuid: str, text: str) -> None:
         self._revert_n += 1
-        uuid = json.dumps(self.controls[key].uuid)
+        uuid = json.dumps(uuid)
         call = f"window.__ttCommit && window.__ttCommit.revert({uuid}, {json.dumps(text)})"
         self.reverts.content = script_html(call).replace("<img ", f'<img data-n="{self._revert_n}" ', 1)

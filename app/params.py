@@ -25,7 +25,8 @@ MAX_INLINE_POINTS = 20_000  # path.points rows
 @dataclass(frozen=True)
 class Param:
     """One setting. `kind` is float, int, bool, choice, text or points (a list of `[x, y]`
-    pairs, `min`..`max` of them); `log` asks for a log-scale slider; `nullable` admits null;
+    pairs, `min`..`max` of them); `log` asks for a log-scale slider; `box` for a number box
+    without a slider (a range too wide to drag, e.g. a seed); `nullable` admits null;
     `group` is the dashboard folder."""
 
     key: str
@@ -40,6 +41,7 @@ class Param:
     unit: str = ""
     choices: tuple[str, ...] = ()
     nullable: bool = False
+    box: bool = False
 
     @property
     def label(self) -> str:
@@ -380,7 +382,10 @@ def _build_table() -> list[Param]:
         Param("plant.limits.enabled", "bool", False, "Plant", "saturate the applied controls"),
         Param("plant.limits.v_max", "float", 2.0, "Plant", "|v| limit", 0.05, 20.0, 0.05, unit="m/s"),
         Param("plant.limits.omega_max", "float", 2.0, "Plant", "|omega| limit", 0.05, 20.0, 0.05, unit="rad/s"),
-        Param("plant.seed", "int", 0, "Plant", "seed of the noise (Monte Carlo run i uses seed + i)", 0, 2**31 - 1, 1),
+        Param(
+            "plant.seed", "int", 0, "Plant", "seed of the noise (Monte Carlo run i uses seed + i)", 0, 2**31 - 1, 1,
+            box=True,
+        ),
         Param(
             "mpc.enabled", "bool", False, "MPC", "also run receding-horizon iLQR, re-solved every period on the plant"
         ),

@@ -26,6 +26,7 @@ evaluated. The best trial and the starting point are then measured again on K he
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import threading
 import time
@@ -412,6 +413,14 @@ Progress = Callable[[int, int, "Trial | None", "list[Trial]"], object]
 """`progress(done, trials, best_so_far, trials_so_far)`, called after every told trial."""
 
 
+NEEDS_EXTRA = "needs the optional extra: pip install -e '.[tune]' (package optuna)"
+
+
+def tuning_missing() -> str | None:
+    """Why tuning cannot run in this install (the `tune` extra is missing), or None."""
+    return None if importlib.util.find_spec("optuna") is not None else NEEDS_EXTRA
+
+
 def run_tuning(
     config: Config,
     spec: TuneSpec,
@@ -427,7 +436,7 @@ def run_tuning(
     try:
         import optuna
     except ImportError:
-        raise ConfigError([("tune", "needs the optional extra: pip install -e '.[tune]' (package optuna)")]) from None
+        raise ConfigError([("tune", NEEDS_EXTRA)]) from None
     started = time.perf_counter()
     metrics = metric_names(config, base_dir)
     check_spec(spec, metrics)
@@ -545,9 +554,11 @@ def tuned_config(result: TuneResult, trial: Trial | None = None) -> Config:
     return result.config if trial is None else result.config.replace(trial.params)
 
 
-def provenance(result: TuneResult) -> dict[str, Any]:
-    """What the tuning was: objective, constraints, seeds, trials, values train and held-out."""
-    spec, best = result.spec, (result.best[0] if result.best else None)
+def provenance(result: TuneResult, trial: Trial | None = None) -> dict[str, Any]:
+    """What the tuning was: objective, constraints, seeds, trials, values train and held-out of
+    `trial` (default: the best; the dashboard may apply another trial of a Pareto front)."""
+    spec, best = result.spec, trial or (result.best[0] if result.best else None)
+    held = "tuned" if best is None else heldout_name(result, best)
     start_trial = next((t for t in result.trials if t.number == 0), None)
     return {
         "tool": "tracktune tune",
@@ -566,11 +577,16 @@ def provenance(result: TuneResult) -> dict[str, Any]:
         "best_trial": None if best is None else best.number,
         "value": {
             "train": None if best is None else dict(zip(spec.objectives, best.values, strict=True)),
-            "heldout": _objective_values(result, "tuned"),
+            "heldout": _objective_values(result, held),
             "start_train": None if start_trial is None or start_trial.error else start_trial.objective_stats(spec),
             "start_heldout": _objective_values(result, "start"),
         },
     }
+
+
+def heldout_name(result: TuneResult, trial: Trial) -> str:
+    """The key of `trial`'s held-out values in `result.heldout`: "tuned" for the one best trial."""
+    return "tuned" if result.best == [trial] else f"trial {trial.number}"
 
 
 def _objective_values(result: TuneResult, name: str) -> dict[str, float] | None:

@@ -31,7 +31,8 @@ import viser
 
 from .config import Config, ConfigError
 from .controllers import BY_KEY
-from .panel import script_html
+from .panel import CheckedSlider, script_html
+from .params import Param
 from .results import metric
 from .tune import (
     STATS,
@@ -40,14 +41,20 @@ from .tune import (
     TuneResult,
     TuneSpec,
     default_sampler,
+    heldout_name,
     metric_names,
+    provenance,
     run_tuning,
     tuned_config,
+    tuning_missing,
 )
 
 log = logging.getLogger(__name__)
 NONE = "(none)"
 PICK_RADIUS_PX = 12
+# the budget's ranges (the boxes refuse a value outside them, like a setting's)
+RUNS = Param("seeds K", "int", 6, "Auto-tune", "closed loops per trial; K more seeds are held out", 2, 50, 1)
+TRIALS = Param("trials", "int", 24, "Auto-tune", "weights tried", 4, 400, 1)
 CHART_PADDING = (14, 24, 0, 0)  # [top, right, bottom, left] px: room for the top tick label (viser's default top is 0)
 
 PICK_JS = """
@@ -79,15 +86,19 @@ PICK_JS = """
 
 class TunePanel:
     """The Auto-tune controls, built inside the caller's GUI container. `config()` gives the
-    dashboard's current config; `apply(config, what)` applies a tuned one (undoable)."""
+    dashboard's current config; `apply(config, what, provenance)` applies a tuned one (undoable)
+    with what the tuning was (`app.tune.provenance`). `missing()` says why tuning cannot run in
+    this install (then Run is disabled and the tab says so up front), or None."""
 
     def __init__(
         self,
         gui: viser.GuiApi,
         config: Callable[[], Config],
-        apply: Callable[[Config, str], None],
+        apply: Callable[[Config, str, dict], None],
+        missing: Callable[[], str | None] = tuning_missing,
     ):
         self._config, self._apply = config, apply
+        self.missing = missing()
         self._lock = threading.Lock()
         self._cancel = threading.Event()
         self._thread: threading.Thread | None = None
@@ -107,15 +118,16 @@ class TunePanel:
         )
         self.constraint = gui.add_dropdown("constraint on", (NONE, *metrics), initial_value=NONE)
         self.bound = gui.add_number("constraint: at most", 1.0, hint="the constrained metric's statistic <= this")
-        self.runs = gui.add_slider("seeds K", 2, 50, 1, 6)
-        self.trials = gui.add_slider("trials", 4, 400, 1, 24)
-        self.run = gui.add_button("Run auto-tune", icon=viser.Icon.PLAYER_PLAY)
+        self.runs = CheckedSlider(gui, RUNS, RUNS.key, RUNS.help)
+        self.trials = CheckedSlider(gui, TRIALS, TRIALS.key, TRIALS.help)
+        self.run = gui.add_button("Run auto-tune", icon=viser.Icon.PLAYER_PLAY, disabled=self.missing is not None)
         self.cancel = gui.add_button("Cancel auto-tune", icon=viser.Icon.X, visible=False)
         self.progress = gui.add_progress_bar(0.0, visible=False)
-        self.status = gui.add_markdown("")
+        self.status = gui.add_markdown("" if self.missing is None else f"⚠ Auto-tune {self.missing}")
+        # the charts show from the first trial on (before it there is nothing to draw, not a line at 0)
         self.chart = _trials_chart(gui, "objective per trial", ("trial", "objective"), "best so far")
         self.front_chart = _trials_chart(
-            gui, "trials and Pareto front", ("1st objective", "2nd objective"), "Pareto front", visible=False
+            gui, "trials and Pareto front", ("1st objective", "2nd objective"), "Pareto front"
         )
         # the trials plotted at each index of each chart's data (what a click on a point means)
         self._plotted: dict[str, tuple[list, tuple[np.ndarray, ...]]] = {}
@@ -156,7 +168,7 @@ class TunePanel:
     def start(self) -> None:
         """Start a tuning of the current config in the background (one at a time)."""
         with self._lock:
-            if self._thread is not None and self._thread.is_alive():
+            if self.missing is not None or (self._thread is not None and self._thread.is_alive()):
                 return
             config, spec = self._config(), self.spec()
             self._cancel = threading.Event()
@@ -164,7 +176,7 @@ class TunePanel:
             self.apply.disabled = True
             self.run.disabled, self.cancel.visible, self.progress.visible = True, True, True
             self.progress.value = 0.0
-            self.chart.visible, self.front_chart.visible = len(spec.objectives) == 1, len(spec.objectives) == 2
+            self.chart.visible = self.front_chart.visible = False  # until this run's first trial
             if len(spec.objectives) == 2:  # the axes name the two metrics (their keys: the titles do not fit)
                 first, second = spec.objectives
                 self.front_chart.axes = ({"label": first}, {"label": second, "size": 60})
@@ -184,9 +196,6 @@ class TunePanel:
             result = run_tuning(config, spec, None, self._on_progress, cancel)
         except ConfigError as exc:
             self._finish(None, "⚠ Not run: " + "; ".join(f"`{k}`: {m}" for k, m in exc.errors))
-            return
-        except ModuleNotFoundError as exc:
-            self._finish(None, f"⚠ Not run: auto-tune needs the `tune` extra (`pip install -e '.[tune]'`): {exc}")
             return
         except Exception as exc:  # never take the dashboard down
             log.exception("auto-tune failed")
@@ -216,6 +225,7 @@ class TunePanel:
             data = (np.array([t.values[0] for t in shown], dtype=float), second, front_line(second))
         self._plotted[chart._impl.uuid] = (shown, data)
         chart.data = data
+        chart.visible = True
 
     def on_chart_click(self, payload: str) -> None:
         """A click on a chart's point, from the page script: `{"chart": uuid, "index": i, "x": .., "y": ..}`.
@@ -294,11 +304,12 @@ class TunePanel:
         trial, result = self._picked(), self.result
         if trial is None or result is None:
             return
-        self._apply(tuned_config(result, trial), f"auto-tune: applied trial {trial.number}")
+        self._apply(tuned_config(result, trial), f"auto-tune: applied trial {trial.number}", provenance(result, trial))
 
 
-def _trials_chart(gui: viser.GuiApi, title: str, axes: tuple[str, str], line: str, visible: bool = True):
-    """A chart of trials as points (series 1, what a click picks) and a line (series 2)."""
+def _trials_chart(gui: viser.GuiApi, title: str, axes: tuple[str, str], line: str):
+    """A chart of trials as points (series 1, what a click picks) and a line (series 2), hidden
+    until it has a trial to show."""
     return gui.add_uplot(  # finite placeholder data: uPlot draws nothing for a NaN scale
         (np.array([0.0, 1.0]), np.zeros(2), np.zeros(2)),
         (
@@ -312,7 +323,7 @@ def _trials_chart(gui: viser.GuiApi, title: str, axes: tuple[str, str], line: st
         aspect=1.4,
         padding=CHART_PADDING,
         legend={"live": False},  # the series' names only: no "x: --" entry (a click previews a trial)
-        visible=visible,
+        visible=False,
     )
 
 
@@ -336,7 +347,7 @@ def preview_markdown(result: TuneResult, trial: Trial) -> str:
     spec = result.spec
     front = len(result.best) > 1 and trial in result.best
     where = "the best" if result.best == [trial] else "on the Pareto front" if front else "not the best"
-    held = result.heldout.get("tuned" if result.best == [trial] else f"trial {trial.number}", {})
+    held = result.heldout.get(heldout_name(result, trial), {})
     lines = [
         f"**Preview: trial {trial.number}** ({where}; *Apply tuned weights* applies it)",
         "",
@@ -358,7 +369,7 @@ def result_markdown(result: TuneResult) -> str:
     if start is not None:
         rows.append(("start (current weights)", start.objective_stats(spec), result.heldout.get("start", {})))
     for t in result.best:
-        held = result.heldout.get("tuned" if len(result.best) == 1 else f"trial {t.number}", {})
+        held = result.heldout.get(heldout_name(result, t), {})
         rows.append((f"trial {t.number}", t.objective_stats(spec), held))
     header = ["weights"] + [f"{metric(o).title} {spec.stat}: train / held-out" for o in spec.objectives]
     lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * len(spec.objectives)]
