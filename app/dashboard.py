@@ -271,7 +271,7 @@ class Dashboard:
         """Apply a whole config (a load, a reset, tuned weights with their `provenance`), undoably."""
         with self.state.lock:
             outcome = self.state.replace(config, f"**{what}**")
-            if outcome.verdict is Verdict.ACCEPTED:
+            if outcome.verdict is not Verdict.REFUSED:  # unchanged too: the best may be the weights on screen
                 weights = {k: config[k] for k in provenance["free"]} if provenance is not None else {}
                 self._tuned = Tuned(weights, provenance) if provenance is not None else None
             self._after(outcome, list(self.controls))

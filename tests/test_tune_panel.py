@@ -220,3 +220,25 @@ def test_clicking_a_pareto_point_in_the_browser_previews_it_then_apply_and_undo(
         assert dash.wait_idle(120), "the applied trial's solve"
         page.get_by_role("button", name="Undo").click()
         wait_until(lambda: dash.config == before, timeout=60, message="undo of the applied trial")
+
+
+def test_applying_a_pareto_trial_exports_that_trials_provenance(noisy_dashboard):
+    """The export after Apply names the applied trial and its own train and held-out values (on a
+    front, not necessarily the first best); undoing the weights drops the provenance."""
+    import yaml
+
+    d = noisy_dashboard
+    result = two_objective_run(d)
+    trial = result.best[-1]
+    d.tune.select(trial.number)
+    d.tune.apply.value = True
+    assert d.wait_idle(120)
+    prov = yaml.safe_load(d.export_text())["provenance"]
+    objectives = result.spec.objectives
+    assert prov["best_trial"] == trial.number and prov["objective"] == list(objectives)
+    assert prov["value"]["train"] == dict(zip(objectives, trial.values, strict=True))
+    held = result.heldout["tuned" if len(result.best) == 1 else f"trial {trial.number}"]
+    assert prov["value"]["heldout"] == {o: held[o] for o in objectives}
+    if any(d.config[k] != v for k, v in result.config.items()):
+        d._on_history("Undo")
+        assert "provenance" not in yaml.safe_load(d.export_text())
