@@ -10,6 +10,8 @@ or shows why not under the control, leaving the typed text in the box until the 
 it (then the box shows the last good value again). Sliders still send while dragged and
 re-solve live. Without the script (e.g. values assigned from Python) `Control.commit` is the
 same path. The same script keeps arrow keys on a focused slider from moving the camera.
+Sliders outside the config (`CheckedSlider`: the Auto-tune budget, the playback speed) commit
+and refuse the same way once registered with `Panel.add_checked`.
 """
 
 from __future__ import annotations

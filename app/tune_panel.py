@@ -3,8 +3,9 @@
 Choose the objective (one metric, or two for a Pareto front), its statistic over the K seeds,
 the controller, an optional constraint and the budget; Run shows progress and the objective per
 trial with the best so far (two objectives: every trial in the objectives' plane with the
-Pareto front), Cancel keeps the best found; the table gives the training and held-out values of
-the starting and the tuned weights. Clicking a point of either chart previews that trial (its
+Pareto front; no chart before the first trial), Cancel keeps the best found; without the
+`tune` extra Run is disabled and the tab says how to install it; the table gives the training
+and held-out values of the starting and the tuned weights. Clicking a point of either chart previews that trial (its
 objectives and weights; the dropdown picks among the best ones too); Apply puts the previewed
 trial's weights on the sliders as one undoable change.
 
@@ -304,7 +305,8 @@ class TunePanel:
         trial, result = self._picked(), self.result
         if trial is None or result is None:
             return
-        self._apply(tuned_config(result, trial), f"auto-tune: applied trial {trial.number}", provenance(result, trial))
+        what = {**provenance(result, trial), "tool": "tracktune dashboard (Auto-tune)"}
+        self._apply(tuned_config(result, trial), f"auto-tune: applied trial {trial.number}", what)
 
 
 def _trials_chart(gui: viser.GuiApi, title: str, axes: tuple[str, str], line: str):

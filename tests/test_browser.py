@@ -79,6 +79,12 @@ def open_tab(page, control):
 def type_into(page, control, text, how="type"):
     open_tab(page, control)
     box = number_box(page, control)
+    enter(page, box, text, how)
+    return box
+
+
+def enter(page, box, text: str, how: str = "type") -> None:
+    """Type (90 ms between keys, as a person does) or fill `text` into `box` and press Enter."""
     box.click()
     if how == "fill":
         box.fill(text)
@@ -86,7 +92,6 @@ def type_into(page, control, text, how="type"):
         page.keyboard.press("Control+A")
         page.keyboard.type(text, delay=90)
     page.keyboard.press("Enter")
-    return box
 
 
 def close_toasts(page):

@@ -11,18 +11,7 @@ import yaml
 from app.config import parse_yaml
 
 from conftest import wait_until
-from test_browser import ARTIFACTS, browser_page, export, number_box, type_into  # noqa: F401  (the fixture)
-
-
-def enter(page, box, text: str, how: str) -> None:
-    """Type (90 ms between keys) or fill `text` into `box` and press Enter."""
-    box.click()
-    if how == "fill":
-        box.fill(text)
-    else:
-        page.keyboard.press("Control+A")
-        page.keyboard.type(text, delay=90)
-    page.keyboard.press("Enter")
+from test_browser import ARTIFACTS, browser_page, enter, export, number_box, type_into  # noqa: F401  (the fixture)
 
 
 @pytest.mark.parametrize(

@@ -236,6 +236,7 @@ def test_applying_a_pareto_trial_exports_that_trials_provenance(noisy_dashboard)
     prov = yaml.safe_load(d.export_text())["provenance"]
     objectives = result.spec.objectives
     assert prov["best_trial"] == trial.number and prov["objective"] == list(objectives)
+    assert prov["tool"] == "tracktune dashboard (Auto-tune)"
     assert prov["value"]["train"] == dict(zip(objectives, trial.values, strict=True))
     held = result.heldout["tuned" if len(result.best) == 1 else f"trial {trial.number}"]
     assert prov["value"]["heldout"] == {o: held[o] for o in objectives}
