@@ -42,7 +42,7 @@ import numpy as np
 from solvers.montecarlo import run_block
 from solvers.problem import tracking_metrics
 
-from .config import Config, ConfigError, yaml_text
+from .config import Config, ConfigError, dump_yaml
 from .params import PARAMS
 
 STATS = ("mean", "p95", "worst")
@@ -598,9 +598,7 @@ def _objective_values(result: TuneResult, name: str) -> dict[str, float] | None:
 
 def tuned_yaml(result: TuneResult) -> str:
     """TUNED.yaml: the full config with the tuned values and a `provenance` section (ignored on load)."""
-    doc = tuned_config(result).nested()
-    doc["provenance"] = provenance(result)
-    return yaml_text(doc)
+    return dump_yaml(tuned_config(result), provenance=provenance(result))
 
 
 def result_json(result: TuneResult) -> dict[str, Any]:
