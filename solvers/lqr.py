@@ -42,17 +42,32 @@ def dare_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.
     return K
 
 
+DARE_RESIDUAL = 1e-12  # relative DARE residual below which a doubling solution is taken (else scipy's)
+
+
+def dare_residual(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """`(N,)`: the DARE residual `A'SA - S - A'SB (R + B'SB)^-1 B'SA + Q` of each knot, max-norm,
+    relative to `max|S|`. `A: (N, n, n)`, `B: (N, n, m)`, `S: (N, n, n)`."""
+    At, BtS = A.transpose(0, 2, 1), B.transpose(0, 2, 1) @ S
+    with np.errstate(all="ignore"):
+        gain = np.linalg.solve(R + BtS @ B, BtS @ A)
+        residual = At @ S @ A - S - At @ S @ B @ gain + Q
+        return np.abs(residual).max(axis=(1, 2)) / np.abs(S).max(axis=(1, 2))
+
+
 def dare_batch(
-    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, max_iterations: int = 15, tolerance: float = 1e-8
+    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, max_iterations: int = 40, tolerance: float = 1e-8
 ) -> tuple[np.ndarray, np.ndarray]:
     """Stabilizing DARE solutions `S: (N, n, n)` of `(A[k], B[k], Q, R)` for all k at once, by
     the structured doubling algorithm vectorized over k, and the mask `(N,)` of knots where it
     converged.
 
-    SDA converges quadratically to the stabilizing solution when one exists (the error squares
-    each step), so a relative step below `tolerance` leaves an error near its square. Knots
-    not converged within `max_iterations` (a closed-loop mode at or near the unit circle) are
-    left to `dare_gain`.
+    SDA converges quadratically to the stabilizing solution when one exists, once the powers of
+    the closed loop's slowest mode have become small: a mode near the unit circle (a barely
+    weighted state, Q.y = 1e-8) takes ~20 steps to get there, and a small relative step is no
+    proof before it. So a knot counts as converged when its step is below `tolerance` and its
+    DARE residual below `DARE_RESIDUAL` (`dare_residual`); the others (within `max_iterations`
+    steps, or a mode on the unit circle) are left to `dare_gain`.
     """
     N, n, _ = A.shape
     G = B @ np.linalg.solve(R, B.transpose(0, 2, 1))  # B R^-1 B'
@@ -80,7 +95,9 @@ def dare_batch(
                 active, G, H, Ak, pending = active[pending], G[pending], H[pending], Ak[pending], pending[pending]
     converged = np.ones(N, dtype=bool)
     converged[active[pending]] = False
-    return 0.5 * (S + S.transpose(0, 2, 1)), converged
+    S = 0.5 * (S + S.transpose(0, 2, 1))
+    converged &= dare_residual(A, B, Q, R, S) <= DARE_RESIDUAL  # also False where not finite
+    return S, converged
 
 
 def dare_reduced(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -90,6 +90,26 @@ def test_per_waypoint_lqr_matches_scipy_dare_and_reference_cost(reference):
     assert_closed_loop_consistent(problem, result)
 
 
+@pytest.mark.parametrize("model", ["unicycle3", "diffdrive7"])
+def test_a_barely_weighted_state_gives_scipys_gains_at_every_knot(model):
+    """Q.y = 1e-8: a closed-loop mode near the unit circle, where the batched doubling takes ~20
+    steps before its steps shrink quadratically; a knot is taken from it only with a small DARE
+    residual (else scipy's DARE), so every gain is scipy's."""
+    from app.config import Config
+    from app.session import build_scenario
+    from solvers.lqr import DARE_RESIDUAL, dare_batch, dare_residual
+
+    problem = build_scenario(Config({"model": model, "cost.Q.y": 1e-8})).problem
+    A, B = linearize(problem, problem.r, problem.ur)
+    S, converged = dare_batch(A, B, problem.Q, problem.R)
+    assert converged.any() and np.all(dare_residual(A, B, problem.Q, problem.R, S)[converged] <= DARE_RESIDUAL)
+    gains = per_waypoint_lqr(problem).gains
+    for k in range(problem.N - 1):
+        P = scipy.linalg.solve_discrete_are(A[k], B[k], problem.Q, problem.R)
+        K = np.linalg.solve(problem.R + B[k].T @ P @ B[k], B[k].T @ P @ A[k])
+        np.testing.assert_allclose(gains[k], -K, rtol=1e-9, atol=1e-10 * np.abs(K).max())
+
+
 def test_tvlqr_gains_solve_the_finite_horizon_riccati_recursion(reference):
     problem, _ = reference
     result = tvlqr(problem)
