@@ -192,7 +192,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from solvers.montecarlo import monte_carlo, summarize
 
     from .executors import check_jobs, open_pool
-    from .metrics import BETTER_THRESHOLD, better, fmt, metric
+    from .metrics import BETTER_THRESHOLD, better, every_run_ran_away, fmt, metric
     from .report import LABELS
     from .session import NOISE_FREE, build_scenario, closed_loop_laws, plant_spec, solve
 
@@ -235,7 +235,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     print(f"better: lowest by more than {100 * BETTER_THRESHOLD:g}% of every other value (≈: all within it)")
     names = list(summary)
     header = ["metric", "stat", *(LABELS[n] for n in names), "better"]
-    ran_away = {n for n in names if summary[n].get("ran_away", {}).get("mean", 0.0) == 1.0}  # every run
+    ran_away = every_run_ran_away(summary)
     rows = []
     for key in summary[names[0]]:
         m = metric(key)

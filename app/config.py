@@ -298,7 +298,8 @@ def dump_yaml(
         doc["results"] = dict(results)
     if provenance is not None:
         doc["provenance"] = dict(provenance)
-    return yaml_text(doc)
+    # block style, each list of numbers on one line (a track of 4,000 points is 4,000 lines, not 16,000)
+    return yaml.dump(doc, Dumper=_Dumper, sort_keys=False, default_flow_style=False)
 
 
 class _Dumper(yaml.SafeDumper):
@@ -312,11 +313,6 @@ def _represent_list(dumper: yaml.SafeDumper, data: list) -> yaml.Node:
 
 _Dumper.add_representer(list, _represent_list)
 
-
-def yaml_text(doc: Mapping[str, Any]) -> str:
-    """A config document as YAML, in the order given: sections in block style, each list of
-    numbers on one line (a track of 4,000 points is 4,000 lines, not 16,000)."""
-    return yaml.dump(dict(doc), Dumper=_Dumper, sort_keys=False, default_flow_style=False)
 
 
 def _existing_mode(path: Path) -> int:

@@ -74,6 +74,12 @@ def fmt(m: Metric, value: float, spec: str | None = None) -> str:
     return format(shown, ".4g") if spec.endswith("f") and abs(shown) >= LARGE else format(shown, spec)
 
 
+def every_run_ran_away(summary: dict[str, dict[str, dict[str, float]]]) -> set[str]:
+    """The controllers of a Monte Carlo `summary` (`solvers.montecarlo.summarize` per controller)
+    whose every run ran away from the path (the mean of `ran_away` is 1): never "better"."""
+    return {name for name, stats in summary.items() if stats.get("ran_away", {}).get("mean", 0.0) == 1.0}
+
+
 def better(
     m: Metric, values: dict[str, float], threshold: float = BETTER_THRESHOLD, ran_away: Collection[str] = ()
 ) -> str:

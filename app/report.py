@@ -39,7 +39,7 @@ def comparison_rows(solution: Solution, threshold: float = BETTER_THRESHOLD) -> 
     order; `better` as in the dashboard (`app.metrics.better`): the controller(s) lowest by more
     than `threshold` of every other value, "≈" where none is, blank where not compared."""
     results = solution.results()
-    ran_away = {name for name, res in results.items() if "closed_loop" in res}
+    ran_away = solution.ran_away()
     rows = []
     for key in TABLE_KEYS:
         if all(key not in res for res in results.values()):
@@ -85,9 +85,9 @@ def format_table(solution: Solution) -> str:
         if i == 0:
             lines.append("  ".join("-" * w for w in widths))
     lines.append(f"better: lowest by more than {100 * BETTER_THRESHOLD:g}% of every other value (≈: all within it)")
-    for name, res in solution.results().items():
-        if "closed_loop" in res:
-            lines.append(f"{LABELS[name]}: closed loop diverged: {res['closed_loop_reason']}; never better")
+    for name in solution.ran_away():
+        reason = solution.controllers()[name].closed_loop_reason
+        lines.append(f"{LABELS[name]}: closed loop diverged: {reason}; never better")
     return "\n".join(lines)
 
 

@@ -14,10 +14,10 @@ from collections.abc import Collection
 
 import numpy as np
 
-from solvers import Status, TrackingProblem
+from solvers import TrackingProblem
 
 from .controllers import BY_KEY, CONTROLLERS, REFERENCE_COLOR
-from .metrics import BETTER_THRESHOLD, METRICS, NOT_SHOWN, Metric, better, fmt, metric
+from .metrics import BETTER_THRESHOLD, METRICS, NOT_SHOWN, Metric, better, every_run_ran_away, fmt, metric
 from .scene import BASELINE_COLOR, BUNDLE_LIGHTEN, hex_color, lighten, line_px
 from .session import Solution
 
@@ -159,7 +159,7 @@ def results_markdown(solution: Solution, baseline: Solution | None, threshold: f
         if other_weights and key.startswith("cost"):
             pin = None
         rows.append((m.title, m, per, pin))
-    ran_away = [k for k, r in solution.controllers().items() if r is not None and r.closed_loop != Status.OK]
+    ran_away = solution.ran_away()
     lines = _table(rows, controllers, pins is not None, threshold, ran_away=ran_away)
     if other_weights:
         lines += ["", "<small>vs pin: the J rows are not compared: the pin was solved with other weights Q, R, Qf "
@@ -210,8 +210,9 @@ def monte_carlo_markdown(
                 pin = {c: baseline_summary[c][key][stat] for c in baseline_summary if key in baseline_summary[c]}
             rows.append(((m.title if i == 0 else "", stat), m, per, pin))
     head = f"**Monte Carlo**: {runs} runs on the noisy plant, seeds {seeds[0]}..{seeds[1]}"
-    every_run = [c for c in controllers if summary[c].get("ran_away", {}).get("mean", 0.0) == 1.0]
-    lines = _table(rows, controllers, baseline_summary is not None, threshold, ("metric", "stat"), every_run)
+    lines = _table(
+        rows, controllers, baseline_summary is not None, threshold, ("metric", "stat"), every_run_ran_away(summary)
+    )
     return "\n".join([head, "", *lines, "", _caption(threshold)])
 
 

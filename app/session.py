@@ -284,6 +284,10 @@ class Solution:
         """The controllers that ran, in `app.controllers.CONTROLLERS` order (lqr may be None)."""
         return {"lqr": self.lqr, "ilqr": self.ilqr, **({"mpc": self.mpc} if self.mpc else {})}
 
+    def ran_away(self) -> list[str]:
+        """The controllers whose closed loop ran away from the path (`ControllerResult.closed_loop`)."""
+        return [name for name, r in self.controllers().items() if r is not None and r.closed_loop != Status.OK]
+
     def results(self) -> dict:
         """Per-controller summary for the YAML `results` section and the tables."""
         out = {}

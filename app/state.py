@@ -17,8 +17,6 @@ from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
 
-from solvers import Status
-
 from .config import Config, ConfigError
 from .controllers import BY_KEY
 from .session import Solution
@@ -314,7 +312,7 @@ def solved_line(s: Solution) -> str:
     """"Solved in … ms (per controller …)": the same solve times as the results table."""
     parts = [f"{BY_KEY[name].label} {1e3 * r.solve_time_s:.1f} ms" for name, r in s.controllers().items() if r]
     lqr = f"  \n⚠ LQR: {s.lqr_error}" if s.lqr_error else ""
-    away = [BY_KEY[name].label for name, r in s.controllers().items() if r and r.closed_loop != Status.OK]
+    away = [BY_KEY[name].label for name in s.ran_away()]
     if away:
         lqr += f"  \n⚠ the closed loop of {', '.join(away)} ran away from the path (see Results)"
     return f"**Solved** in {1e3 * s.solve_time_s:.1f} ms ({', '.join(parts)}, {s.ilqr.iterations} iLQR iterations){lqr}"
