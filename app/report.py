@@ -119,6 +119,11 @@ def _controller_json(result: ControllerResult, with_iterations: bool) -> dict[st
             "cost_history": [float(c) for c in result.cost_history],
             "solve_time_s": float(result.solve_time_s),
         }
+    if result.stats.ilqr is not None:  # every run, the transient window's first (`knots` below N)
+        doc["starts"] = [
+            {"start": s.start, "knots": s.knots, "cost": s.cost, "status": str(s.status), "iterations": s.iterations}
+            for s in result.stats.ilqr.starts
+        ]
     return doc
 
 

@@ -29,7 +29,7 @@ from .backends import Backend, BackendChoice, Expansion
 from .problem import GRADIENT_SLACK, Plant, Status, TrackingProblem
 from .results import AffineLaw, ControllerResult, ILQRStats, Signal, SolverStats
 from .sim import evaluate_controller, rollout
-from .starts import INITS, initial_guesses, solve_from_starts  # noqa: F401 (INITS: the choices, for app.params)
+from .starts import INITS, initial_guesses, solve_best, solve_from_starts  # noqa: F401 (INITS: for app.params)
 
 LINE_SEARCHES = ("backtracking", "best")
 
@@ -251,19 +251,21 @@ def ilqr(
     begin = time.perf_counter()
     limits = None if options.control_limits is None else np.asarray(options.control_limits, dtype=float)
     backend = options.backend.select(problem, limits)
-    if U_init is None:
-        starts = initial_guesses(problem, options.init, lqr, backend)
-    else:
+
+    def optimize(part: TrackingProblem, name: str, U: np.ndarray, opts: ILQROptions, record: Callback | None) -> _Run:
+        U = U if limits is None else np.clip(U, -limits, limits)  # start feasible
+        return _optimize(part, name, U, opts, backend, limits, record)
+
+    if U_init is not None:
         U = np.array(U_init, dtype=float)
         if U.shape != problem.ur.shape or not np.all(np.isfinite(U)):
             raise ValueError(f"U_init: expected finite values of shape {problem.ur.shape}, got {U.shape}")
-        starts = [("given", U)]
-
-    def optimize(name: str, U: np.ndarray, opts: ILQROptions, record: Callback | None) -> _Run:
-        U = U if limits is None else np.clip(U, -limits, limits)  # start feasible
-        return _optimize(problem, name, U, opts, backend, limits, record)
-
-    tried = solve_from_starts(problem, starts, options, optimize, callback)
+        tried = solve_from_starts(problem, [("given", U)], options, optimize, callback)
+    elif options.init == "best":
+        tried = solve_best(problem, options, optimize, callback, lqr, backend)
+    else:
+        starts = initial_guesses(problem, options.init, lqr, backend)
+        tried = solve_from_starts(problem, starts, options, optimize, callback)
     run = tried.kept
     status, reason = run.status, run.reason
     if tried.stopped:

@@ -131,6 +131,23 @@ def dare_reduced(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> 
     return S, converged
 
 
+def dare_value(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray | None:
+    """The stabilizing DARE solution `S: (n, n)` of one knot `(A: (n, n), B: (n, m), Q, R)` (the
+    infinite-horizon cost-to-go `x'Sx / 2` of the linear loop), by `dare_reduced` and else scipy's;
+    None where there is none."""
+    S, converged = dare_reduced(A[None], B[None], Q, R)
+    if converged[0]:
+        return S[0]
+    try:
+        dare_gain(A, B, Q, R)  # raises where there is no stabilizing solution
+        import scipy.linalg
+
+        S = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    return 0.5 * (S + S.T)
+
+
 def per_waypoint_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, dict[int, str]]:
     """`K: (N, m, n)` with `K[k]` the DARE gain of `(A[k], B[k], Q, R)` (as `dare_gain`), and the
     knots where that is undefined with the reason.

@@ -65,8 +65,9 @@ class AffineLaw:
 @dataclass(frozen=True)
 class StartOutcome:
     """How the optimization from one start ended: final `cost`, `status`, `iterations`, the size
-    of its first step (`first_step`: 1 the full step, 0 rejected or none) and its time
-    (`seconds`: s)."""
+    of its first step (`first_step`: 1 the full step, 0 rejected or none), its time (`seconds`: s)
+    and the knots it optimized (`knots`: the problem's N, or fewer for a run on the transient
+    window of `init: best`, whose `cost` is then the window's)."""
 
     start: str  # "nominal", "lqr", "nominal (careful)" or "given"
     cost: float
@@ -74,6 +75,7 @@ class StartOutcome:
     iterations: int
     first_step: float = 1.0
     seconds: float = 0.0
+    knots: int = 0
 
 
 @dataclass(frozen=True)

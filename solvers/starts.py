@@ -17,6 +17,17 @@ nominal controls with `mu` at `CAREFUL_MU` times R's largest eigenvalue (`carefu
 by the usual schedule after each accepted step, so the iterations end with Newton steps. On 54
 cases (the shapes, the bell at 100-2,000 waypoints, 32 large offsets) it never ended above the
 plain nominal start, and below it in 4, at about the same total time (`benchmarks/careful_start.py`).
+
+The transient window (`init: best` on a long horizon). The local optima differ only in how the
+robot recovers from its initial offset: on the bell at 1,000-2,000 waypoints the two optima of
+the LQR and the careful start differ on knots 1-32 and agree to round-off after. So `best`
+chooses the basin on the transient alone (`transient_window`): both starts are optimized on the
+first knots only, up to `WINDOW_MARGIN` times the knot where the LQR closed loop has left less
+than `WINDOW_SHARE` of its state cost, with the DARE cost-to-go of the reference at the window's
+end as the terminal weight (the value of the rest of the path to a linear controller). The run of
+lower window cost, continued to the end by the LQR closed loop from its last state, is the one
+start of the optimization on the whole horizon, which then needs 1-3 iterations. Where the window
+would cover more than half of the horizon, both starts run on the whole horizon as before.
 """
 
 from __future__ import annotations
@@ -29,15 +40,31 @@ from typing import Any, Protocol
 import numpy as np
 
 from .backends import Backend, BackendChoice
-from .lqr import LQRUndefinedError, per_waypoint_lqr, tvlqr
-from .problem import Status, TrackingProblem
+from .lqr import LQRUndefinedError, dare_value, per_waypoint_lqr, tvlqr
+from .problem import Status, TrackingProblem, linearize
 from .results import ControllerResult, StartOutcome
-from .sim import DEFAULT_CHOICE, rollout
+from .sim import DEFAULT_CHOICE, resolve, rollout
 
 INITS = ("best", "nominal", "lqr")
 CAREFUL_MU = 10.0  # the careful nominal start's initial Levenberg-Marquardt term, in units of R's largest eigenvalue
 SAME = 1e-6  # final costs within this (relative) of each other are one optimum; farther apart, different optima
 CAREFUL = "nominal (careful)"
+WINDOW_SHARE = 1e-2  # the transient ends where the LQR closed loop has left less than this share of its state cost
+WINDOW_MARGIN = 2.0  # the window is this many times that transient (the optimal one may be longer than LQR's)
+MIN_WINDOW = 20  # knots
+
+
+def lqr_start(
+    problem: TrackingProblem, lqr: ControllerResult | None = None, backend: Backend | BackendChoice = DEFAULT_CHOICE
+) -> ControllerResult:
+    """The LQR closed loop a start is taken from: `lqr` when given, else the per-waypoint LQR (TVLQR
+    where that is undefined) closed on `backend`."""
+    if lqr is not None:
+        return lqr
+    try:
+        return per_waypoint_lqr(problem, backend=backend)
+    except LQRUndefinedError:
+        return tvlqr(problem, backend=backend)
 
 
 def initial_guesses(
@@ -57,11 +84,7 @@ def initial_guesses(
     nominal = np.array(problem.ur)
     if init == "nominal":
         return [("nominal", nominal)]
-    if lqr is None:
-        try:
-            lqr = per_waypoint_lqr(problem, backend=backend)
-        except LQRUndefinedError:
-            lqr = tvlqr(problem, backend=backend)
+    lqr = lqr_start(problem, lqr, backend)
     from_lqr = ("lqr", np.array(lqr.controls))
     if init == "lqr":
         return [from_lqr]
@@ -82,6 +105,8 @@ def careful_mu(problem: TrackingProblem) -> float:
 class Run(Protocol):
     """What this module reads of one optimization (ilqr's record of a run)."""
 
+    X: np.ndarray
+    U: np.ndarray
     cost: float
     status: Status
     iterations: int
@@ -89,9 +114,9 @@ class Run(Protocol):
 
 @dataclass(frozen=True)
 class Starts:
-    """The runs from every start: `kept` (the run of lowest final cost, ilqr's record),
-    `outcomes` (every start in the order run) and `stopped` (the last run was cancelled: no
-    further start ran)."""
+    """The runs from every start: `kept` (the run of lowest final cost on the whole horizon,
+    ilqr's record), `outcomes` (every run in the order run, the window's first) and `stopped`
+    (the last run was cancelled: no further run started)."""
 
     kept: Any
     kept_start: str
@@ -99,8 +124,8 @@ class Starts:
     stopped: bool
 
 
-Optimize = Callable[[str, np.ndarray, Any, Callable | None], Run]
-"""`optimize(name, U: (N-1, m), options, callback) -> run`: one optimization from `U`."""
+Optimize = Callable[[TrackingProblem, str, np.ndarray, Any, Callable | None], Run]
+"""`optimize(problem, name, U: (N-1, m), options, callback) -> run`: one optimization of `problem` from `U`."""
 
 
 def keep(runs: list[tuple[str, Run]]) -> tuple[str, Run]:
@@ -110,6 +135,25 @@ def keep(runs: list[tuple[str, Run]]) -> tuple[str, Run]:
     lowest = min(run.cost for _, run in runs)
     tied = [(name, run) for name, run in runs if run.cost <= lowest + SAME * abs(lowest)]
     return next(((name, run) for name, run in tied if run.status.converged), tied[0])
+
+
+def run_once(
+    problem: TrackingProblem, name: str, U: np.ndarray, options: Any, optimize: Optimize, callback: Callable | None
+) -> tuple[Run, StartOutcome]:
+    """One optimization of `problem` from `U: (N-1, m)` with `options`, and its outcome."""
+    steps: list[float] = []
+
+    def record(info):
+        if not steps:
+            steps.append(info.step_size)
+        return None if callback is None else callback(info)
+
+    begin = time.perf_counter()
+    run = optimize(problem, name, U, options, record)
+    seconds = time.perf_counter() - begin
+    first = steps[0] if steps else 1.0  # converged before a step: nothing was cut
+    outcome = StartOutcome(name, float(run.cost), run.status, run.iterations, first, seconds, problem.N)
+    return run, outcome
 
 
 def solve_from_starts(
@@ -124,24 +168,76 @@ def solve_from_starts(
     (`keep`). A cancelled run (`Status.STOPPED`) ends the loop."""
     runs: list[tuple[str, Run]] = []
     outcomes: list[StartOutcome] = []
-    going = True
     for name, U in starts:
-        steps: list[float] = []
-
-        def record(info, steps=steps):
-            if not steps:
-                steps.append(info.step_size)
-            return None if callback is None else callback(info)
-
         opts = replace(options, mu_init=max(options.mu_init, careful_mu(problem))) if name == CAREFUL else options
-        begin = time.perf_counter()
-        result = optimize(name, U, opts, record)
-        seconds = time.perf_counter() - begin
-        runs.append((name, result))
-        first = steps[0] if steps else 1.0  # converged before a step: nothing was cut
-        outcomes.append(StartOutcome(name, float(result.cost), result.status, result.iterations, first, seconds))
-        going = result.status != Status.STOPPED
-        if not going:
+        run, outcome = run_once(problem, name, U, opts, optimize, callback)
+        runs.append((name, run))
+        outcomes.append(outcome)
+        if run.status == Status.STOPPED:
             break
     kept_start, kept = keep(runs)
-    return Starts(kept, kept_start, tuple(outcomes), not going)
+    return Starts(kept, kept_start, tuple(outcomes), runs[-1][1].status == Status.STOPPED)
+
+
+def transient_window(problem: TrackingProblem, lqr: ControllerResult) -> TrackingProblem | None:
+    """The first knots of `problem`, where the starts' optima differ (module docstring): up to
+    `WINDOW_MARGIN` times the knot where the LQR closed loop `lqr` has left less than `WINDOW_SHARE`
+    of its state cost (at least `MIN_WINDOW` knots), with the DARE cost-to-go at the reference's
+    last window knot as the terminal weight. None where that would cover more than half the horizon,
+    or the DARE is undefined there."""
+    dX = lqr.states - problem.r
+    remaining = np.cumsum(np.einsum("ki,ij,kj->k", dX, problem.Q, dX)[::-1])[::-1]
+    settled = remaining < WINDOW_SHARE * remaining[0]
+    if not (np.isfinite(remaining[0]) and remaining[0] > 0.0 and settled.any()):
+        return None
+    end = max(MIN_WINDOW, int(np.ceil(WINDOW_MARGIN * np.argmax(settled))))
+    if 2 * end > problem.N - 1:
+        return None
+    A, B = linearize(problem, problem.r[end : end + 1], problem.ur[end : end + 1])
+    terminal = dare_value(A[0], B[0], problem.Q, problem.R)
+    if terminal is None:
+        return None
+    m = problem.model
+    return TrackingProblem(m, problem.dt, problem.r[: end + 1], problem.ur[:end], problem.Q, problem.R, terminal,
+                           problem.x0)  # fmt: skip
+
+
+def continued(
+    problem: TrackingProblem, run: Run, lqr: ControllerResult, backend: Backend | BackendChoice
+) -> np.ndarray:
+    """The controls `(N-1, m)` of `run` (on the transient window, knots `0..end`) followed by those of
+    the LQR law of `lqr` closed from the run's last state to the end of `problem`."""
+    end = run.X.shape[0] - 1
+    law, x = lqr.law, run.X[-1]
+    tail = problem.window(end, problem.N - 1, x)
+    _, U = resolve(backend, tail).closed_loop(tail, x, law.plan_states[end:], law.plan_controls[end:], law.gains[end:])
+    return np.concatenate([run.U, U])
+
+
+def solve_best(
+    problem: TrackingProblem,
+    options: Any,
+    optimize: Optimize,
+    callback: Callable | None = None,
+    lqr: ControllerResult | None = None,
+    backend: Backend | BackendChoice = DEFAULT_CHOICE,
+) -> Starts:
+    """`init: best`: the LQR and the careful nominal start (`initial_guesses`), their basin chosen on
+    the transient window where there is one (`transient_window`; module docstring), else both run on
+    the whole horizon (`solve_from_starts`). `lqr` is the LQR closed loop to start from (computed
+    when None)."""
+    lqr = lqr_start(problem, lqr, backend)
+    starts = initial_guesses(problem, "best", lqr, backend)
+    window = transient_window(problem, lqr) if len(starts) > 1 else None
+    if window is None:
+        return solve_from_starts(problem, starts, options, optimize, callback)
+    end = window.N - 1
+    first = solve_from_starts(window, [(name, U[:end]) for name, U in starts], options, optimize, callback)
+    U = continued(problem, first.kept, lqr, backend)
+    if not np.all(np.isfinite(U)):  # the LQR tail ran away from the window's last state: no window
+        return solve_from_starts(problem, starts, options, optimize, callback)
+    if first.stopped:  # cancelled in the window: its best iterate, continued, is the answer (no further run)
+        run = optimize(problem, first.kept_start, U, replace(options, max_iterations=0), None)
+        return Starts(run, first.kept_start, first.outcomes, True)
+    run, outcome = run_once(problem, first.kept_start, U, options, optimize, callback)  # plain: no careful mu
+    return Starts(run, first.kept_start, first.outcomes + (outcome,), False)

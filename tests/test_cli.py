@@ -63,6 +63,7 @@ def test_solve_json_satisfies_its_contract(tmp_path):
     lqr, il = doc["controllers"]["lqr"], doc["controllers"]["ilqr"]
     np.testing.assert_array_equal(lqr["plan_states"], r)
     assert il["status"].startswith("converged_") and il["iterations"] == len(il["cost_history"]) - 1
+    assert il["starts"][-1]["knots"] == len(il["plan_states"]) and il["starts"][-1]["status"] == il["status"]
     assert il["cost"] <= lqr["cost"] and np.all(np.diff(il["cost_history"]) <= 0)
     assert il["solve_time_s"] > 0
 

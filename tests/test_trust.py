@@ -136,9 +136,9 @@ def test_every_backend_gives_the_same_answer_within_1_percent_of_lbfgs(model, dt
     assert len({r.stats.ilqr.init for r in results.values()}) == 1
     best_lbfgs = min(lbfgs(problem, U) for _, U in initial_guesses(problem, "best"))
     assert costs.max() <= 1.01 * best_lbfgs, (costs.max(), best_lbfgs)
-    # init best keeps the lowest final cost of its starts
+    # init best keeps the lowest final cost of its runs on the whole horizon
     starts = results["numpy"].stats.ilqr.starts
-    assert results["numpy"].cost == pytest.approx(min(s.cost for s in starts))
+    assert results["numpy"].cost == pytest.approx(min(s.cost for s in starts if s.knots == problem.N))
 
 
 def test_the_careful_start_reaches_the_lbfgs_optimum_where_the_nominal_newton_step_is_cut():
@@ -158,21 +158,64 @@ def test_the_careful_start_reaches_the_lbfgs_optimum_where_the_nominal_newton_st
     assert ilqr(scaled, options=options).cost == pytest.approx(10 * best.cost, rel=1e-6)
 
 
+LONG_BELL_WEIGHTS = {  # benchmarks/compare_solvers.py's tracking problems
+    "unicycle3": ([10, 10, 1], [0.1, 0.1], [100, 100, 10]),
+    "diffdrive7": ([10, 10, 1, 0.5, 0.5, 0.1, 0.1], [0.1, 0.1], [100, 100, 10, 0.5, 0.5, 0.1, 0.1]),
+}
+TIGHT = ILQROptions(tolerance=0.0, gradient_tolerance=1e-6, max_iterations=3000, ddp=True)
+
+
+def long_bell(model_name: str, N: int) -> TrackingProblem:
+    """The bell at N waypoints (parameter spacing, dt 0.1) from the offset (0.3, -0.3, 0.3)."""
+    model = get_model(model_name)
+    kin = paths.kinematics(paths.waypoints("bell", N, spacing="parameter"), 0.1)
+    r, ur = model.lift_reference(kin.positions, kin.headings, kin.speeds, kin.turn_rates)
+    x0 = r[0].copy()
+    x0[:3] += [0.3, -0.3, 0.3]
+    q, rr, qf = LONG_BELL_WEIGHTS[model_name]
+    return TrackingProblem(model, 0.1, r, ur, np.diag(q), np.diag(rr), np.diag(qf), x0)
+
+
 def test_the_careful_start_reaches_ipopts_optimum_on_a_long_path_where_every_newton_step_is_full():
     # the bell at 1,000 waypoints (parameter spacing, dt 0.1), offset (0.3, -0.3, 0.3): the plain nominal start
     # takes every step in full and ends at 8.4795, IPOPT (and L-BFGS-B) from the same start at 7.5839
-    model = get_model("unicycle3")
-    kin = paths.kinematics(paths.waypoints("bell", 1000, spacing="parameter"), 0.1)
-    r, ur = model.lift_reference(kin.positions, kin.headings, kin.speeds, kin.turn_rates)
-    x0 = r[0] + [0.3, -0.3, 0.3]
-    problem = TrackingProblem(model, 0.1, r, ur, np.diag([10, 10, 1]), np.diag([0.1, 0.1]), np.diag([100, 100, 10]), x0)
-    options = ILQROptions(tolerance=0.0, gradient_tolerance=1e-6, max_iterations=3000, ddp=True)
+    problem, options = long_bell("unicycle3", 1000), TIGHT
     plain = ilqr(problem, options=replace(options, init="nominal"))
     assert starts_of(plain)["nominal"].first_step == 1.0 and plain.status.converged
     best = ilqr(problem, options=options)
     assert best.status.converged and best.stats.ilqr.init == CAREFUL
     assert best.cost < 0.95 * plain.cost
     assert best.cost <= 1.001 * lbfgs(problem, np.array(problem.ur))
+
+
+@pytest.mark.parametrize(("model", "N"), [("unicycle3", 1000), ("diffdrive7", 2000)])
+def test_init_best_chooses_the_basin_on_the_transient_window(model, N):
+    # the two starts end in different optima here (u3: the LQR start 12% above; d7: the careful one 11% above),
+    # and the optima differ only in the first knots: best solves both on a window of them, then the whole
+    # horizon from the better one continued by the LQR closed loop
+    problem = long_bell(model, N)
+    best = ilqr(problem, options=TIGHT)
+    window, whole = best.stats.ilqr.starts[:2], best.stats.ilqr.starts[2:]
+    assert {s.start for s in window} == {"lqr", CAREFUL} and window[0].knots == window[1].knots < N // 2
+    assert len(whole) == 1 and whole[0].knots == N and whole[0].start == best.stats.ilqr.init
+    assert whole[0].start == min(window, key=lambda s: s.cost).start
+    assert best.status.converged and whole[0].iterations <= 5
+    # the same answer as both starts run on the whole horizon, each to its own optimum
+    from_lqr = ilqr(problem, options=replace(TIGHT, init="lqr"))
+    careful = ilqr(problem, options=replace(TIGHT, init="nominal", mu_init=careful_mu(problem)))
+    assert max(from_lqr.cost, careful.cost) > 1.1 * min(from_lqr.cost, careful.cost)
+    assert best.cost <= min(from_lqr.cost, careful.cost) * (1 + 1e-9)
+    assert np.abs(cost_gradient(problem, best.plan_controls)).max() <= TIGHT.gradient_tolerance
+
+
+def test_a_cancel_in_the_transient_window_gives_a_plan_for_the_whole_horizon():
+    problem = long_bell("unicycle3", 1000)
+    result = ilqr(problem, options=TIGHT, callback=lambda info: Signal.STOP if info.iteration == 2 else None)
+    assert result.status == Status.STOPPED
+    (outcome,) = result.stats.ilqr.starts
+    assert outcome.status == Status.STOPPED and outcome.knots < 1000
+    assert result.plan_states.shape == (1000, 3) and result.plan_controls.shape == (999, 2)
+    assert np.allclose(result.plan_states, rollout(problem, result.plan_controls), atol=1e-9)
 
 
 def test_init_best_runs_the_lqr_and_the_careful_nominal_start():
@@ -207,7 +250,8 @@ def test_init_best_keeps_the_lower_final_cost_not_the_lower_start():
     assert from_nominal.cost < 0.9 * from_lqr.cost, "the cheaper start ends in the worse optimum"
     assert best.cost <= from_nominal.cost * (1 + 1e-9)
     assert set(starts_of(best)) == {"lqr", CAREFUL}
-    assert best.cost == pytest.approx(min(s.cost for s in best.stats.ilqr.starts), rel=1e-6)
+    whole = [s.cost for s in best.stats.ilqr.starts if s.knots == problem.N]
+    assert best.cost == pytest.approx(min(whole), rel=1e-6)
     assert best.cost <= 1.01 * lbfgs(problem, np.array(problem.ur))
 
 
