@@ -69,6 +69,8 @@ def _signatures() -> SimpleNamespace:
         rollout=(In(1), In(2), In(2), In(2), In(3), f8, f8, In(1), Out(2), Out(2)),
         # A, B, k_ff, K_fb -> step_X, step_U
         linear_step=(In(3), In(3), In(2), In(3), Out(2), Out(2)),
+        # A, G, Q (per knot), max_iterations, tolerance -> S, converged
+        dare=(In(3), In(3), In(3), types.int64, f8, Out(3), types.Array(flag, 1, "C")),
     )
 
 
@@ -90,8 +92,8 @@ def setup_time_s() -> float:
 
 
 def kernels() -> SimpleNamespace:
-    """`backward`, `costates`, `cost_change` and `linear_step`, compiled (or loaded from numba's cache) on first use
-    (the rollouts, one per model: `compiled_rollout`)."""
+    """`backward`, `costates`, `cost_change`, `linear_step` and `dare`, compiled (or loaded from numba's
+    cache) on first use (the rollouts, one per model: `compiled_rollout`)."""
     global _kernels
     if _kernels is None:
         _kernels = _timed_setup(_build_kernels)
@@ -101,15 +103,17 @@ def kernels() -> SimpleNamespace:
 def _build_kernels() -> SimpleNamespace:
     import numba
 
-    global _box_corner, _clamp_step
+    global _box_corner, _clamp_step, _matmul, _invert
     jit, sig = numba.njit(cache=True), _signatures()
     _box_corner = jit(box_corner)  # called from `_clamp_step`, which `_backward` calls: compiled first
     _clamp_step = jit(_clamp_step_py)
+    _matmul, _invert = jit(_matmul_py), jit(_invert_py)  # called from `_dare`
     return SimpleNamespace(
         backward=numba.njit(sig.backward, cache=True)(_backward),
         costates=numba.njit(sig.costates, cache=True)(_costates),
         cost_change=numba.njit(sig.cost_change, cache=True)(_cost_change),
         linear_step=numba.njit(sig.linear_step, cache=True)(_linear_step),
+        dare=numba.njit(sig.dare, cache=True)(_dare),
     )
 
 
@@ -411,3 +415,120 @@ def _cost_change(X, U, X_new, U_new, r, ur, Q, R, Qf):
                     s += R[a, b] * (U_new[t, b] + U[t, b] - 2.0 * ur[t, b])
                 total += d * s
     return 0.5 * total
+
+
+def _dare(A, G, Q, max_iterations, tolerance, S, converged):
+    """Fill `S (N, n, n)` and `converged (N,)`: the structured doubling algorithm of `dare.dare_batch`
+    one knot at a time (`A (N, n, n)`, `G = B R^-1 B' (N, n, n)`, `Q (N, n, n)`), in plain loops (BLAS calls on 3x3
+    matrices cost more than the arithmetic). A knot stops at its first step below `tolerance`
+    (relative); `S` is zero where it did not within `max_iterations` (the caller checks the residual)."""
+    N, n, _ = A.shape
+    work = np.empty((9, n, n))
+    Ak, Gk, H, H_next, W, W_inv, W_inv_A, T1, T2 = work[0], work[1], work[2], work[3], work[4], work[5], work[6], \
+        work[7], work[8]
+    for k in range(N):
+        for i in range(n):
+            for j in range(n):
+                Ak[i, j], Gk[i, j], H[i, j] = A[k, i, j], G[k, i, j], Q[k, i, j]
+        converged[k] = False
+        for _ in range(max_iterations):
+            for i in range(n):  # W = I + G H
+                for j in range(n):
+                    s = 1.0 if i == j else 0.0
+                    for l in range(n):
+                        s += Gk[i, l] * H[l, j]
+                    W[i, j] = s
+            _invert(W, W_inv)
+            _matmul(W_inv, Ak, W_inv_A)
+            _matmul(H, W_inv_A, T1)  # H_next = H + Ak' H W^-1 Ak
+            for i in range(n):
+                for j in range(n):
+                    s = H[i, j]
+                    for l in range(n):
+                        s += Ak[l, i] * T1[l, j]
+                    H_next[i, j] = s
+            _matmul(Ak, W_inv, T1)  # G = G + Ak W^-1 G Ak'
+            _matmul(T1, Gk, T2)
+            for i in range(n):
+                for j in range(n):
+                    s = Gk[i, j]
+                    for l in range(n):
+                        s += T2[i, l] * Ak[j, l]
+                    T1[i, j] = s
+            Gk[:, :] = T1
+            _matmul(Ak, W_inv_A, T1)  # Ak = Ak W^-1 Ak
+            Ak[:, :] = T1
+            change, scale = 0.0, 0.0
+            for i in range(n):
+                for j in range(n):
+                    change = max(change, abs(H_next[i, j] - H[i, j]))
+                    scale = max(scale, abs(H_next[i, j]))
+            H[:, :] = H_next
+            if change <= tolerance * scale:
+                converged[k] = True
+                break
+        for i in range(n):
+            for j in range(n):
+                S[k, i, j] = H[i, j] if converged[k] else 0.0
+
+
+def _matmul_py(A, B, out):
+    """`out = A B` for small square matrices, in loops."""
+    n = A.shape[0]
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for l in range(n):
+                s += A[i, l] * B[l, j]
+            out[i, j] = s
+
+
+def _invert_py(M, out):
+    """`out = M^-1` by Gauss-Jordan elimination with partial pivoting (NaN where `M` is singular)."""
+    n = M.shape[0]
+    a = M.copy()
+    for i in range(n):
+        for j in range(n):
+            out[i, j] = 1.0 if i == j else 0.0
+    for c in range(n):
+        p = c
+        for r in range(c + 1, n):
+            if abs(a[r, c]) > abs(a[p, c]):
+                p = r
+        if a[p, c] == 0.0:
+            out[:, :] = np.nan
+            return
+        if p != c:
+            for j in range(n):
+                a[c, j], a[p, j] = a[p, j], a[c, j]
+                out[c, j], out[p, j] = out[p, j], out[c, j]
+        d = 1.0 / a[c, c]
+        for j in range(n):
+            a[c, j] *= d
+            out[c, j] *= d
+        for r in range(n):
+            if r != c and a[r, c] != 0.0:
+                f = a[r, c]
+                for j in range(n):
+                    a[r, j] -= f * a[c, j]
+                    out[r, j] -= f * out[c, j]
+
+
+_matmul, _invert = _matmul_py, _invert_py  # replaced by their compiled forms in `kernels`
+
+
+def dare_batch(
+    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, max_iterations: int = 40, tolerance: float = 1e-8
+) -> tuple[np.ndarray, np.ndarray]:
+    """`dare.dare_batch` compiled: the stabilizing DARE solutions `S: (N, n, n)` of every knot
+    `(A[k]: (n, n), B[k]: (n, m), Q, R)` and the mask `(N,)` of those settled (step below
+    `tolerance`, then the same residual test `dare.DARE_RESIDUAL`)."""
+    from .dare import DARE_RESIDUAL, dare_residual
+
+    N, n, _ = A.shape
+    G = B @ np.linalg.solve(R, B.transpose(0, 2, 1))  # B R^-1 B'
+    S, converged = np.empty((N, n, n)), np.empty(N, dtype=bool)
+    with np.errstate(all="ignore"):
+        kernels().dare(A, G, np.broadcast_to(Q, (N, n, n)), max_iterations, tolerance, S, converged)
+    S = 0.5 * (S + S.transpose(0, 2, 1))
+    return S, converged & (dare_residual(A, B, Q, R, S) <= DARE_RESIDUAL)

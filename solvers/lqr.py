@@ -7,11 +7,12 @@ import time
 import numpy as np
 
 from .backends import Backend, BackendChoice
+from .dare import DARE_RESIDUAL, Batch, dare_batch, dare_reduced, dare_residual  # noqa: F401 (tests import them here)
 from .problem import Plant, ProblemError, Status, TrackingProblem, linearize
 from .results import AffineLaw, ControllerResult, LQRStats, SolverStats, measured_result
 from .riccati import backward_pass
 from .scan import log_growth
-from .sim import DEFAULT_CHOICE, closed_loop, plant_loop
+from .sim import DEFAULT_CHOICE, closed_loop, plant_loop, resolve
 
 STABLE_RADIUS = 1.0 - 1e-9  # a closed loop at or above this spectral radius is not stabilizing
 DIVERGED_SENSITIVITY = 1.0 / np.sqrt(np.finfo(float).eps)  # ~6.7e7: beyond it half the digits are round-off
@@ -42,95 +43,6 @@ def dare_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.
     return K
 
 
-DARE_RESIDUAL = 1e-12  # relative DARE residual below which a doubling solution is taken (else scipy's)
-
-
-def dare_residual(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, S: np.ndarray) -> np.ndarray:
-    """`(N,)`: the DARE residual `A'SA - S - A'SB (R + B'SB)^-1 B'SA + Q` of each knot, max-norm,
-    relative to `max|S|`. `A: (N, n, n)`, `B: (N, n, m)`, `S: (N, n, n)`."""
-    At, BtS = A.transpose(0, 2, 1), B.transpose(0, 2, 1) @ S
-    with np.errstate(all="ignore"):
-        gain = np.linalg.solve(R + BtS @ B, BtS @ A)
-        residual = At @ S @ A - S - At @ S @ B @ gain + Q
-        return np.abs(residual).max(axis=(1, 2)) / np.abs(S).max(axis=(1, 2))
-
-
-def dare_batch(
-    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, max_iterations: int = 40, tolerance: float = 1e-8
-) -> tuple[np.ndarray, np.ndarray]:
-    """Stabilizing DARE solutions `S: (N, n, n)` of `(A[k], B[k], Q, R)` for all k at once, by
-    the structured doubling algorithm vectorized over k, and the mask `(N,)` of knots where it
-    converged.
-
-    SDA converges quadratically to the stabilizing solution when one exists, once the powers of
-    the closed loop's slowest mode have become small: a mode near the unit circle (a barely
-    weighted state, Q.y = 1e-8) takes ~20 steps to get there, and a small relative step is no
-    proof before it. So a knot counts as converged when its step is below `tolerance` and its
-    DARE residual below `DARE_RESIDUAL` (`dare_residual`); the others (within `max_iterations`
-    steps, or a mode on the unit circle) are left to `dare_gain`.
-    """
-    N, n, _ = A.shape
-    G = B @ np.linalg.solve(R, B.transpose(0, 2, 1))  # B R^-1 B'
-    H = np.broadcast_to(Q, (N, n, n)).copy()
-    Ak = A.copy()
-    S = np.zeros((N, n, n))
-    active = np.arange(N)  # knots still iterating; compacted once half of them are done
-    pending = np.ones(N, dtype=bool)  # not yet converged, indexed like `active`
-    eye = np.eye(n)
-    with np.errstate(all="ignore"):
-        for _ in range(max_iterations):
-            W_inv = np.linalg.inv(eye + G @ H)
-            AkT = Ak.transpose(0, 2, 1)
-            W_inv_A = W_inv @ Ak
-            H_next = H + AkT @ H @ W_inv_A
-            G = G + Ak @ W_inv @ G @ AkT
-            Ak = Ak @ W_inv_A
-            done = pending & (np.abs(H_next - H).max(axis=(1, 2)) <= tolerance * np.abs(H_next).max(axis=(1, 2)))
-            S[active[done]] = H_next[done]
-            pending &= ~done
-            H = H_next
-            if not pending.any():
-                break
-            if pending.sum() < len(active) // 2:
-                active, G, H, Ak, pending = active[pending], G[pending], H[pending], Ak[pending], pending[pending]
-    converged = np.ones(N, dtype=bool)
-    converged[active[pending]] = False
-    S = 0.5 * (S + S.transpose(0, 2, 1))
-    converged &= dare_residual(A, B, Q, R, S) <= DARE_RESIDUAL  # also False where not finite
-    return S, converged
-
-
-def dare_reduced(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """`dare_batch`, with states that feed no other state (zero columns of every `A[k]`, and
-    not coupled to the rest by Q) taken out first: their cost-to-go is their Q block.
-
-    For the remaining states `r` and the output-only ones `o` (next `x_o = A_or x_r + B_o u`)
-    the DARE on `r` has the extra stage cost `|A_or x_r + B_o u|^2_{Q_oo}`, a cross weight,
-    which the substitution `u = v - R'^-1 N' x_r` removes. diffdrive7's `dv, domega` are such
-    states: 7 -> 5, and the batched 5x5 inverses cost a third of the 7x7 ones.
-    """
-    N, n, m = B.shape
-    out = np.all(A == 0.0, axis=(0, 1))  # states no next state depends on
-    rest = ~out
-    if not out.any() or np.any(Q[np.ix_(rest, out)] != 0.0):
-        return dare_batch(A, B, Q, R)
-    Arr, Aor = A[:, rest][:, :, rest], A[:, out][:, :, rest]
-    Br, Bo = B[:, rest], B[:, out]
-    Qoo = Q[np.ix_(out, out)]
-    AorT, BoT = Aor.transpose(0, 2, 1), Bo.transpose(0, 2, 1)
-    Q1 = Q[np.ix_(rest, rest)] + AorT @ Qoo @ Aor
-    R1 = R + BoT @ Qoo @ Bo
-    N1 = AorT @ Qoo @ Bo  # cross weight x_r' N1 u
-    R1_inv_N1T = np.linalg.solve(R1, N1.transpose(0, 2, 1))
-    if not np.allclose(R1, R1[:1]):
-        return dare_batch(A, B, Q, R)  # the batched SDA takes one R
-    S_rest, converged = dare_batch(Arr - Br @ R1_inv_N1T, Br, Q1 - N1 @ R1_inv_N1T, R1[0])
-    S = np.zeros((N, n, n))
-    S[:, rest[:, None] & rest[None, :]] = S_rest.reshape(N, -1)
-    S[:, out[:, None] & out[None, :]] = Qoo.ravel()
-    return S, converged
-
-
 def dare_value(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray | None:
     """The stabilizing DARE solution `S: (n, n)` of one knot `(A: (n, n), B: (n, m), Q, R)` (the
     infinite-horizon cost-to-go `x'Sx / 2` of the linear loop), by `dare_reduced` and else scipy's;
@@ -148,18 +60,20 @@ def dare_value(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np
     return 0.5 * (S + S.T)
 
 
-def per_waypoint_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, dict[int, str]]:
+def per_waypoint_gains(
+    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, dare: Batch = dare_reduced
+) -> tuple[np.ndarray, dict[int, str]]:
     """`K: (N, m, n)` with `K[k]` the DARE gain of `(A[k], B[k], Q, R)` (as `dare_gain`), and the
     knots where that is undefined with the reason.
 
-    All knots are solved together by `dare_reduced`; those it cannot settle, or (when Q is only
-    semidefinite, so a mode may be unseen) whose closed loop `A - B K` is not stable, go to
-    scipy through `dare_gain`. Fallback at an undefined knot:
+    All knots are solved together by `dare` (`dare_reduced`, or a backend's `Backend.dare`); those
+    it cannot settle, or (when Q is only semidefinite, so a mode may be unseen) whose closed loop
+    `A - B K` is not stable, go to scipy through `dare_gain`. Fallback at an undefined knot:
     the gain of the nearest earlier defined knot (the robot keeps the gain it had), or of the
     first defined knot before any. Raises `LQRUndefinedError` when no knot is defined.
     """
     N, n, m = B.shape
-    S, converged = dare_reduced(A, B, Q, R)
+    S, converged = dare(A, B, Q, R)
     with np.errstate(all="ignore"):
         BtS = B.transpose(0, 2, 1) @ S
         K = np.linalg.solve(R + BtS @ B, BtS @ A)
@@ -257,7 +171,7 @@ def per_waypoint_lqr(
     """
     start = time.perf_counter()
     A, B = linearize(problem, problem.r, problem.ur)
-    K, undefined = per_waypoint_gains(A, B, problem.Q, problem.R)
+    K, undefined = per_waypoint_gains(A, B, problem.Q, problem.R, resolve(backend, problem).dare)
     elapsed = time.perf_counter() - start
     law = AffineLaw(problem.r, problem.ur, -K)
     return _lqr_result(problem, "lqr", law, plant, backend, elapsed, "per_waypoint", undefined)

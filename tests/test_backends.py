@@ -14,7 +14,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from solvers import BackendChoice, ILQROptions, Status, ilqr, registered, rollout
+from solvers import BackendChoice, ILQROptions, Status, ilqr, linearize, registered, rollout
 from solvers.backends import Expansion, backend_class
 from solvers.lqr import tvlqr_gains
 
@@ -113,6 +113,25 @@ def test_a_backends_closed_loops_and_rollouts_are_the_plain_loop(name, model):
     assert np.abs(X_ref - problem.r).max() < 1.0  # a tracking loop, not a chaotic one
     np.testing.assert_allclose(X, X_ref, rtol=0, atol=1e-11)
     np.testing.assert_allclose(Uc, U_ref, rtol=0, atol=1e-11)
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+@pytest.mark.parametrize("model", ["unicycle3", "diffdrive7"])
+def test_a_backends_dare_solutions_are_scipys(name, model):
+    import scipy.linalg
+
+    problem = _small_problem(np.random.default_rng(5), model, 40)
+    backend = backend_for(name, problem)
+    A, B = linearize(problem, problem.r, problem.ur)
+    Q, R = problem.Q, problem.R
+    S, settled = backend.dare(A, B, Q, R)
+    assert settled.sum() >= 35, settled.sum()  # the rest go to scipy in per_waypoint_gains
+    for k in np.flatnonzero(settled):
+        reference = scipy.linalg.solve_discrete_are(A[k], B[k], Q, R)
+        np.testing.assert_allclose(S[k], reference, rtol=1e-9, atol=1e-9 * np.abs(reference).max())
+    # an unstable mode no control reaches: no solution, not settled
+    _, none = backend.dare(2.0 * np.eye(A.shape[1])[None], np.zeros_like(B[:1]), Q, R)
+    assert not none[0]
 
 
 @pytest.mark.parametrize("name", BACKENDS)

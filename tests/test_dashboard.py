@@ -8,6 +8,7 @@ from app.config import Config, parse_yaml
 from app.params import PARAMS
 from app.plots import controller_curves
 from app.scene import polyline_segments
+from solvers.starts import CAREFUL
 
 from conftest import failing_after, wait_until
 
@@ -145,7 +146,7 @@ def test_a_preview_is_labelled_and_replaced_by_the_solve_of_the_config():
         assert final.ilqr.cost == pytest.approx(fresh.ilqr.cost, rel=1e-9)
         # the preview started from the converged plan shown before: one more iteration stays there
         assert quick.ilqr.cost == pytest.approx(shown_before.ilqr.cost, rel=1e-9)
-        assert quick.ilqr.cost != pytest.approx(final.ilqr.cost, rel=1e-7)
+        assert final.ilqr.stats.ilqr.init in ("lqr", CAREFUL)  # the config's own start, not the plan shown
     finally:
         d.close()
         server.stop()

@@ -2,8 +2,9 @@
 
 A backend runs iLQR's recursions and the model's closed loops: the backward pass on an
 `Expansion` (the LQ data at an iterate, built once per iterate and kept while `mu` is raised),
-the line search over the step sizes, and `closed_loop` (rollouts are closed loops with zero
-gains). `refusal` says why it cannot serve a request (None when it can).
+the line search over the step sizes, `closed_loop` (rollouts are closed loops with zero
+gains) and the per-waypoint LQR's DARE solutions (`dare`). `refusal` says why it cannot serve a
+request (None when it can).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from typing import Protocol
 
 import numpy as np
 
+from ..dare import dare_reduced
 from ..models import Model
 from ..problem import CostTerms, TrackingProblem, linearize
 from ..riccati import BackwardPass
@@ -109,6 +111,12 @@ class Backend(Protocol):
         `x0: (n,)`: states `(N, n)` and controls `(N-1, m)`."""
         ...
 
+    def dare(self, A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The DARE solutions `S: (N, n, n)` of every knot `(A: (N, n, n), B: (N, n, m), Q, R)` and the
+        mask `(N,)` of the knots settled (`dare.dare_reduced`; the per-waypoint LQR's gains, which
+        check the closed loop where Q is only semidefinite)."""
+        ...
+
 
 class BackendBase:
     """What the backends share: the control limits, the counters, no setup, no refusal."""
@@ -126,6 +134,9 @@ class BackendBase:
 
     def setup(self, model: Model) -> float:
         return 0.0
+
+    def dare(self, A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return dare_reduced(A, B, Q, R)
 
 
 def plain_loop(

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import fast
+from ..dare import dare_reduced
 from ..models import Model
 from ..problem import TrackingProblem
 from ..riccati import BackwardPass
@@ -78,6 +79,9 @@ class NumbaBackend(BackendBase):
             return kernels.cost_change(X, U, X_new, U_new, problem.r, problem.ur, problem.Q, problem.R, problem.Qf)
 
         return one_at_a_time(X, U, bp, alphas, armijo, best, roll, cost_change)
+
+    def dare(self, A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return dare_reduced(A, B, Q, R, batch=fast.dare_batch)
 
     def closed_loop(
         self, problem: TrackingProblem, x0: np.ndarray, plan_states: np.ndarray, plan_controls: np.ndarray,
