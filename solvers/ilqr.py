@@ -42,8 +42,10 @@ class ILQROptions:
     `max |dJ/dU|` is within `GRADIENT_SLACK` times `gradient_tolerance`.
     `gradient_tolerance`: stop when `max |dJ/dU|` is below it. `ddp`: add the second-order
     dynamics terms. `init`: `"best"` (solve from LQR and from the nominal controls begun with a
-    Levenberg-Marquardt term, `solvers.starts`; keep the lowest final cost), `"nominal"` (`U = ur`)
-    or `"lqr"` (the LQR closed-loop controls); a given `U_init` overrides it. The line search
+    Levenberg-Marquardt term, on the transient window where the horizon is long, `solvers.starts`;
+    keep the lowest final cost), `"nominal"` (`U = ur`) or `"lqr"` (the LQR closed-loop controls);
+    a given `U_init` overrides it. `max_iterations` bounds each run (each start, on the window and
+    on the whole horizon). The line search
     accepts a step size whose actual reduction is at least `armijo` times the expected one:
     the largest such (`"backtracking"`), or the one that reduces the cost most (`"best"`).
     `backend`: where the recursions, rollouts and closed loops run, a `BackendChoice` (a name is
@@ -88,7 +90,7 @@ class IterationInfo:
     gradient_norm: float
     step_size: float  # 0 when the step was rejected
     mu: float
-    X: np.ndarray  # current states (N, n); do not modify
+    X: np.ndarray  # current states (N, n) of the run (with `init: best` first the transient window); do not modify
     U: np.ndarray  # current controls (N-1, m); do not modify
 
 
@@ -230,8 +232,9 @@ def ilqr(
     plant: Plant | None = None,
 ) -> ControllerResult:
     """Optimize the controls from `U_init: (N-1, m)` (or `options.init`; `"best"` runs from the LQR
-    closed loop and the careful nominal start, `solvers.starts`, and keeps the lowest final
-    cost), then close the loop of the optimal plan with the TVLQR gains along it on the plant.
+    closed loop and the careful nominal start, on the transient window first where the horizon is
+    long, `solvers.starts`, and keeps the lowest final cost), then close the loop of the optimal
+    plan with the TVLQR gains along it on the plant.
 
     The gains are those of the Gauss-Newton (TVLQR) recursion without the control limits,
     also on controls the plan holds at a bound: the plant saturates what is applied, and a
@@ -243,7 +246,7 @@ def ilqr(
     `GRADIENT_SLACK` times `gradient_tolerance` (else the iterations go on); a solve that
     cannot decrease J any more with a larger gradient is `stalled`. `stats.ilqr` (`ILQRStats`)
     holds the start kept, every start's outcome (cost, status, iterations, first step size,
-    seconds), the gradient norm at the plan, `mu`, the backend and the counters. Everything
+    seconds, knots), the gradient norm at the plan, `mu`, the backend and the counters. Everything
     (rollouts, the closed loop on the model) runs on the backend `options.backend` selects; an
     explicit backend that cannot serve the request is a `ValueError` naming `ilqr.backend`
     (unless the choice is not strict: then `backend_fallback` says what ran instead).

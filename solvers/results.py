@@ -80,7 +80,8 @@ class StartOutcome:
 
 @dataclass(frozen=True)
 class ILQRStats:
-    """iLQR/DDP facts: `init` the start kept; `starts` every start's outcome in the order run;
+    """iLQR/DDP facts: `init` the start kept; `starts` every run's outcome in the order run (with
+    `init: best` on a long horizon: both starts on the transient window, then the whole horizon);
     `gradient_norm` `max |dJ/dU|` at the plan (projected on the box with limits); `mu` the final
     regularization; `backend` the one that ran (`backend_fallback`: why it is not the one asked
     for, with a non-strict choice); `gauss_newton_retries` DDP steps retried as Gauss-Newton's,
