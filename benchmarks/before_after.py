@@ -5,8 +5,9 @@ in turns, case by case, `--repeat` rounds of one IPOPT solve, one solve by the o
 one by this one; the table gives each one's median and its ratio to IPOPT's median over the same
 rounds. The cases are `compare_solvers.py`'s tracking problems; `--init lqr` starts from the
 per-waypoint LQR closed loop (its solve inside the time), `careful` from the nominal controls with
-`solvers.starts.careful_mu`, `best` is tracktune's default (both of those starts, the lower final
-cost kept; IPOPT always starts from the nominal controls). The other checkout's `solvers` package
+`solvers.starts.careful_mu`, `best` is tracktune's default (both of those starts, on the transient
+window where the horizon is long, the lower final cost kept; IPOPT always starts from the nominal
+controls). The other checkout's `solvers` package
 is imported under another name (its imports are relative), e.g. one made with
 `git worktree add /tmp/before main` or `git archive main | tar -x -C /tmp/before`.
 

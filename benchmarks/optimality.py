@@ -3,8 +3,8 @@
 Per case (a config: shape, initial offset, waypoint density, model), the same problem solved by
 
 - tracktune iLQR (DDP, the config's settings) from each start alone (`init: nominal`,
-  `init: lqr`) and with `init: best` (the LQR start and the careful nominal start,
-  `solvers.starts`; "first step" is the plain nominal start's first step size: below 1 its
+  `init: lqr`) and with `init: best` (the LQR start and the careful nominal start, on the
+  transient window where the horizon is long, `solvers.starts`; "first step" is the plain nominal start's first step size: below 1 its
   Newton step was cut);
 - scipy's L-BFGS-B on the controls with the adjoint gradient, from the nominal and from the LQR
   controls (`tests/test_trust.py::lbfgs`, the tests' independent reference; skipped above
@@ -14,7 +14,7 @@ Per case (a config: shape, initial offset, waypoint density, model), the same pr
 
 "best / L-BFGS-B" is iLQR best's J over the lower L-BFGS-B J, "best / IPOPT" over IPOPT's
 (above 1: iLQR ended in a worse optimum). Times are one run each on a shared machine (s), with
-"of which careful" the careful start's share and "x IPOPT" the ratio of iLQR best's time to
+"of which careful" the careful start's runs' share and "x IPOPT" the ratio of iLQR best's time to
 IPOPT's in the same run; the numba kernels are compiled before the first case.
 
     pip install -e '.[fast,bench]' && python benchmarks/optimality.py
