@@ -46,7 +46,7 @@ METRICS: dict[str, Metric] = {
     "max_track_fraction": Metric("max lateral error / half-width", "", ".3f"),  # with track bounds only
     "knots_outside_track": Metric("knots outside the track", "", "d"),
     "ran_away": Metric("ran away from the path (share of runs)", "", ".2f"),  # Monte Carlo: closed_loop_escape
-    "iterations": Metric("iterations", "", "d", None),
+    "iterations": Metric("iterations (all runs)", "", "d", None),  # iLQR: every start's, the window's too
     "solve_time_s": Metric("solve time", "ms", ".1f", None, scale=1e3),
 }
 _WORDS = {"rms": "RMS", "k0": "knot 0", "ilqr": "iLQR", "lqr": "LQR", "mpc": "MPC", "p95": "p95"}

@@ -125,6 +125,23 @@ def chart_data(solution: Solution, baseline: Solution | None) -> dict[str, tuple
     return out
 
 
+def kept_path_history(ilqr: ControllerResult) -> tuple[tuple[float, ...], str]:
+    """iLQR's cost per iteration on the way to the plan, and its legend: with `init: best` on a long
+    horizon the kept start's run on the transient window (its J: the window's knots plus the DARE
+    cost-to-go at its end, which stands for the rest) and then the whole horizon's run (from the
+    window's plan continued, so it starts where the window ended, up to that estimate)."""
+    facts = ilqr.stats.ilqr
+    window = None if facts is None else facts.window_run()
+    if window is None:
+        return tuple(ilqr.cost_history), "iLQR cost J"
+    whole = facts.starts[-1]
+    label = (
+        f"iLQR J: {window.iterations} iterations on knots 0-{window.knots - 1}, "
+        f"then {whole.iterations} on all {whole.knots}"
+    )
+    return window.cost_history + tuple(ilqr.cost_history), label
+
+
 def elapsed(t: np.ndarray, k_time: float) -> np.ndarray:
     """1 where `t <= k_time`, else 0: the shading whose edge marks the playback time."""
     return (t <= k_time + 1e-9).astype(float)
@@ -166,7 +183,8 @@ class Plots:
         keep = draw_indices(problem.N, MAX_PLOT_POINTS)
         self._t, self._dt = keep * problem.dt, problem.dt
         data = chart_data(solution, baseline)
-        history = np.asarray(solution.ilqr.cost_history, dtype=float)
+        steps, label = kept_path_history(solution.ilqr)
+        history = np.asarray(steps, dtype=float)
         if len(history) < 2:
             history = np.full(2, history[0] if len(history) else solution.ilqr.cost)
         log = bool(np.all(history > 0)) and history.max() > 10 * history.min()  # log scale over a decade
@@ -183,6 +201,9 @@ class Plots:
             scales = {"x": {"time": False}, "y": {"distr": 3 if log else 1}}
             if self.cost.scales != scales:
                 self.cost.scales = scales
+            series = ({"label": "iteration"}, _series(label, hex_color(COLORS["ilqr"])))
+            if tuple(self.cost.series) != series:
+                self.cost.series = series
             self.cost.data = (np.arange(len(history), dtype=float), history)
 
     def mark(self, k: int) -> None:

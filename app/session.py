@@ -299,7 +299,8 @@ class Solution:
                 "status": str(result.status),
                 "cost": float(result.cost),
                 **{k: float(v) for k, v in result.metrics.items()},
-                "iterations": int(result.iterations),
+                # iLQR: every run's (both starts, the transient window's too), the work in the solve time
+                "iterations": int(result.iterations if result.stats.ilqr is None else result.stats.ilqr.all_iterations),
                 "solve_time_s": float(result.solve_time_s),
             }
             if result.reason:

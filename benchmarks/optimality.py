@@ -4,8 +4,8 @@ Per case (a config: shape, initial offset, waypoint density, model), the same pr
 
 - tracktune iLQR (DDP, the config's settings) from each start alone (`init: nominal`,
   `init: lqr`) and with `init: best` (the LQR start and the careful nominal start, on the
-  transient window where the horizon is long, `solvers.starts`; "first step" is the plain nominal start's first step size: below 1 its
-  Newton step was cut);
+  transient window where the horizon is long, `solvers.starts`; "first step" is the plain nominal
+  start's first step size: below 1 its Newton step was cut);
 - scipy's L-BFGS-B on the controls with the adjoint gradient, from the nominal and from the LQR
   controls (`tests/test_trust.py::lbfgs`, the tests' independent reference; skipped above
   `--lbfgs-max-knots`, where it takes minutes);

@@ -66,8 +66,9 @@ class AffineLaw:
 class StartOutcome:
     """How the optimization from one start ended: final `cost`, `status`, `iterations`, the size
     of its first step (`first_step`: 1 the full step, 0 rejected or none), its time (`seconds`: s)
-    and the knots it optimized (`knots`: the problem's N, or fewer for a run on the transient
-    window of `init: best`, whose `cost` is then the window's)."""
+    the knots it optimized (`knots`: the problem's N, or fewer for a run on the transient window
+    of `init: best`, whose `cost` is then the window's) and its cost after each accepted step
+    (`cost_history`, the start's first)."""
 
     start: str  # "nominal", "lqr", "nominal (careful)" or "given"
     cost: float
@@ -76,6 +77,7 @@ class StartOutcome:
     first_step: float = 1.0
     seconds: float = 0.0
     knots: int = 0
+    cost_history: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -98,6 +100,16 @@ class ILQRStats:
     gauss_newton_retries: int = 0
     gauss_newton_steps: int = 0
     sequential_rollouts: int = 0
+
+    @property
+    def all_iterations(self) -> int:
+        """The iterations of every run (every start, the transient window's included): the work done."""
+        return sum(s.iterations for s in self.starts)
+
+    def window_run(self) -> StartOutcome | None:
+        """The kept start's run on the transient window (None where there was none): the iterations
+        before the whole horizon's."""
+        return next((s for s in self.starts if s.start == self.init and s.knots < self.starts[-1].knots), None)
 
 
 @dataclass(frozen=True)

@@ -110,6 +110,7 @@ class Run(Protocol):
     cost: float
     status: Status
     iterations: int
+    history: list[float]  # the cost after each accepted step, the start's first
 
 
 @dataclass(frozen=True)
@@ -152,7 +153,9 @@ def run_once(
     run = optimize(problem, name, U, options, record)
     seconds = time.perf_counter() - begin
     first = steps[0] if steps else 1.0  # converged before a step: nothing was cut
-    outcome = StartOutcome(name, float(run.cost), run.status, run.iterations, first, seconds, problem.N)
+    outcome = StartOutcome(
+        name, float(run.cost), run.status, run.iterations, first, seconds, problem.N, tuple(map(float, run.history))
+    )
     return run, outcome
 
 

@@ -32,7 +32,12 @@ def test_initial_solve_is_on_screen(dashboard):
     np.testing.assert_allclose(data[0], np.arange(p.N) * p.dt)
     np.testing.assert_allclose(data[1], controller_curves(p, d.solution.lqr)["position_error"])
     np.testing.assert_allclose(data[2], controller_curves(p, d.solution.ilqr)["position_error"])
-    np.testing.assert_allclose(d.plots.data("cost")[1], d.solution.ilqr.cost_history)
+    cost = d.plots.data("cost")[1]  # the kept start's run on the transient window, then the whole horizon's
+    facts = d.solution.ilqr.stats.ilqr
+    window = facts.window_run()
+    assert window is not None and window.knots < p.N and facts.starts[-1].knots == p.N
+    np.testing.assert_allclose(cost, window.cost_history + d.solution.ilqr.cost_history)
+    assert d.plots.cost.series[1]["label"].startswith(f"iLQR J: {window.iterations} iterations on knots 0-")
     assert "nominal speed 1.232 m/s" in d.derived.content
     assert d.time.max == pytest.approx(9.9)
 
