@@ -441,21 +441,12 @@ def _dare(A, G, Q, max_iterations, tolerance, S, converged):
             _invert(W, W_inv)
             _matmul(W_inv, Ak, W_inv_A)
             _matmul(H, W_inv_A, T1)  # H_next = H + Ak' H W^-1 Ak
-            for i in range(n):
-                for j in range(n):
-                    s = H[i, j]
-                    for l in range(n):
-                        s += Ak[l, i] * T1[l, j]
-                    H_next[i, j] = s
+            _matmul(Ak, T1, H_next, True)
+            H_next += H
             _matmul(Ak, W_inv, T1)  # G = G + Ak W^-1 G Ak'
             _matmul(T1, Gk, T2)
-            for i in range(n):
-                for j in range(n):
-                    s = Gk[i, j]
-                    for l in range(n):
-                        s += T2[i, l] * Ak[j, l]
-                    T1[i, j] = s
-            Gk[:, :] = T1
+            _matmul(T2, Ak, T1, False, True)
+            Gk += T1
             _matmul(Ak, W_inv_A, T1)  # Ak = Ak W^-1 Ak
             Ak[:, :] = T1
             change, scale = 0.0, 0.0
@@ -472,14 +463,14 @@ def _dare(A, G, Q, max_iterations, tolerance, S, converged):
                 S[k, i, j] = H[i, j] if converged[k] else 0.0
 
 
-def _matmul_py(A, B, out):
-    """`out = A B` for small square matrices, in loops."""
+def _matmul_py(A, B, out, transpose_a=False, transpose_b=False):
+    """`out = A B` (`A'` and `B'` where asked) for small square matrices, in loops."""
     n = A.shape[0]
     for i in range(n):
         for j in range(n):
             s = 0.0
             for l in range(n):
-                s += A[i, l] * B[l, j]
+                s += (A[l, i] if transpose_a else A[i, l]) * (B[j, l] if transpose_b else B[l, j])
             out[i, j] = s
 
 

@@ -9,12 +9,12 @@ import stat
 import subprocess
 import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 import scipy.optimize
 
-import paths
 from app.cli import main
 from app.config import Config, ConfigError
 from app.metrics import metric
@@ -28,7 +28,6 @@ from solvers import (
     TrackingProblem,
     cost_gradient,
     fast,
-    get_model,
     ilqr,
     linearize,
     per_waypoint_lqr,
@@ -158,22 +157,16 @@ def test_the_careful_start_reaches_the_lbfgs_optimum_where_the_nominal_newton_st
     assert ilqr(scaled, options=options).cost == pytest.approx(10 * best.cost, rel=1e-6)
 
 
-LONG_BELL_WEIGHTS = {  # benchmarks/compare_solvers.py's tracking problems
-    "unicycle3": ([10, 10, 1], [0.1, 0.1], [100, 100, 10]),
-    "diffdrive7": ([10, 10, 1, 0.5, 0.5, 0.1, 0.1], [0.1, 0.1], [100, 100, 10, 0.5, 0.5, 0.1, 0.1]),
-}
 TIGHT = ILQROptions(tolerance=0.0, gradient_tolerance=1e-6, max_iterations=3000, ddp=True)
 
 
 def long_bell(model_name: str, N: int) -> TrackingProblem:
-    """The bell at N waypoints (parameter spacing, dt 0.1) from the offset (0.3, -0.3, 0.3)."""
-    model = get_model(model_name)
-    kin = paths.kinematics(paths.waypoints("bell", N, spacing="parameter"), 0.1)
-    r, ur = model.lift_reference(kin.positions, kin.headings, kin.speeds, kin.turn_rates)
-    x0 = r[0].copy()
-    x0[:3] += [0.3, -0.3, 0.3]
-    q, rr, qf = LONG_BELL_WEIGHTS[model_name]
-    return TrackingProblem(model, 0.1, r, ur, np.diag(q), np.diag(rr), np.diag(qf), x0)
+    """benchmarks/compare_solvers.py's tracking problem: the bell at N waypoints (parameter spacing,
+    dt 0.1) from the offset (0.3, -0.3, 0.3), the benchmark's weights."""
+    sys.path.append(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from compare_solvers import tracking_problem
+
+    return tracking_problem(model_name, N)
 
 
 def test_the_careful_start_reaches_ipopts_optimum_on_a_long_path_where_every_newton_step_is_full():
