@@ -220,12 +220,15 @@ def _backward(A, B, dX, dU, Q, R, Qf, mu, hxx, hux, huu, ddp, U, limits, k_ff, K
             for l in range(m):
                 s += R[i, l] * dU[t, l]
             lz[n + i] = s
-        for i in range(n):  # VxxAB = Vxx Z
+        # VxxAB = Vxx Z and H = Z' Vxx Z: the Jacobians' exact zeros skipped (most of diffdrive7's), the
+        # terms summed in the same order, so the sums are the same to the bit
+        VxxAB[:, :] = 0.0
+        for l in range(n):
             for j in range(nz):
-                s = 0.0
-                for l in range(n):
-                    s += Vxx[i, l] * Z[l, j]
-                VxxAB[i, j] = s
+                z = Z[l, j]
+                if z != 0.0:
+                    for i in range(n):
+                        VxxAB[i, j] += Vxx[i, l] * z
         # H = blockdiag(Q, R) + Z' Vxx Z (+ lam . f_zz);  g = lz + Z' Vx;  gradient = lu + B' lam
         for i in range(nz):
             s_g = 0.0
@@ -237,14 +240,17 @@ def _backward(A, B, dX, dU, Q, R, Qf, mu, hxx, hux, huu, ddp, U, limits, k_ff, K
             if i >= n:
                 gradient[t, i - n] = lz[i] + s_l
             for j in range(i, nz):
-                s = 0.0
-                for l in range(n):
-                    s += Z[l, i] * VxxAB[l, j]
+                H[i, j] = 0.0
+            for l in range(n):
+                z = Z[l, i]
+                if z != 0.0:
+                    for j in range(i, nz):
+                        H[i, j] += z * VxxAB[l, j]
+            for j in range(i, nz):
                 if i < n and j < n:
-                    s += Q[i, j]
+                    H[i, j] += Q[i, j]
                 elif i >= n and j >= n:
-                    s += R[i - n, j - n]
-                H[i, j] = s
+                    H[i, j] += R[i - n, j - n]
         if ddp:  # weighted by the costate lam_{t+1} (Pantoja's Newton step, as riccati.backward_pass)
             for i in range(n):
                 for j in range(i, n):
