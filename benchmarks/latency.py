@@ -6,8 +6,9 @@ x weight only, as in earlier tables); each change waits until the new solution i
 scene. Latency = time from the change callback to the end of the scene update (server-side
 `time.perf_counter` stamps) with the solve of the config (what `tracktune solve` gives); where the
 dashboard shows a preview first (iLQR warm-started from the plan on screen, when the last solve
-took more than `app.jobs.PREVIEW_AFTER_S`), the "preview" columns give the time to it. Prints a
-table; ratios are against the first row.
+took more than `app.jobs.PREVIEW_AFTER_S`), the "preview" columns give the time to it; "iLQR its" is
+every run's iterations (`ILQRStats.all_iterations`: both starts, the transient window's too). Prints
+a table; ratios are against the first row.
 
     python benchmarks/latency.py [--changes 15] [--waypoints 100 500 2000] [--core] [--no-preview]
                                  [--sliders cost.Q.x cost.Q.theta cost.R.v ...] [--set plant.limits.enabled=true]
@@ -67,7 +68,7 @@ def measure(
             dash.controls[name].main.value = PARAMS[name].default * up * (1.0 + 1e-3 * i)  # each value new
             assert dash.wait_idle(600)
             assert dash.published == published + 1, dash.status.content
-            iterations.append(dash.solution.ilqr.iterations)
+            iterations.append(dash.solution.ilqr.stats.ilqr.all_iterations)
             print(f"  N={waypoints}: change {i + 1}/{changes}: {1e3 * dash.latencies[-1]:.0f} ms", file=sys.stderr)
         assert dash.published == changes + 1
         latencies = np.array(dash.latencies[1:]) * 1e3
