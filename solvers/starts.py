@@ -26,8 +26,9 @@ first knots only, up to `WINDOW_MARGIN` times the knot where the LQR closed loop
 than `WINDOW_SHARE` of its state cost, with the DARE cost-to-go of the reference at the window's
 end as the terminal weight (the value of the rest of the path to a linear controller). The run of
 lower window cost, continued to the end by the LQR closed loop from its last state, is the one
-start of the optimization on the whole horizon, which then needs 1-3 iterations. Where the window
-would cover more than half of the horizon, both starts run on the whole horizon as before.
+start of the optimization on the whole horizon, which then needs 1-2 iterations (the benchmark
+bell, `benchmarks/before_after.py`). Where the window would cover more than half of the horizon,
+both starts run on the whole horizon as before.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ import numpy as np
 
 from .backends import Backend, BackendChoice
 from .lqr import LQRUndefinedError, dare_value, per_waypoint_lqr, tvlqr
-from .problem import Status, TrackingProblem, linearize
+from .problem import ProblemError, Status, TrackingProblem, linearize
 from .results import ControllerResult, StartOutcome
 from .sim import DEFAULT_CHOICE, resolve, rollout
 
@@ -200,9 +201,11 @@ def transient_window(problem: TrackingProblem, lqr: ControllerResult) -> Trackin
     terminal = dare_value(A[0], B[0], problem.Q, problem.R)
     if terminal is None:
         return None
-    m = problem.model
-    return TrackingProblem(m, problem.dt, problem.r[: end + 1], problem.ur[:end], problem.Q, problem.R, terminal,
-                           problem.x0)  # fmt: skip
+    try:
+        return TrackingProblem(problem.model, problem.dt, problem.r[: end + 1], problem.ur[:end], problem.Q,
+                               problem.R, terminal, problem.x0)  # fmt: skip
+    except ProblemError:  # a terminal weight indefinite by more than round-off: no window
+        return None
 
 
 def continued(
