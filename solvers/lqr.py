@@ -7,7 +7,7 @@ import time
 import numpy as np
 
 from .backends import Backend, BackendChoice
-from .dare import DARE_RESIDUAL, Batch, dare_batch, dare_reduced, dare_residual  # noqa: F401 (tests import them here)
+from .dare import Batch, dare_reduced
 from .problem import Plant, ProblemError, Status, TrackingProblem, linearize
 from .results import AffineLaw, ControllerResult, LQRStats, SolverStats, measured_result
 from .riccati import backward_pass

@@ -22,6 +22,7 @@ SOLVER_LAYERS = {
     "solvers.policy": set(),  # the robot's runtime: numpy only
     "solvers.problem": {"solvers.models"},  # data, cost, derivatives: no backend, sim, fast or scan
     "solvers.boxqp": set(),
+    "solvers.dare": set(),  # the batched DARE: numpy only, below the backends
     "solvers.results": {"solvers.policy", "solvers.problem"},
 }
 BELOW_CONTROLLERS = ("solvers.ilqr", "solvers.lqr", "solvers.mpc", "solvers.sim", "solvers.montecarlo")

@@ -24,7 +24,7 @@ from solvers import (
     rollout,
     tvlqr,
 )
-from solvers.lqr import dare_reduced
+from solvers.dare import dare_reduced
 
 TIGHT = {
     False: ILQROptions(tolerance=0.0, gradient_tolerance=1e-7, max_iterations=2000, init="nominal"),
@@ -97,7 +97,7 @@ def test_a_barely_weighted_state_gives_scipys_gains_at_every_knot(model):
     residual (else scipy's DARE), so every gain is scipy's."""
     from app.config import Config
     from app.session import build_scenario
-    from solvers.lqr import DARE_RESIDUAL, dare_batch, dare_residual
+    from solvers.dare import DARE_RESIDUAL, dare_batch, dare_residual
 
     problem = build_scenario(Config({"model": model, "cost.Q.y": 1e-8})).problem
     A, B = linearize(problem, problem.r, problem.ur)
