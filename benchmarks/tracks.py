@@ -69,7 +69,7 @@ def main() -> None:
     if not args.track.is_file():
         sys.exit(f"{args.track}: no such track file (pass --track)")
     print(f"track {args.track.name}, dt {DT} s, diffdrive7, default weights and offset\n")
-    print("| waypoints | command | LQR J | iLQR ms | iLQR its | iLQR J | wall s | x baseline |")
+    print("| waypoints | command | LQR J | iLQR ms | iLQR its (all runs) | iLQR J | wall s | x baseline |")
     print("|---:|---|---:|---:|---:|---:|---:|---:|")
     baseline = None
     for count in args.sizes:
@@ -79,10 +79,11 @@ def main() -> None:
             baseline = baseline or seconds
             lqr, il = doc["controllers"]["lqr"], doc["controllers"]["ilqr"]
             N = len(doc["reference"]["states"])
+            iterations = sum(s["iterations"] for s in il["starts"])  # every run's: both starts, the window's too
             label = "tracktune solve (numba)" if numba else "tracktune solve (core install)"
             print(
                 f"| {N} | {label} | {lqr['cost']:.10g} | "
-                f"{1e3 * il['solve_time_s']:.0f} | {il['iterations']} | {il['cost']:.10g} | {seconds:.2f} | "
+                f"{1e3 * il['solve_time_s']:.0f} | {iterations} | {il['cost']:.10g} | {seconds:.2f} | "
                 f"{seconds / baseline:.2f} |",
                 flush=True,
             )
