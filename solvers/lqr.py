@@ -43,11 +43,13 @@ def dare_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.
     return K
 
 
-def dare_value(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray | None:
+def dare_value(
+    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, dare: Batch = dare_reduced
+) -> np.ndarray | None:
     """The stabilizing DARE solution `S: (n, n)` of one knot `(A: (n, n), B: (n, m), Q, R)` (the
-    infinite-horizon cost-to-go `x'Sx / 2` of the linear loop), by `dare_reduced` and else scipy's;
-    None where there is none."""
-    S, converged = dare_reduced(A[None], B[None], Q, R)
+    infinite-horizon cost-to-go `x'Sx / 2` of the linear loop), by `dare` (`dare_reduced`, or a
+    backend's `Backend.dare`) and else scipy's; None where there is none."""
+    S, converged = dare(A[None], B[None], Q, R)
     if converged[0]:
         return S[0]
     try:

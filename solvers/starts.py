@@ -183,12 +183,14 @@ def solve_from_starts(
     return Starts(kept, kept_start, tuple(outcomes), runs[-1][1].status == Status.STOPPED)
 
 
-def transient_window(problem: TrackingProblem, lqr: ControllerResult) -> TrackingProblem | None:
+def transient_window(
+    problem: TrackingProblem, lqr: ControllerResult, backend: Backend | BackendChoice = DEFAULT_CHOICE
+) -> TrackingProblem | None:
     """The first knots of `problem`, where the starts' optima differ (module docstring): up to
     `WINDOW_MARGIN` times the knot where the LQR closed loop `lqr` has left less than `WINDOW_SHARE`
     of its state cost (at least `MIN_WINDOW` knots), with the DARE cost-to-go at the reference's
-    last window knot as the terminal weight. None where that would cover more than half the horizon,
-    or the DARE is undefined there."""
+    last window knot as the terminal weight (solved on `backend`). None where that would cover more
+    than half the horizon, or the DARE is undefined there."""
     dX = lqr.states - problem.r
     remaining = np.cumsum(np.einsum("ki,ij,kj->k", dX, problem.Q, dX)[::-1])[::-1]
     settled = remaining < WINDOW_SHARE * remaining[0]
@@ -198,7 +200,7 @@ def transient_window(problem: TrackingProblem, lqr: ControllerResult) -> Trackin
     if 2 * end > problem.N - 1:
         return None
     A, B = linearize(problem, problem.r[end : end + 1], problem.ur[end : end + 1])
-    terminal = dare_value(A[0], B[0], problem.Q, problem.R)
+    terminal = dare_value(A[0], B[0], problem.Q, problem.R, resolve(backend, problem).dare)
     if terminal is None:
         return None
     try:
@@ -234,7 +236,7 @@ def solve_best(
     when None)."""
     lqr = lqr_start(problem, lqr, backend)
     starts = initial_guesses(problem, "best", lqr, backend)
-    window = transient_window(problem, lqr) if len(starts) > 1 else None
+    window = transient_window(problem, lqr, backend) if len(starts) > 1 else None
     if window is None:
         return solve_from_starts(problem, starts, options, optimize, callback)
     end = window.N - 1
