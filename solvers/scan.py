@@ -38,18 +38,6 @@ def _block_length(T: int) -> int:
     return math.isqrt(T // 3) + 1
 
 
-def _by_steps(target: np.ndarray, a: np.ndarray, fill: np.ndarray | float) -> None:
-    """Write `a: (T, ...)` into `target: (L, blocks, ...)`, step `t` at `[t % L, t // L]`, and `fill`
-    into the steps past `T`."""
-    L, blocks = target.shape[:2]
-    T, full = a.shape[0], a.shape[0] // L
-    by_block = np.swapaxes(target, 0, 1)
-    by_block[:full] = a[: full * L].reshape(full, L, *a.shape[1:])
-    if full < blocks:
-        by_block[full, : T - full * L] = a[full * L :]
-        by_block[full, T - full * L :] = fill
-
-
 def affine_scan(M: np.ndarray, c: np.ndarray, y0: np.ndarray) -> np.ndarray:
     """All states of `y_{k+1} = M_k y_k + c_k` from `y0`.
 
@@ -58,31 +46,31 @@ def affine_scan(M: np.ndarray, c: np.ndarray, y0: np.ndarray) -> np.ndarray:
     T, n = c.shape
     L = _block_length(T)
     blocks = -(-T // L)
-    # the maps `[[M_k, c_k], [0, 1]]` on `[y; 1]`, step first (`_by_steps`), identities past T
-    maps = np.zeros((L, blocks, n + 1, n + 1))
-    _by_steps(maps[..., :n, :n], M, np.eye(n))
-    _by_steps(maps[..., :n, n], c, 0.0)
-    maps[..., n, n] = 1.0
+    # the maps `[[M_k, c_k], [0, 1]]` on `[y; 1]` as `(blocks, L)` (step j of every block: `[:, j]`), identities past T
+    maps = np.zeros((blocks * L, n + 1, n + 1))
+    maps[:T, :n, :n], maps[:T, :n, n], maps[:, n, n] = M, c, 1.0
+    if blocks * L > T:
+        maps[T:, :n, :n] = np.eye(n)
+    maps = maps.reshape(blocks, L, n + 1, n + 1)
     # (1) inside every block: the composed maps from the block start to each of its states
     composed = np.empty_like(maps)
-    composed[0] = maps[0]
+    composed[:, 0] = maps[:, 0]
     for j in range(1, L):
-        np.matmul(maps[j], composed[j - 1], out=composed[j])
+        np.matmul(maps[:, j], composed[:, j - 1], out=composed[:, j])
     # (2) the state at every block start, [y; 1]: the blocks' maps composed by doubling
     # (after the round of d, `through[b]` is the map from the start of block b-2d+1 to the end of b)
-    through = composed[-1].copy()
+    through = composed[:, -1].copy()
     d = 1
     while d < blocks:
         through[d:] = through[d:] @ through[:-d]
         d *= 2
-    start = np.append(y0, 1.0)
-    starts = np.empty((blocks, n + 1))
-    starts[0], starts[1:] = start, through[:-1] @ start
+    starts = np.empty((blocks, n + 1, 1))
+    starts[0, :n, 0], starts[0, n, 0] = y0, 1.0
+    starts[1:] = through[:-1] @ starts[0]
     # (3) every state at once
     out = np.empty((T + 1, n))
     out[0] = y0
-    inside = (composed[..., :n, :] @ starts[:, :, None])[..., 0]  # (L, blocks, n)
-    out[1:] = np.swapaxes(inside, 0, 1).reshape(-1, n)[:T]
+    out[1:] = (composed[..., :n, :] @ starts[:, None]).reshape(-1, n)[:T]
     return out
 
 
@@ -98,27 +86,28 @@ def log_growth(M: np.ndarray) -> np.ndarray:
     T, n = M.shape[:2]
     L = _block_length(T)
     blocks = -(-T // L)
-    maps = np.empty((L, blocks, n, n))
-    _by_steps(maps, M, np.eye(n))
+    maps = np.empty((blocks * L, n, n))
+    maps[:T], maps[T:] = M, np.eye(n)
+    maps = maps.reshape(blocks, L, n, n)  # step j of every block: [:, j]
     with np.errstate(all="ignore"):
         # (1) inside every block: the products from the block start, renormalized, and their log scales
-        inside, inside_log = np.empty_like(maps), np.empty((L, blocks))
+        inside, inside_log = np.empty_like(maps), np.empty((blocks, L))
         product, log = np.broadcast_to(np.eye(n), (blocks, n, n)), np.zeros(blocks)
         for j in range(L):
-            product = maps[j] @ product
+            product = maps[:, j] @ product
             product, log = _renormalized(product, log)
-            inside[j], inside_log[j] = product, log
+            inside[:, j], inside_log[:, j] = product, log
         # (2) the product up to every block start, one block at a time (about sqrt(T) rounds)
         before, before_log = np.empty((blocks, n, n)), np.zeros(blocks)
         before[0] = np.eye(n)
         for b in range(1, blocks):
             before[b], before_log[b] = _renormalized(
-                inside[-1, b - 1] @ before[b - 1], before_log[b - 1] + inside_log[-1, b - 1]
+                inside[b - 1, -1] @ before[b - 1], before_log[b - 1] + inside_log[b - 1, -1]
             )
         # (3) every product at once
-        full = inside @ before
-        logs = np.log(np.abs(full).max(axis=(2, 3))) + inside_log + before_log
-    return np.swapaxes(logs, 0, 1).reshape(-1)[:T]
+        full = inside @ before[:, None]
+        logs = np.log(np.abs(full).max(axis=(2, 3))) + inside_log + before_log[:, None]
+    return logs.reshape(-1)[:T]
 
 
 def _renormalized(P: np.ndarray, log: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -149,9 +138,32 @@ def _inverse_2x2(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return S[..., ::-1, ::-1] * (_ADJUGATE_SIGNS / det[..., None, None]), det
 
 
+def _solve_2x2(S: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Batched `S^{-1} R` for `S: (..., 2, 2)`, `R: (..., 2, k)` in closed form, and the determinants."""
+    det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
+    solved = (S[..., ::-1, ::-1] * _ADJUGATE_SIGNS) @ R
+    solved /= det[..., None, None]
+    return solved, det
+
+
 def _inverse(S: np.ndarray) -> np.ndarray:
     """Batched inverse `(..., m, m)` (2x2 in closed form)."""
     return _inverse_2x2(S)[0] if S.shape[-1] == 2 else np.linalg.inv(S)
+
+
+def _solve(S: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Batched `S^{-1} R`, `S: (..., m, m)`, `R: (..., m, k)` (2x2 in closed form; call under `np.errstate`)."""
+    return _solve_2x2(S, R)[0] if S.shape[-1] == 2 else np.linalg.solve(S, R)
+
+
+def _solve_spd(S: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Batched `S^{-1} R` of symmetric `S: (..., m, m)` and `R: (..., m, k)`, and the mask of the
+    positive definite `S` (where it is not, the solution is not `S^{-1} R`; call under `np.errstate`)."""
+    if S.shape[-1] == 2:
+        solved, det = _solve_2x2(S, R)
+        return solved, (S[..., 0, 0] > 0.0) & (det > 0.0)
+    inverse, ok = _inverse_spd(S)
+    return inverse @ R, ok
 
 
 def _inverse_spd(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -200,58 +212,55 @@ def riccati_scan(
     control, `B luu^{-1} B'`, and the remaining state cost; a run of steps composes in closed
     form (Sarkka & Garcia-Fernandez 2023, Lemma 8, with the drift and linear terms in the
     extra state). Composing one step onto a run inverts only an `m x m` matrix (Woodbury);
-    applying a run to a cost-to-go, one `(n+1) x (n+1)`. The arrays are laid out step first
-    (`(L, blocks, ...)`, `_by_steps`), so that every round of (1) and (3) works on contiguous
-    slices, and a step of (3) is three products with the stacked dynamics `G = [B, A]` and stage
-    Hessian `H` over `[du; dx; 1]`.
+    applying a run to a cost-to-go, one `(n+1) x (n+1)`. The arrays are the horizon in time order
+    cut into `(blocks, L, ...)` (step `j` of every block: `[:, j]`), and a step of (1) or (3) is a
+    few products with the stacked dynamics `G = [B, A]` (in (1) `[B, F]`) and stage Hessian `H`
+    over `[du; dx; 1]`.
     """
     T, n, m = B.shape
     L = _block_length(T)
     blocks = -(-T // L)
     na, s = n + 1, m + n + 1
-    eye_a = np.eye(na)
     # [dx; 1]+ = G [du; dx; 1]; the stage cost 1/2 [du; dx; 1]' H [du; dx; 1]; padding: steps that change nothing
-    G, H = np.zeros((L, blocks, na, s)), np.zeros((L, blocks, s, s))
-    _by_steps(G[..., :n, :m], B, 0.0)
-    _by_steps(G[..., :n, m:-1], A, np.eye(n))
-    G[..., n, -1] = 1.0
-    _by_steps(H[..., :m, :m], luu, np.eye(m))
-    _by_steps(H[..., :m, m:-1], lux, 0.0)
-    _by_steps(H[..., :m, -1], lu, 0.0)
-    _by_steps(H[..., m:-1, m:-1], lxx, 0.0)
-    _by_steps(H[..., m:-1, -1], lx, 0.0)
-    H[..., m:, :m] = np.swapaxes(H[..., :m, m:], -1, -2)
-    H[..., -1, m:-1] = H[..., m:-1, -1]
-    Gt = np.ascontiguousarray(np.swapaxes(G, -1, -2))
-    B_a, Bt = G[..., :m], Gt[..., :m, :]
+    G, H = np.zeros((L * blocks, na, s)), np.zeros((L * blocks, s, s))
+    G[:T, :n, :m], G[:T, :n, m:-1], G[:, n, -1] = B, A, 1.0
+    H[:T, :m, :m], H[:T, :m, m:-1], H[:T, :m, -1], H[:T, m:-1, m:-1], H[:T, m:-1, -1] = luu, lux, lu, lxx, lx
+    if L * blocks > T:
+        G[T:, :n, m:-1], H[T:, :m, :m] = np.eye(n), np.eye(m)
+    H[:, m:, :m] = np.swapaxes(H[:, :m, m:], -1, -2)
+    H[:, -1, m:-1] = H[:, m:-1, -1]
+    G, H = G.reshape(blocks, L, na, s), H.reshape(blocks, L, s, s)  # step j of every block: [:, j]
     luu, lux_a = H[..., :m, :m], H[..., :m, m:]
     with np.errstate(all="ignore"):
-        luu_inv, ok = _inverse_spd(luu)
-    if not ok.all():
-        return None
-    gain = luu_inv @ lux_a  # du = w - gain [dx; 1]
-    F = G[..., m:] - B_a @ gain
-    Ft = np.ascontiguousarray(np.swapaxes(F, -1, -2))
-    C = B_a @ luu_inv @ Bt
-    J = H[..., m:, m:] - np.swapaxes(lux_a, -1, -2) @ gain
-    with np.errstate(all="ignore"):
-        # (1) every block's composed map, from its last step back to its first, all blocks at once
-        EA, EC, EJ = F[-1], C[-1], J[-1]
+        gain, ok = _solve_spd(luu, lux_a)  # du = w - gain [dx; 1]
+        if not ok.all():
+            return None
+        BF = G.copy()  # [B, F]: the control and the dynamics without control, F = [A, 0; 0, 1] - B gain
+        BF[..., m:] -= G[..., :m] @ gain
+        BFt = np.swapaxes(BF, -1, -2)
+        J = H[..., m:, m:] - np.swapaxes(lux_a, -1, -2) @ gain
+        # (1) every block's composed map, from its last step back to its first, all blocks at once: step j
+        # (F, C = B luu^{-1} B', J) onto the run (EA, EC, EJ) after it, with S = luu + B'EJ B (Woodbury)
+        B_last = BF[:, -1, :, :m]
+        EA, EC, EJ = BF[:, -1, :, m:], B_last @ _solve(luu[:, -1], BFt[:, -1, :m]), J[:, -1]
         for j in range(L - 2, -1, -1):
-            BtJ = Bt[j] @ EJ
-            Y = _inverse(luu[j] + BtJ @ B_a[j]) @ BtJ  # (I + C_j EJ)^{-1} = I - B_j Y
-            EAW = EA @ (eye_a - B_a[j] @ Y)
-            EC = EAW @ C[j] @ EA.mT + EC
-            EJ = Ft[j] @ (EJ - Y.mT @ BtJ) @ F[j] + J[j]
-            EA = EAW @ F[j]
+            W = BFt[:, j] @ EJ @ BF[:, j]  # [[B'EJ B, B'EJ F], [F'EJ B, F'EJ F]]
+            S_inv = _inverse(W[:, :m, :m] + luu[:, j])
+            V = S_inv @ W[:, :m, m:]
+            EAG = EA @ BF[:, j]  # [EA B, EA F]
+            EAB = EAG[..., :m]
+            EC = EAB @ S_inv @ EAB.mT + EC
+            EA = EAG[..., m:] - EAB @ V
+            EJ = W[:, m:, m:] - W[:, m:, :m] @ V + J[:, j]
         # (2) the cost-to-go at every block end: the maps of all later blocks composed (in the same
         # closed form as in (1)) onto the terminal cost, for every block at once by doubling:
         # after the round of d, element i is the composition of the maps i+1 .. i+2d (or to the end),
         # and the terminal cost is the last map (no dynamics left: A = C = 0, J = [Pf, pf; pf', 0])
-        SA, SC, SJ = np.empty_like(EA), np.empty_like(EC), np.empty_like(EJ)
+        SA, SC, SJ = np.empty((3, blocks, na, na))
         SA[:-1], SC[:-1], SJ[:-1] = EA[1:], EC[1:], EJ[1:]
         SA[-1], SC[-1], SJ[-1] = 0.0, 0.0, 0.0
         SJ[-1, :n, :n], SJ[-1, :n, n], SJ[-1, n, :n] = Pf, pf, pf
+        eye_a = np.eye(na)
         d = 1
         while d < blocks:  # compose i (earlier) with i + d (later)
             A_i, C_i, J_i, A_j, C_j, J_j = SA[:-d], SC[:-d], SJ[:-d], SA[d:], SC[d:], SJ[d:]
@@ -264,22 +273,24 @@ def riccati_scan(
             SC[:-d] = AM @ C_i @ A_j.mT + C_j
             SA[:-d] = AM @ A_i
             d *= 2
-        P_end = SJ
-        if not np.all(np.isfinite(P_end)):
+        if not np.all(np.isfinite(SJ)):
             return None
         # (3) the ordinary recursion inside every block from its true end value, all blocks at once
-        gains = np.empty((L, blocks, m, na))
-        P = P_end
+        # (`Q` over [du; dx; 1]: [[Quu, Qux], [Qxu, Qxx]]; gains [K, k] = -Quu^{-1} Qux)
+        gains = np.empty((blocks, L, m, na))
+        P = SJ
         for j in range(L - 1, -1, -1):
-            Q = Gt[j] @ P @ G[j] + H[j]  # [[Quu, Qux], [Qxu, Qxx]] over [du; dx; 1]
-            Quu_inv, ok = _inverse_spd(Q[:, :m, :m])
-            if not ok.all():
-                return None
+            Q = np.swapaxes(G[:, j], -1, -2) @ P @ G[:, j]
+            Q += H[:, j]
             Qux = Q[:, :m, m:]
-            gains[j] = K = -Quu_inv @ Qux
-            P = Q[:, m:, m:] + Qux.mT @ K
-            P = 0.5 * (P + P.mT)
-    gains = np.swapaxes(gains, 0, 1).reshape(blocks * L, m, na)[:T]
+            K, definite = _solve_spd(Q[:, :m, :m], Qux)
+            if not definite.all():
+                return None
+            np.negative(K, out=gains[:, j])
+            P = Q[:, m:, m:] - Qux.mT @ K
+            P += P.mT
+            P *= 0.5
+    gains = gains.reshape(blocks * L, m, na)[:T]
     return LQSolution(k=gains[:, :, n], K=gains[:, :, :n])
 
 
@@ -308,25 +319,29 @@ def _newton(
     and controls, and `p`: states `X[:p+1]` and controls `U[:p]` are the rollout's own (every defect
     before them within the tolerance). With a finite `bound`, `UNFAITHFUL` as soon as one of those
     states leaves `predicted: (N, n)` by more than `bound`."""
-    scale = 1.0 + np.abs(X).max()
+    threshold = tolerance * (1.0 + np.abs(X).max())
+    plan, zeros = plan_states[:-1], np.zeros(X.shape[1])
     largest, growing = np.inf, 0
     with np.errstate(all="ignore"):
         for _ in range(max_iterations + 1):
-            U = base + (gains @ (X[:-1] - plan_states[:-1])[:, :, None])[:, :, 0]
-            defects = model.step(X[:-1], U, dt) - X[1:]
+            U = (gains @ (X[:-1] - plan)[:, :, None])[:, :, 0]
+            U += base
+            defects = model.step(X[:-1], U, dt)
+            defects -= X[1:]
             worst = np.abs(defects).max(axis=1)
-            inexact = ~(worst <= tolerance * scale)  # also NaN
-            if not inexact.any():
+            previous, largest = largest, float(worst.max())
+            if largest <= threshold:  # every defect within the tolerance (not so where one is NaN)
                 return _Newton.CONVERGED, X, U, len(U)
-            exact = int(np.argmax(inexact))
+            exact = int(np.argmax(~(worst <= threshold)))  # the first inexact step
             if bound < np.inf and np.abs(X[: exact + 1] - predicted[: exact + 1]).max() > bound:
                 return _Newton.UNFAITHFUL, X, U, exact
-            previous, largest = largest, worst.max()
             growing = growing + 1 if largest > previous else 0
-            if not np.isfinite(largest) or growing == 2:  # Newton diverging
+            if not math.isfinite(largest) or growing == 2:  # Newton diverging
                 return _Newton.DIVERGED, X, U, exact
             A, B = model.jacobians(X[:-1], U, dt)
-            X = X + affine_scan(A + B @ gains, defects, np.zeros(X.shape[1]))
+            M = B @ gains
+            M += A
+            X = X + affine_scan(M, defects, zeros)
     return _Newton.DIVERGED, X, U, exact
 
 
@@ -411,27 +426,32 @@ def closed_loop_steps(
     predicted: np.ndarray,
     bound: float,
 ) -> tuple[np.ndarray, np.ndarray] | None:
-    """`closed_loop_scan`'s rollout one step at a time (where Newton does not converge), in
-    scalar arithmetic (`model.step_into`, no numpy call per step); None as soon as a state leaves
-    `predicted: (N, n)` by more than `bound` (max norm) or is not finite: the caller rejects
-    such a rollout whatever its rest.
+    """`closed_loop_scan`'s rollout one step at a time (where Newton does not converge, and on short
+    horizons, where it is the faster way), in scalar arithmetic (`model.step_into`, no numpy call per
+    step); None where a state leaves `predicted: (N, n)` by more than `bound` (max norm) or is not
+    finite: the caller rejects such a rollout whatever its rest.
 
     `plan_states: (N, n)`, `plan_controls: (N-1, m)`, `gains: (N-1, m, n)`, `feedforward: (N-1, m)`.
     Returns the states `(N, n)` and the applied controls `(N-1, m)`.
     """
     T, n = plan_controls.shape[0], plan_states.shape[1]
     base = (plan_controls + feedforward).tolist()
-    plan, rows, targets = plan_states.tolist(), gains.tolist(), predicted.tolist()
+    plan, rows = plan_states.tolist(), gains.tolist()
     step = model.step_into
     x = [float(v) for v in x0]
     states, controls = [x], []
-    for k in range(T):
-        error = list(map(sub, x, plan[k]))
-        u = [b + sum(map(mul, row, error)) for b, row in zip(base[k], rows[k], strict=True)]
-        x = [0.0] * n
-        step(states[-1], u, dt, x)
-        if not max(map(abs, map(sub, x, targets[k + 1]))) <= bound:  # also NaN
+    try:
+        for k in range(T):
+            error = list(map(sub, x, plan[k]))
+            u = [b + sum(map(mul, row, error)) for b, row in zip(base[k], rows[k], strict=True)]
+            x = [0.0] * n
+            step(states[-1], u, dt, x)
+            states.append(x)
+            controls.append(u)
+    except (ValueError, OverflowError):  # math.cos(inf): the rollout left every bound
+        return None
+    X = np.array(states)
+    with np.errstate(all="ignore"):
+        if not np.abs(X - predicted).max() <= bound:  # also NaN
             return None
-        states.append(x)
-        controls.append(u)
-    return np.array(states), np.array(controls)
+    return X, np.array(controls)

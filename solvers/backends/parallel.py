@@ -18,6 +18,10 @@ from .base import (
 )
 
 CLOSED_LOOP_TOLERANCE = 1e-15  # of the state scale: a few round-offs (the line search's rollouts stop at 1e-13)
+# Closed loops of fewer steps are rolled out by the scalar loop (`scan.closed_loop_steps`, about 2-3 us a
+# step) rather than by Newton (2-3 Newton iterations of a few blocked scans each): measured faster below
+# about 110 steps with `unicycle3` and 70 with `diffdrive7`.
+PLAIN_LOOP_STEPS = 80
 
 
 class ParallelBackend(BackendBase):
@@ -26,10 +30,12 @@ class ParallelBackend(BackendBase):
     `u = U + alpha k + K (x - X)`, rolled out by Newton's method on the whole trajectory
     (`scan.faithful_rollout`, started from the linearized prediction); where that does not
     converge (large steps, far from the optimum) by the plain loop (counted in
-    `sequential_rollouts`): the same rollout either way. A rollout is given up as soon as a state
-    of it leaves the trust region (`faithful`), which rejects it whatever the rest. With `ddp` the second-order dynamics
-    terms are weighted by the costates, as in the sequential passes (Pantoja's exact Newton
-    step of `J(U)`). `mu` adds `mu |du|^2 / 2` to the subproblem, as theirs do. No box-QP form: refuses limits.
+    `sequential_rollouts`): the same rollout either way. Below `PLAIN_LOOP_STEPS` steps every closed
+    loop is the plain loop in scalar arithmetic (`scan.closed_loop_steps`), the faster way there.
+    A rollout is given up as soon as a state of it leaves the trust region (`faithful`), which
+    rejects it whatever the rest. With `ddp` the second-order dynamics terms are weighted by the
+    costates, as in the sequential passes (Pantoja's exact Newton step of `J(U)`). `mu` adds
+    `mu |du|^2 / 2` to the subproblem, as theirs do. No box-QP form: refuses limits.
     """
 
     name = "parallel"
@@ -91,10 +97,12 @@ class ParallelBackend(BackendBase):
         def roll(alpha: float, X_out: np.ndarray, U_out: np.ndarray) -> bool:
             guess = X + alpha * step_X  # the linearized prediction
             surely = 1.001 * tolerated(X, np.array([alpha]), step_X)[0]  # beyond it surely not `faithful`
-            rolled, plain = scan.faithful_rollout(
-                problem.model, problem.dt, problem.x0, X, U, bp.K, alpha * bp.k, guess, surely
-            )
-            self.sequential_rollouts += plain  # Newton did not converge (a large step far from the optimum)
+            args = (problem.model, problem.dt, problem.x0, X, U, bp.K, alpha * bp.k, guess, surely)
+            if len(U) < PLAIN_LOOP_STEPS:
+                rolled = scan.closed_loop_steps(*args)
+            else:
+                rolled, plain = scan.faithful_rollout(*args)
+                self.sequential_rollouts += plain  # Newton did not converge (a large step far from the optimum)
             if rolled is not None:
                 X_out[:], U_out[:] = rolled
             return rolled is not None
@@ -110,7 +118,13 @@ class ParallelBackend(BackendBase):
     ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         """Newton on the trajectory (`scan.closed_loop_scan`, started from `plan_states`) until every
         step's defect is within `CLOSED_LOOP_TOLERANCE` of the state scale (the states then follow
-        the model to round-off, as the plain loop's do), or where it does not get there the plain loop."""
+        the model to round-off, as the plain loop's do), or where it does not get there (and below
+        `PLAIN_LOOP_STEPS` steps) the plain loop."""
+        if len(plan_controls) < PLAIN_LOOP_STEPS:
+            zeros = np.zeros(plan_controls.shape)
+            rolled = scan.closed_loop_steps(problem.model, problem.dt, x0, plan_states, plan_controls, gains, zeros,
+                                            plan_states, np.inf)  # fmt: skip
+            return rolled if rolled is not None else plain_loop(problem.step, x0, plan_states, plan_controls, gains)
         rolled = scan.closed_loop_scan(
             problem.model, problem.dt, x0, plan_states, plan_controls, gains, tolerance=CLOSED_LOOP_TOLERANCE
         )
