@@ -268,10 +268,11 @@ def riccati_scan(
                 M_inv = np.linalg.inv(eye_a + C_i @ J_j)  # (I + C_i J_j)^{-1}; its transpose is (I + J_j C_i)^{-1}
             except np.linalg.LinAlgError:  # singular only where the problem is not convex
                 return None
-            AM = A_j @ M_inv
             SJ[:-d] = A_i.mT @ M_inv.mT @ J_j @ A_i + J_i
-            SC[:-d] = AM @ C_i @ A_j.mT + C_j
-            SA[:-d] = AM @ A_i
+            if 2 * d < blocks:  # the last round needs no maps
+                AM = A_j @ M_inv
+                SC[:-d] = AM @ C_i @ A_j.mT + C_j
+                SA[:-d] = AM @ A_i
             d *= 2
         if not np.all(np.isfinite(SJ)):
             return None

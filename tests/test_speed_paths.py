@@ -1,14 +1,16 @@
 """The fast paths added for speed give the answers of the slow ones: MPC's cheap windows
 (`TrackingProblem.window`) against windows built and validated from scratch, the scalar
 fallback rollout (`scan.closed_loop_steps`) and the line search's rollout (`scan.faithful_rollout`)
-against the numpy forward pass, the models'
+against the numpy forward pass, the parallel backend's scalar closed loops on short horizons against
+Newton's, the models'
 written-out DDP terms (`hessian_terms`) against the contraction of their full second derivatives."""
 
 import numpy as np
 import pytest
 
 from solvers import ILQROptions, ilqr, linearize, rollout
-from solvers.backends import forward_pass, linear_step
+from solvers.backends import ParallelBackend, forward_pass, linear_step
+from solvers.backends.parallel import PLAIN_LOOP_STEPS
 from solvers.models import MODELS, Model
 from solvers.mpc import mpc
 from solvers.plants import Plant, PlantSpec
@@ -141,3 +143,32 @@ def test_line_search_rollout_falls_back_to_the_plain_loop_and_stops_on_unfaithfu
     rolled, plain = faithful_rollout(*args[:-1], 0.01 * bp.k, predicted, np.inf)
     assert not plain
     np.testing.assert_allclose(rolled[0], Xs[0], rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("name", ["bell_unicycle3_N100", "bell_diffdrive7_N100"])
+@pytest.mark.parametrize("steps", [1, 12, PLAIN_LOOP_STEPS - 1])
+def test_short_closed_loops_of_the_parallel_backend_are_the_newton_ones(name, steps):
+    # below PLAIN_LOOP_STEPS the parallel backend rolls closed loops out by the scalar loop: the same
+    # states and controls as Newton's (its way on longer horizons), near the optimum and far from it
+    full, _ = load_reference(name)
+    problem = full.window(0, steps, full.x0)
+    U = problem.ur + 0.01 * np.random.default_rng(2).normal(size=problem.ur.shape)
+    X = rollout(problem, U)
+    A, B = linearize(problem, X, U)
+    bp = backward_pass(problem, X, U, A, B)
+    backend = ParallelBackend()
+    for alpha in (1.0, 0.25, 0.01):
+        plan_controls = U + alpha * bp.k
+        predicted = X + alpha * linear_step(A, B, bp.k, bp.K)[0]
+        newton = closed_loop_scan(
+            problem.model, problem.dt, problem.x0, X, plan_controls, bp.K, guess=predicted, tolerance=1e-15
+        )
+        assert newton is not None
+        states, controls = backend.closed_loop(problem, problem.x0, X, plan_controls, bp.K)
+        np.testing.assert_allclose(states, newton[0], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(controls, newton[1], rtol=0, atol=1e-12)
+        args = (problem.model, problem.dt, problem.x0, X, U, bp.K, alpha * bp.k, predicted, np.inf)
+        plain, (rolled, _) = closed_loop_steps(*args), faithful_rollout(*args)  # Newton's stops at 1e-13
+        np.testing.assert_allclose(plain[0], rolled[0], rtol=0, atol=1e-11)
+        np.testing.assert_allclose(plain[1], rolled[1], rtol=0, atol=1e-11 * (1.0 + np.abs(bp.K).max()))
+    assert np.abs(states - X).max() > 1e-6  # the closed loops are not the plan itself
