@@ -435,20 +435,22 @@ def closed_loop_steps(
     `plan_states: (N, n)`, `plan_controls: (N-1, m)`, `gains: (N-1, m, n)`, `feedforward: (N-1, m)`.
     Returns the states `(N, n)` and the applied controls `(N-1, m)`.
     """
-    T, n = plan_controls.shape[0], plan_states.shape[1]
+    n = plan_states.shape[1]
     base = (plan_controls + feedforward).tolist()
-    plan, rows = plan_states.tolist(), gains.tolist()
+    plan, rows = plan_states[:-1].tolist(), gains.tolist()
     step = model.step_into
     x = [float(v) for v in x0]
     states, controls = [x], []
+    append_state, append_control, zeros = states.append, controls.append, [0.0] * n
     try:
-        for k in range(T):
-            error = list(map(sub, x, plan[k]))
-            u = [b + sum(map(mul, row, error)) for b, row in zip(base[k], rows[k], strict=True)]
-            x = [0.0] * n
-            step(states[-1], u, dt, x)
-            states.append(x)
-            controls.append(u)
+        for plan_k, base_k, rows_k in zip(plan, base, rows, strict=True):
+            error = list(map(sub, x, plan_k))
+            u = [b + sum(map(mul, row, error)) for b, row in zip(base_k, rows_k, strict=True)]
+            next_x = zeros.copy()
+            step(x, u, dt, next_x)
+            append_state(next_x)
+            append_control(u)
+            x = next_x
     except (ValueError, OverflowError):  # math.cos(inf): the rollout left every bound
         return None
     X = np.array(states)
