@@ -416,6 +416,9 @@ def faithful_rollout(
     return (np.concatenate([X[:p], rest[0]]), np.concatenate([U[:p], rest[1]])), True
 
 
+_CHECKED_STEPS = 100  # `closed_loop_steps` gives up within this many steps of leaving the bound
+
+
 def closed_loop_steps(
     model: Model,
     dt: float,
@@ -442,19 +445,23 @@ def closed_loop_steps(
     x = [float(v) for v in x0]
     states, controls = [x], []
     append_state, append_control, zeros = states.append, controls.append, [0.0] * n
-    try:
-        for plan_k, base_k, rows_k in zip(plan, base, rows, strict=True):
-            error = list(map(sub, x, plan_k))
-            u = [b + sum(map(mul, row, error)) for b, row in zip(base_k, rows_k, strict=True)]
-            next_x = zeros.copy()
-            step(x, u, dt, next_x)
-            append_state(next_x)
-            append_control(u)
-            x = next_x
-    except (ValueError, OverflowError):  # math.cos(inf): the rollout left every bound
-        return None
-    X = np.array(states)
+    checked, start, T = [np.array([x])], 0, len(base)
     with np.errstate(all="ignore"):
-        if not np.abs(X - predicted).max() <= bound:  # also NaN
-            return None
-    return X, np.array(controls)
+        while start < T:  # a chunk of steps, then its states against `predicted` (a numpy call a step would cost more)
+            end = min(start + _CHECKED_STEPS, T)
+            try:
+                for plan_k, base_k, rows_k in zip(plan[start:end], base[start:end], rows[start:end], strict=True):
+                    error = list(map(sub, x, plan_k))
+                    u = [b + sum(map(mul, row, error)) for b, row in zip(base_k, rows_k, strict=True)]
+                    next_x = zeros.copy()
+                    step(x, u, dt, next_x)
+                    append_state(next_x)
+                    append_control(u)
+                    x = next_x
+            except (ValueError, OverflowError):  # math.cos(inf): the rollout has left every bound
+                return None
+            checked.append(np.array(states[start + 1 :]))
+            if not np.abs(checked[-1] - predicted[start + 1 : end + 1]).max() <= bound:  # also NaN
+                return None
+            start = end
+    return np.concatenate(checked), np.array(controls)
