@@ -138,32 +138,9 @@ def _inverse_2x2(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return S[..., ::-1, ::-1] * (_ADJUGATE_SIGNS / det[..., None, None]), det
 
 
-def _solve_2x2(S: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Batched `S^{-1} R` for `S: (..., 2, 2)`, `R: (..., 2, k)` in closed form, and the determinants."""
-    det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
-    solved = (S[..., ::-1, ::-1] * _ADJUGATE_SIGNS) @ R
-    solved /= det[..., None, None]
-    return solved, det
-
-
 def _inverse(S: np.ndarray) -> np.ndarray:
     """Batched inverse `(..., m, m)` (2x2 in closed form)."""
     return _inverse_2x2(S)[0] if S.shape[-1] == 2 else np.linalg.inv(S)
-
-
-def _solve(S: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """Batched `S^{-1} R`, `S: (..., m, m)`, `R: (..., m, k)` (2x2 in closed form; call under `np.errstate`)."""
-    return _solve_2x2(S, R)[0] if S.shape[-1] == 2 else np.linalg.solve(S, R)
-
-
-def _solve_spd(S: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Batched `S^{-1} R` of symmetric `S: (..., m, m)` and `R: (..., m, k)`, and the mask of the
-    positive definite `S` (where it is not, the solution is not `S^{-1} R`; call under `np.errstate`)."""
-    if S.shape[-1] == 2:
-        solved, det = _solve_2x2(S, R)
-        return solved, (S[..., 0, 0] > 0.0) & (det > 0.0)
-    inverse, ok = _inverse_spd(S)
-    return inverse @ R, ok
 
 
 def _inverse_spd(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -232,9 +209,10 @@ def riccati_scan(
     G, H = G.reshape(blocks, L, na, s), H.reshape(blocks, L, s, s)  # step j of every block: [:, j]
     luu, lux_a = H[..., :m, :m], H[..., :m, m:]
     with np.errstate(all="ignore"):
-        gain, ok = _solve_spd(luu, lux_a)  # du = w - gain [dx; 1]
+        luu_inv, ok = _inverse_spd(luu)
         if not ok.all():
             return None
+        gain = luu_inv @ lux_a  # du = w - gain [dx; 1]
         BF = G.copy()  # [B, F]: the control and the dynamics without control, F = [A, 0; 0, 1] - B gain
         BF[..., m:] -= G[..., :m] @ gain
         BFt = np.swapaxes(BF, -1, -2)
@@ -242,7 +220,7 @@ def riccati_scan(
         # (1) every block's composed map, from its last step back to its first, all blocks at once: step j
         # (F, C = B luu^{-1} B', J) onto the run (EA, EC, EJ) after it, with S = luu + B'EJ B (Woodbury)
         B_last = BF[:, -1, :, :m]
-        EA, EC, EJ = BF[:, -1, :, m:], B_last @ _solve(luu[:, -1], BFt[:, -1, :m]), J[:, -1]
+        EA, EC, EJ = BF[:, -1, :, m:], B_last @ luu_inv[:, -1] @ BFt[:, -1, :m], J[:, -1]
         for j in range(L - 2, -1, -1):
             W = BFt[:, j] @ EJ @ BF[:, j]  # [[B'EJ B, B'EJ F], [F'EJ B, F'EJ F]]
             S_inv = _inverse(W[:, :m, :m] + luu[:, j])
@@ -284,11 +262,11 @@ def riccati_scan(
             Q = np.swapaxes(G[:, j], -1, -2) @ P @ G[:, j]
             Q += H[:, j]
             Qux = Q[:, :m, m:]
-            K, definite = _solve_spd(Q[:, :m, :m], Qux)
-            if not definite.all():
+            Quu_inv, ok = _inverse_spd(Q[:, :m, :m])
+            if not ok.all():
                 return None
-            np.negative(K, out=gains[:, j])
-            P = Q[:, m:, m:] - Qux.mT @ K
+            gains[:, j] = K = -Quu_inv @ Qux
+            P = Q[:, m:, m:] + Qux.mT @ K
             P += P.mT
             P *= 0.5
     gains = gains.reshape(blocks * L, m, na)[:T]
