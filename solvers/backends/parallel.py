@@ -90,8 +90,8 @@ class ParallelBackend(BackendBase):
         self, problem: TrackingProblem, X: np.ndarray, U: np.ndarray, bp: BackwardPass, alphas: np.ndarray,
         armijo: float, best: bool,
     ) -> LineSearch:  # fmt: skip
-        """Closed-loop rollouts by Newton (the plain loop where that diverges), largest step size
-        first (all of them with `best`)."""
+        """Closed-loop rollouts by Newton (the plain loop where that diverges, and below
+        `PLAIN_LOOP_STEPS` steps), largest step size first (all of them with `best`)."""
         step_X = bp.step[0]
 
         def roll(alpha: float, X_out: np.ndarray, U_out: np.ndarray) -> bool:
