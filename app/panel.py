@@ -313,9 +313,9 @@ class CheckedSlider:
                 elif how == "blur" and self.revert is not None:
                     self.revert(format_value(self.param, self._good))
                 return
+            self.message.visible = False  # first: whoever sees the new value sees no refusal
             self._good = value
             self._show(value)
-            self.message.visible = False
 
     def _show(self, value: Any) -> None:
         self._quiet.on = True

@@ -51,8 +51,8 @@ def test_a_box_outside_the_config_refuses_out_of_range_and_keeps_the_last_good_v
     wait_until(lambda: float(box.input_value()) == good, message="the box back at the last good value after a blur")
     assert slider.value == good
     enter(page, box, str(new), how)
-    wait_until(lambda: slider.value == new, message=f"{slider.label} = {new}")
-    assert not slider.message.visible
+    taken = f"{slider.label} = {new}, the refusal gone"
+    wait_until(lambda: slider.value == new and not slider.message.visible, message=taken)
     slider.value = good
 
 
