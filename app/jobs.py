@@ -143,7 +143,8 @@ class Jobs:
             if not stale():
                 self._on_failure(request, "; ".join(f"`{k}`: {m}" for k, m in exc.errors))
             return
-        iterates: list[np.ndarray] = []
+        runs: list[list[np.ndarray]] = []  # each run's accepted iterates, in the order run (a run restarts at 1)
+        N = scenario.problem.N
         max_iterations = request.config["ilqr.max_iterations"]
         last = [0.0]
 
@@ -156,9 +157,14 @@ class Jobs:
         def callback(info):
             if stale():
                 return Signal.STOP
+            if info.iteration == 1 or not runs:
+                runs.append([])
             if info.step_size > 0:
-                iterates.append(np.array(info.X[:, :3]))
-            report(f"iLQR iteration {info.iteration}, J = {info.cost:.6g}", info.iteration / max_iterations)
+                runs[-1].append(np.array(info.X[:, :3]))
+            knots = info.X.shape[0]
+            where = "" if knots == N else f" on the transient window (knots 0-{knots - 1}; its J)"
+            report(f"iLQR run {len(runs)}, iteration {info.iteration}{where}, J = {info.cost:.6g}",
+                   info.iteration / max_iterations)  # fmt: skip
             return None
 
         def mpc_progress(k: int, total: int):
@@ -177,8 +183,8 @@ class Jobs:
                 if stale():
                     return
                 if self._unusable(quick) is None:
-                    self._on_preview(quick, list(iterates), request)
-            iterates.clear()
+                    self._on_preview(quick, kept_iterates(runs, quick), request)
+            runs.clear()
         try:
             # from the config alone (never from the plan on screen): the answer does not depend on the
             # slider history and is the one `tracktune solve` gives
@@ -196,7 +202,7 @@ class Jobs:
         if reason is not None:
             self._on_failure(request, reason)
             return
-        self._on_solution(solution, iterates, request)
+        self._on_solution(solution, kept_iterates(runs, solution), request)
 
     def _preview_start(self, request: SolveRequest, scenario) -> np.ndarray | None:
         """The plan a preview starts from (the shown iLQR plan), or None: no preview (off, no
@@ -261,3 +267,14 @@ class Jobs:
         summary = {name: summarize(v) for name, v in values.items()}
         paths = {name: v["xy"] for name, v in values.items()}
         self._on_monte_carlo(MonteCarloResult(revision, summary, paths, done, (seed, seed + done - 1)))
+
+
+def kept_iterates(runs: list[list[np.ndarray]], solution: Solution) -> list[np.ndarray]:
+    """Of every run's accepted iterates (`runs`, each `(knots, 3)`, one list per run that iterated, in
+    the order run), those of the start the solution kept: its run on the transient window and on the
+    whole horizon (`ILQRStats.starts` lists the runs in the same order)."""
+    facts = solution.ilqr.stats.ilqr
+    if facts is None:
+        return [X for run in runs for X in run]
+    iterated = [s for s in facts.starts if s.iterations > 0]
+    return [X for s, run in zip(iterated, runs, strict=False) if s.start == facts.init for X in run]  # same length

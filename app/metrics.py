@@ -54,6 +54,11 @@ NOT_SHOWN = ("status", "error", "reason", "closed_loop", "closed_loop_reason")  
 LARGE = 1e7  # values this large are shown in 4 significant digits (a runaway's effort: no 30-digit fixed point)
 
 
+def plural(count: int, word: str) -> str:
+    """`1 iteration`, `2 iterations`."""
+    return f"{count} {word}{'' if count == 1 else 's'}"
+
+
 def metric(key: str) -> Metric:
     """The display of results key `key`; unknown keys get a label from their words
     (`max_position_error_after_k0` -> "max position error after knot 0 [m]")."""

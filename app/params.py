@@ -309,7 +309,8 @@ def _build_table() -> list[Param]:
             1e-1,
             log=True,
         ),
-        Param("ilqr.max_iterations", "int", 200, "iLQR", "iteration limit", 1, 2000, 1),
+        Param("ilqr.max_iterations", "int", 200, "iLQR", "iteration limit of each run (each start, on the transient "
+              "window and on the whole horizon)", 1, 2000, 1),  # fmt: skip
         Param("ilqr.ddp", "bool", True, "iLQR", "add the second-order dynamics terms (DDP; off: Gauss-Newton iLQR)"),
         Param(
             "ilqr.init",

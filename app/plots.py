@@ -16,6 +16,7 @@ import viser
 from solvers import ControllerResult, wrap_angle
 
 from .controllers import BY_KEY
+from .metrics import plural
 from .results import cost_terms
 from .scene import COLORS, draw_indices, hex_color, lighten
 from .session import Solution
@@ -126,20 +127,25 @@ def chart_data(solution: Solution, baseline: Solution | None) -> dict[str, tuple
 
 
 def kept_path_history(ilqr: ControllerResult) -> tuple[tuple[float, ...], str]:
-    """iLQR's cost per iteration on the way to the plan, and its legend: with `init: best` on a long
-    horizon the kept start's run on the transient window (its J: the window's knots plus the DARE
-    cost-to-go at its end, which stands for the rest) and then the whole horizon's run (from the
-    window's plan continued, so it starts where the window ended, up to that estimate)."""
+    """iLQR's cost after each iteration on the way to the plan (the start's first), and its legend:
+    the kept start's run, and with `init: best` on a long horizon first that start's run on the
+    transient window (its J: the window's knots plus the DARE cost-to-go at its end, which stands
+    for the rest), then the whole horizon's iterations (from the window's plan continued: its start
+    is the window's end, up to that estimate, so it is not drawn twice)."""
     facts = ilqr.stats.ilqr
-    window = None if facts is None else facts.window_run()
-    if window is None:
+    if facts is None:
         return tuple(ilqr.cost_history), "iLQR cost J"
+    others = sum(s.iterations for s in facts.starts if s.start != facts.init)
+    besides = f"; the other start: {others} more" if others else ""
+    window = facts.window_run()
+    if window is None:
+        return tuple(ilqr.cost_history), f"iLQR cost J ({facts.init} start{besides})"
     whole = facts.starts[-1]
     label = (
-        f"iLQR J: {window.iterations} iterations on knots 0-{window.knots - 1}, "
-        f"then {whole.iterations} on all {whole.knots}"
+        f"iLQR J, {facts.init} start: {plural(window.iterations, 'iteration')} on knots 0-{window.knots - 1}, "
+        f"then {whole.iterations} on all {whole.knots}{besides}"
     )
-    return window.cost_history + tuple(ilqr.cost_history), label
+    return window.cost_history + tuple(ilqr.cost_history[1:]), label
 
 
 def elapsed(t: np.ndarray, k_time: float) -> np.ndarray:
@@ -168,7 +174,7 @@ class Plots:
             ({"label": "iteration"}, _series("iLQR cost J", hex_color(COLORS["ilqr"]))),
             title="iLQR cost J per iteration",
             scales={"x": {"time": False}, "y": {"distr": 3}},
-            axes=_axes("J [-]", "iteration"),
+            axes=({"label": "iteration"}, {"label": "J [-]", "size": 72}),  # room for "100,000"
             aspect=1.5,
         )
         # the server's (or client's) atomic(): a chart's new series and data arrive together

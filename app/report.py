@@ -120,10 +120,13 @@ def _controller_json(result: ControllerResult, with_iterations: bool) -> dict[st
             "solve_time_s": float(result.solve_time_s),
         }
     if result.stats.ilqr is not None:  # every run, the transient window's first (`knots` below N)
+        doc["init"] = result.stats.ilqr.init  # the start kept
+        doc["all_iterations"] = result.stats.ilqr.all_iterations  # the table's "iterations (all runs)"
         doc["starts"] = [
-            {"start": s.start, "knots": s.knots, "cost": s.cost, "status": str(s.status), "iterations": s.iterations}
+            {"start": s.start, "knots": s.knots, "cost": s.cost, "status": str(s.status), "iterations": s.iterations,
+             "cost_history": list(s.cost_history)}
             for s in result.stats.ilqr.starts
-        ]
+        ]  # fmt: skip
     return doc
 
 

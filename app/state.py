@@ -19,6 +19,7 @@ from typing import Any
 
 from .config import Config, ConfigError
 from .controllers import BY_KEY
+from .metrics import plural
 from .session import Solution
 
 MAX_HISTORY = 100  # undo steps kept
@@ -315,4 +316,7 @@ def solved_line(s: Solution) -> str:
     away = [BY_KEY[name].label for name in s.ran_away()]
     if away:
         lqr += f"  \n⚠ the closed loop of {', '.join(away)} ran away from the path (see Results)"
-    return f"**Solved** in {1e3 * s.solve_time_s:.1f} ms ({', '.join(parts)}, {s.ilqr.iterations} iLQR iterations){lqr}"
+    runs = s.ilqr.stats.ilqr
+    total = s.ilqr.iterations if runs is None else runs.all_iterations  # as the table's "iterations (all runs)"
+    its = plural(total, "iLQR iteration") + ("" if runs is None or len(runs.starts) == 1 else " (all runs)")
+    return f"**Solved** in {1e3 * s.solve_time_s:.1f} ms ({', '.join(parts)}, {its}){lqr}"

@@ -271,6 +271,10 @@ def ilqr(
         tried = solve_from_starts(problem, starts, options, optimize, callback)
     run = tried.kept
     status, reason = run.status, run.reason
+    cut = [s.start for s in tried.outcomes if s.knots < problem.N and s.status == Status.MAX_ITERATIONS]
+    if cut:  # the basin was chosen between runs that had not converged
+        starts = f"{' and '.join(cut)} start{'s' * (len(cut) > 1)}"
+        reason += f"; on the transient window the {starts} reached max_iterations"
     if tried.stopped:
         status, reason = Status.STOPPED, "stopped by callback"
     X, U = run.X, run.U

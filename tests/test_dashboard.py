@@ -36,10 +36,24 @@ def test_initial_solve_is_on_screen(dashboard):
     facts = d.solution.ilqr.stats.ilqr
     window = facts.window_run()
     assert window is not None and window.knots < p.N and facts.starts[-1].knots == p.N
-    np.testing.assert_allclose(cost, window.cost_history + d.solution.ilqr.cost_history)
-    assert d.plots.cost.series[1]["label"].startswith(f"iLQR J: {window.iterations} iterations on knots 0-")
+    np.testing.assert_allclose(cost, window.cost_history + d.solution.ilqr.cost_history[1:])
+    assert len(cost) == len(window.cost_history) + len(d.solution.ilqr.cost_history) - 1  # the junction once
+    legend = d.plots.cost.series[1]["label"]
+    assert legend.startswith(f"iLQR J, {facts.init} start: {window.iterations} iteration"), legend
+    assert f"on knots 0-{window.knots - 1}, then {d.solution.ilqr.iterations} on all {p.N}" in legend
     assert "nominal speed 1.232 m/s" in d.derived.content
     assert d.time.max == pytest.approx(9.9)
+
+
+def test_the_iterates_shown_are_the_kept_starts_window_run_then_its_whole_horizon_run(dashboard):
+    d = dashboard
+    facts, p = d.solution.ilqr.stats.ilqr, d.solution.scenario.problem
+    window = facts.window_run()
+    other = next(s for s in facts.starts if s.start != facts.init)  # the start not kept: its iterates are not drawn
+    assert other.iterations > 0
+    shapes = [X.shape for X in d._iterates]
+    accepted_window, accepted_whole = len(window.cost_history) - 1, len(d.solution.ilqr.cost_history) - 1
+    assert shapes == [(window.knots, 3)] * accepted_window + [(p.N, 3)] * accepted_whole
 
 
 def test_every_parameter_has_a_control_in_its_folder(dashboard):

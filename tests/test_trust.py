@@ -201,6 +201,15 @@ def test_init_best_chooses_the_basin_on_the_transient_window(model, N):
     assert np.abs(cost_gradient(problem, best.plan_controls)).max() <= TIGHT.gradient_tolerance
 
 
+def test_a_window_run_cut_by_max_iterations_is_said_in_the_reason():
+    problem = long_bell("unicycle3", 1000)
+    result = ilqr(problem, options=replace(TIGHT, max_iterations=3))
+    window = [s for s in result.stats.ilqr.starts if s.knots < problem.N]
+    assert len(window) == 2 and all(s.status == Status.MAX_ITERATIONS for s in window)
+    assert result.reason.endswith("on the transient window the lqr and nominal (careful) starts reached max_iterations")
+    assert result.stats.ilqr.all_iterations == 3 + 3 + result.iterations
+
+
 def test_a_cancel_in_the_transient_window_gives_a_plan_for_the_whole_horizon():
     problem = long_bell("unicycle3", 1000)
     result = ilqr(problem, options=TIGHT, callback=lambda info: Signal.STOP if info.iteration == 2 else None)
