@@ -276,5 +276,5 @@ def kept_iterates(runs: list[list[np.ndarray]], solution: Solution) -> list[np.n
     facts = solution.ilqr.stats.ilqr
     if facts is None:
         return [X for run in runs for X in run]
-    iterated = [s for s in facts.starts if s.iterations > 0]
-    return [X for s, run in zip(iterated, runs, strict=False) if s.start == facts.init for X in run]  # same length
+    iterated = [s for s in facts.starts if s.iterations > 0]  # the runs that called back, one list each
+    return [X for s, run in zip(iterated, runs, strict=False) if s.start == facts.init for X in run]
