@@ -136,7 +136,7 @@ def kept_path_history(ilqr: ControllerResult) -> tuple[tuple[float, ...], str]:
     if facts is None:
         return tuple(ilqr.cost_history), "iLQR cost J"
     others = sum(s.iterations for s in facts.starts if s.start != facts.init)
-    besides = f"; the other start: {others} more" if others else ""
+    besides = f"; the other start ran {others}" if others else ""
     window = facts.window_run()
     if window is None:
         return tuple(ilqr.cost_history), f"iLQR cost J ({facts.init} start{besides})"
