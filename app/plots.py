@@ -126,6 +126,9 @@ def chart_data(solution: Solution, baseline: Solution | None) -> dict[str, tuple
     return out
 
 
+ITERATION_TICKS = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000]  # the cost chart's x tick steps
+
+
 def kept_path_history(ilqr: ControllerResult) -> tuple[tuple[float, ...], str]:
     """iLQR's cost after each iteration on the way to the plan (the start's first), and its legend:
     the kept start's run, and with `init: best` on a long horizon first that start's run on the
@@ -174,7 +177,8 @@ class Plots:
             ({"label": "iteration"}, _series("iLQR cost J", hex_color(COLORS["ilqr"]))),
             title="iLQR cost J per iteration",
             scales={"x": {"time": False}, "y": {"distr": 3}},
-            axes=({"label": "iteration"}, {"label": "J [-]", "size": 72}),  # room for "100,000"
+            # whole iterations on x (uPlot's `incrs`: the tick steps it may take); room for "100,000" on y
+            axes=({"label": "iteration", "incrs": ITERATION_TICKS}, {"label": "J [-]", "size": 72}),
             aspect=1.5,
         )
         # the server's (or client's) atomic(): a chart's new series and data arrive together
