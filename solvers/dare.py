@@ -24,8 +24,27 @@ def dare_residual(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, S:
         return np.abs(residual).max(axis=(1, 2)) / np.abs(S).max(axis=(1, 2))
 
 
+DOUBLING_STEPS = 40  # the structured doubling's steps at most
+DOUBLING_TOLERANCE = 1e-8  # its relative step below which a knot has stopped
+
+
+def settled(
+    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, S: np.ndarray, stopped: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The doubling's solutions `S: (N, n, n)` symmetrized, and the mask `(N,)` of the knots taken:
+    those whose doubling `stopped` and whose DARE residual is below `DARE_RESIDUAL` (False where not
+    finite). One acceptance rule for every doubling (numpy's here, numba's in `solvers.fast`)."""
+    S = 0.5 * (S + S.transpose(0, 2, 1))
+    return S, stopped & (dare_residual(A, B, Q, R, S) <= DARE_RESIDUAL)
+
+
 def dare_batch(
-    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, max_iterations: int = 40, tolerance: float = 1e-8
+    A: np.ndarray,
+    B: np.ndarray,
+    Q: np.ndarray,
+    R: np.ndarray,
+    max_iterations: int = DOUBLING_STEPS,
+    tolerance: float = DOUBLING_TOLERANCE,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Stabilizing DARE solutions `S: (N, n, n)` of `(A[k], B[k], Q, R)` for all k at once, by
     the structured doubling algorithm vectorized over k, and the mask `(N,)` of knots where it
@@ -62,11 +81,9 @@ def dare_batch(
                 break
             if pending.sum() < len(active) // 2:
                 active, G, H, Ak, pending = active[pending], G[pending], H[pending], Ak[pending], pending[pending]
-    converged = np.ones(N, dtype=bool)
-    converged[active[pending]] = False
-    S = 0.5 * (S + S.transpose(0, 2, 1))
-    converged &= dare_residual(A, B, Q, R, S) <= DARE_RESIDUAL  # also False where not finite
-    return S, converged
+    stopped = np.ones(N, dtype=bool)
+    stopped[active[pending]] = False
+    return settled(A, B, Q, R, S, stopped)
 
 
 def dare_reduced(

@@ -514,18 +514,15 @@ def _invert_py(M, out):
 _matmul, _invert = _matmul_py, _invert_py  # replaced by their compiled forms in `kernels`
 
 
-def dare_batch(
-    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, max_iterations: int = 40, tolerance: float = 1e-8
-) -> tuple[np.ndarray, np.ndarray]:
+def dare_batch(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """`dare.dare_batch` compiled: the stabilizing DARE solutions `S: (N, n, n)` of every knot
-    `(A[k]: (n, n), B[k]: (n, m), Q, R)` and the mask `(N,)` of those settled (step below
-    `tolerance`, then the same residual test `dare.DARE_RESIDUAL`)."""
-    from .dare import DARE_RESIDUAL, dare_residual
+    `(A[k]: (n, n), B[k]: (n, m), Q, R)` and the mask `(N,)` of those taken (`dare.settled`, the
+    same steps and rule as numpy's)."""
+    from .dare import DOUBLING_STEPS, DOUBLING_TOLERANCE, settled
 
     N, n, _ = A.shape
     G = B @ np.linalg.solve(R, B.transpose(0, 2, 1))  # B R^-1 B'
-    S, converged = np.empty((N, n, n)), np.empty(N, dtype=bool)
+    S, stopped = np.empty((N, n, n)), np.empty(N, dtype=bool)
     with np.errstate(all="ignore"):
-        kernels().dare(A, G, np.broadcast_to(Q, (N, n, n)), max_iterations, tolerance, S, converged)
-    S = 0.5 * (S + S.transpose(0, 2, 1))
-    return S, converged & (dare_residual(A, B, Q, R, S) <= DARE_RESIDUAL)
+        kernels().dare(A, G, np.broadcast_to(Q, (N, n, n)), DOUBLING_STEPS, DOUBLING_TOLERANCE, S, stopped)
+    return settled(A, B, Q, R, S, stopped)

@@ -28,6 +28,12 @@ def dare_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.
     Raises `np.linalg.LinAlgError` when there is no stabilizing solution, including the case
     where scipy returns a finite solution whose closed loop `A - B K` is not stable.
     """
+    return _scipy_dare(A, B, Q, R)[1]
+
+
+def _scipy_dare(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """scipy's DARE solution `S: (n, n)` of one knot and its gain `K: (m, n)`, checked stabilizing
+    (`dare_gain`'s errors)."""
     try:
         import scipy.linalg  # here: the batched doubling needs no scipy, and it costs 0.3 s at start-up
 
@@ -40,7 +46,7 @@ def dare_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.
     radius = np.abs(np.linalg.eigvals(A - B @ K)).max()
     if not radius < STABLE_RADIUS:
         raise np.linalg.LinAlgError(f"closed loop not stable (spectral radius {radius:.6f})")
-    return K
+    return S, K
 
 
 def dare_value(
@@ -53,11 +59,8 @@ def dare_value(
     if converged[0]:
         return S[0]
     try:
-        dare_gain(A, B, Q, R)  # raises where there is no stabilizing solution
-        import scipy.linalg
-
-        S = scipy.linalg.solve_discrete_are(A, B, Q, R)
-    except (np.linalg.LinAlgError, ValueError):
+        S = _scipy_dare(A, B, Q, R)[0]
+    except np.linalg.LinAlgError:  # no stabilizing solution
         return None
     return 0.5 * (S + S.T)
 
