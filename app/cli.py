@@ -403,6 +403,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
 
 def _tune_summary(result, where: str) -> str:
+    from .tune import heldout_name  # the tune extra's module: imported where tuning ran
+
     spec = result.spec
     failed = sum(t.error is not None for t in result.trials)
     lines = [
@@ -428,7 +430,7 @@ def _tune_summary(result, where: str) -> str:
             ]
         )
     for t in result.best:
-        held = result.heldout.get("tuned" if len(result.best) == 1 else f"trial {t.number}", {})
+        held = result.heldout.get(heldout_name(result, t), {})
         rows.append(
             [
                 f"trial {t.number}",

@@ -25,7 +25,7 @@ from solvers import BackendChoice, Signal
 from solvers.montecarlo import monte_carlo, summarize
 
 from .config import Config, ConfigError
-from .session import Solution, build_scenario, closed_loop_laws, plant_spec, preview, solve
+from .session import Solution, build_scenario, closed_loop_laws, plant_spec, preview, solve, solve_lqr
 from .worker import LatestWinsWorker
 
 log = logging.getLogger(__name__)
@@ -174,9 +174,11 @@ class Jobs:
             return None
 
         plan = self._preview_start(request, scenario)
+        lqr = None  # with a preview: the LQR solved once, for it and for the solve
         if plan is not None:
             try:
-                quick = preview(scenario, plan, callback=callback, backends=self.backends)
+                lqr = solve_lqr(scenario, self.backends)
+                quick = preview(scenario, plan, callback=callback, backends=self.backends, lqr=lqr)
             except Exception:  # the full solve below still runs (and reports its error)
                 log.exception("preview failed")
             else:
@@ -188,7 +190,7 @@ class Jobs:
         try:
             # from the config alone (never from the plan on screen): the answer does not depend on the
             # slider history and is the one `tracktune solve` gives
-            solution = solve(scenario, callback=callback, mpc_progress=mpc_progress, backends=self.backends)
+            solution = solve(scenario, callback=callback, mpc_progress=mpc_progress, backends=self.backends, lqr=lqr)
         except Exception as exc:  # a solver bug must not take the dashboard down
             log.exception("solve failed")
             if not stale():

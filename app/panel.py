@@ -42,6 +42,11 @@ TABS: dict[str, tuple[str, ...]] = {
 _COST_FOLDERS = {"Q": TABS["Tune"][0], "Qf": TABS["Tune"][1], "R": TABS["Tune"][2]}
 
 
+def refusal_html(why: str) -> str:
+    """The red line under a control that did not take a value: "⚠ not applied: `why`"."""
+    return f"<span style='color:#c92a2a'>⚠ not applied: {why}</span>"
+
+
 @dataclass(frozen=True)
 class Display:
     label: str
@@ -237,7 +242,7 @@ class Control:
             label = self.label + (" ●" if value != default else "")
             if self.main.label != label:
                 self.main.label = label
-            text = f"<span style='color:#c92a2a'>⚠ not applied: {refused}</span>" if refused else ""
+            text = refusal_html(refused) if refused else ""
             if self.message.content != text:
                 self.message.content = text
             self.message.visible = bool(refused)
@@ -306,7 +311,7 @@ class CheckedSlider:
             try:
                 value = coerce(self.param, raw)
             except ValueError as exc:
-                self.message.content = f"<span style='color:#c92a2a'>⚠ not applied: `{self.label}`: {exc}</span>"
+                self.message.content = refusal_html(f"`{self.label}`: {exc}")
                 self.message.visible = True
                 if how == "live":  # a slider or a value from Python: back to the last good value at once
                     self._show(self._good)

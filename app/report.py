@@ -85,8 +85,7 @@ def format_table(solution: Solution) -> str:
         if i == 0:
             lines.append("  ".join("-" * w for w in widths))
     lines.append(f"better: lowest by more than {100 * BETTER_THRESHOLD:g}% of every other value (≈: all within it)")
-    for name in solution.ran_away():
-        reason = solution.controllers()[name].closed_loop_reason
+    for name, reason in solution.ran_away().items():
         lines.append(f"{LABELS[name]}: closed loop diverged: {reason}; never better")
     return "\n".join(lines)
 

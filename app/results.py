@@ -170,8 +170,7 @@ def results_markdown(solution: Solution, baseline: Solution | None, threshold: f
         if r is not None
     )
     lines += ["", f"<small>status: {status}</small>", "", _caption(threshold)]
-    for key in ran_away:
-        reason = solution.controllers()[key].closed_loop_reason
+    for key, reason in ran_away.items():
         label = BY_KEY[key].label
         lines.append(f"\n⚠ {label}'s closed loop ran away: {reason}; its numbers are a runaway's, never better")
     undefined = list(solution.lqr.stats.lqr.undefined_knots) if solution.lqr else None

@@ -249,6 +249,12 @@ def ilqr_options(config: Config, backends: BackendChoice = BackendChoice()) -> I
     )
 
 
+def all_iterations(result: ControllerResult) -> int:
+    """A controller's iterations as the tables show them: for iLQR every run's (both starts, the
+    transient window's too: the work in its solve time)."""
+    return int(result.iterations if result.stats.ilqr is None else result.stats.ilqr.all_iterations)
+
+
 def rerun_on_plant(scenario: Scenario, result: ControllerResult, seed_offset: int = 0) -> ControllerResult:
     """The same controller (its law, status and stats) closed on a fresh plant of the scenario: a new result."""
     plant = make_plant(scenario, seed_offset)
@@ -284,9 +290,10 @@ class Solution:
         """The controllers that ran, in `app.controllers.CONTROLLERS` order (lqr may be None)."""
         return {"lqr": self.lqr, "ilqr": self.ilqr, **({"mpc": self.mpc} if self.mpc else {})}
 
-    def ran_away(self) -> list[str]:
-        """The controllers whose closed loop ran away from the path (`ControllerResult.closed_loop`)."""
-        return [name for name, r in self.controllers().items() if r is not None and r.closed_loop != Status.OK]
+    def ran_away(self) -> dict[str, str]:
+        """The controllers whose closed loop ran away from the path (`ControllerResult.closed_loop`), with why."""
+        runs = self.controllers().items()
+        return {name: r.closed_loop_reason for name, r in runs if r is not None and r.closed_loop != Status.OK}
 
     def results(self) -> dict:
         """Per-controller summary for the YAML `results` section and the tables."""
@@ -299,8 +306,7 @@ class Solution:
                 "status": str(result.status),
                 "cost": float(result.cost),
                 **{k: float(v) for k, v in result.metrics.items()},
-                # iLQR: every run's (both starts, the transient window's too), the work in the solve time
-                "iterations": int(result.iterations if result.stats.ilqr is None else result.stats.ilqr.all_iterations),
+                "iterations": all_iterations(result),
                 "solve_time_s": float(result.solve_time_s),
             }
             if result.reason:
@@ -330,18 +336,40 @@ def mpc_law(solution: Solution) -> RecedingHorizon:
     return RecedingHorizon(config["mpc.horizon"], ilqr_options(config, solution.backends), solution.ilqr.plan_controls)
 
 
+@dataclass(frozen=True)
+class LQRSolve:
+    """The config's LQR on the model (`result`, None where undefined: `error` says why) and its
+    solve time (`seconds`: s): computed once per change and shared by a preview and the solve."""
+
+    result: ControllerResult | None
+    error: str | None
+    seconds: float
+
+
+def solve_lqr(scenario: Scenario, backends: BackendChoice = BackendChoice()) -> LQRSolve:
+    """The config's LQR (`lqr.mode`) closed on the model by `backends`, timed."""
+    config, problem = scenario.config, scenario.problem
+    start = time.perf_counter()
+    try:
+        lqr_solver = per_waypoint_lqr if config["lqr.mode"] == "per_waypoint" else tvlqr
+        return LQRSolve(lqr_solver(problem, backend=backends), None, time.perf_counter() - start)
+    except LQRUndefinedError as exc:
+        return LQRSolve(None, f"cost.Q: {exc}", time.perf_counter() - start)
+
+
 def solve(
     scenario: Scenario,
     callback: Callback | None = None,
     mpc_progress: Callable[[int, int], object] | None = None,
     backends: BackendChoice = BackendChoice(),
+    lqr: LQRSolve | None = None,
 ) -> Solution:
-    """Solve LQR (the config's mode) and iLQR on `backends`; iLQR starts from the config's
-    `ilqr.init` and from nothing else, so the solution is a function of the scenario alone: the
-    dashboard, whatever its slider history, shows what `tracktune solve` prints for that config.
-    `mpc_progress(k, N-1)` is MPC's per-window callback (returning `Signal.STOP` cancels it: its
-    status is then "stopped")."""
-    return _solve(scenario, None, callback, mpc_progress, backends)
+    """Solve LQR (the config's mode; `lqr` when already solved) and iLQR on `backends`; iLQR starts
+    from the config's `ilqr.init` and from nothing else, so the solution is a function of the
+    scenario alone: the dashboard, whatever its slider history, shows what `tracktune solve` prints
+    for that config. `mpc_progress(k, N-1)` is MPC's per-window callback (returning `Signal.STOP`
+    cancels it: its status is then "stopped")."""
+    return _solve(scenario, None, callback, mpc_progress, backends, lqr)
 
 
 def preview(
@@ -349,6 +377,7 @@ def preview(
     plan_controls: np.ndarray,
     callback: Callback | None = None,
     backends: BackendChoice = BackendChoice(),
+    lqr: LQRSolve | None = None,
 ) -> Solution:
     """A quick look for the dashboard while `solve` runs, NOT the config's answer (`Solution.preview`
     is True): iLQR warm-started from `plan_controls: (N-1, m)` (the plan on screen before the
@@ -356,7 +385,7 @@ def preview(
     started from; `solve`'s replaces it."""
     if plan_controls.shape != scenario.problem.ur.shape:
         raise ValueError(f"plan_controls: expected shape {scenario.problem.ur.shape}, got {plan_controls.shape}")
-    return _solve(scenario, plan_controls, callback, None, backends)
+    return _solve(scenario, plan_controls, callback, None, backends, lqr)
 
 
 def _solve(
@@ -365,6 +394,7 @@ def _solve(
     callback: Callback | None,
     mpc_progress: Callable[[int, int], object] | None,
     backends: BackendChoice,
+    lqr_solve: LQRSolve | None,
 ) -> Solution:
     """`solve` (`warm_start` None) or `preview` (from `warm_start`: no MPC)."""
     config, problem = scenario.config, scenario.problem
@@ -372,14 +402,9 @@ def _solve(
     limits = None if options.control_limits is None else np.asarray(options.control_limits)
     # kernels load before the clock starts: solve times are the solvers' own
     setup_s = options.backend.select(problem, limits).setup(problem.model)
-    start = time.perf_counter()
-    lqr, lqr_error = None, None
-    try:
-        lqr_solver = per_waypoint_lqr if config["lqr.mode"] == "per_waypoint" else tvlqr
-        lqr = lqr_solver(problem, backend=backends)
-    except LQRUndefinedError as exc:
-        lqr_error = f"cost.Q: {exc}"
-    lqr_time = time.perf_counter() - start
+    lqr_solve = solve_lqr(scenario, backends) if lqr_solve is None else lqr_solve
+    lqr, lqr_error, lqr_time = lqr_solve.result, lqr_solve.error, lqr_solve.seconds
+    start = time.perf_counter() - lqr_time  # the LQR's time counts in the solve's, shared or not
     # the plans come from the model; each controller's closed loop then runs on its own plant
     # (same seed: both see the same noise)
     on_plant = not plant_spec(config).exact
@@ -391,7 +416,9 @@ def _solve(
         if lqr is not None and lqr.cost < problem.cost(rollout(problem, warm_start, backend=backends), warm_start):
             warm_start, note = lqr.controls, "lqr (preview: better than the warm start)"
         result = ilqr(problem, U_init=warm_start, options=options, callback=callback, lqr=lqr)
-        result = replace(result, stats=replace(result.stats, ilqr=replace(result.stats.ilqr, init=note)))
+        facts = result.stats.ilqr  # the one start is named as what it was, so `init` names a start
+        facts = replace(facts, init=note, starts=tuple(replace(run, start=note) for run in facts.starts))
+        result = replace(result, stats=replace(result.stats, ilqr=facts))
     if on_plant:
         result = rerun_on_plant(scenario, result)
         lqr = rerun_on_plant(scenario, lqr) if lqr is not None else None

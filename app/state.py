@@ -20,7 +20,7 @@ from typing import Any
 from .config import Config, ConfigError
 from .controllers import BY_KEY
 from .metrics import plural
-from .session import Solution
+from .session import Solution, all_iterations
 
 MAX_HISTORY = 100  # undo steps kept
 COALESCE_S = 1.0  # live changes of one setting less than this apart (s) are one undo step (a drag)
@@ -317,6 +317,6 @@ def solved_line(s: Solution) -> str:
     if away:
         lqr += f"  \n⚠ the closed loop of {', '.join(away)} ran away from the path (see Results)"
     runs = s.ilqr.stats.ilqr
-    total = s.ilqr.iterations if runs is None else runs.all_iterations  # as the table's "iterations (all runs)"
-    its = plural(total, "iLQR iteration") + ("" if runs is None or len(runs.starts) == 1 else " (all runs)")
+    several = runs is not None and len(runs.starts) > 1
+    its = plural(all_iterations(s.ilqr), "iLQR iteration") + (" (all runs)" if several else "")
     return f"**Solved** in {1e3 * s.solve_time_s:.1f} ms ({', '.join(parts)}, {its}){lqr}"

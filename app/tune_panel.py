@@ -88,18 +88,17 @@ PICK_JS = """
 class TunePanel:
     """The Auto-tune controls, built inside the caller's GUI container. `config()` gives the
     dashboard's current config; `apply(config, what, provenance)` applies a tuned one (undoable)
-    with what the tuning was (`app.tune.provenance`). `missing()` says why tuning cannot run in
-    this install (then Run is disabled and the tab says so up front), or None."""
+    with what the tuning was (`app.tune.provenance`). `missing` says why tuning cannot run in this
+    install (`tuning_missing`: then Run is disabled and the tab says so up front), or None."""
 
     def __init__(
         self,
         gui: viser.GuiApi,
         config: Callable[[], Config],
         apply: Callable[[Config, str, dict], None],
-        missing: Callable[[], str | None] = tuning_missing,
     ):
         self._config, self._apply = config, apply
-        self.missing = missing()
+        self.missing = tuning_missing()
         self._lock = threading.Lock()
         self._cancel = threading.Event()
         self._thread: threading.Thread | None = None

@@ -79,7 +79,7 @@ def main() -> None:
             baseline = baseline or seconds
             lqr, il = doc["controllers"]["lqr"], doc["controllers"]["ilqr"]
             N = len(doc["reference"]["states"])
-            iterations = sum(s["iterations"] for s in il["starts"])  # every run's: both starts, the window's too
+            iterations = il["all_iterations"]  # every run's: both starts, the window's too
             label = "tracktune solve (numba)" if numba else "tracktune solve (core install)"
             print(
                 f"| {N} | {label} | {lqr['cost']:.10g} | "

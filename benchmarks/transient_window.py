@@ -48,16 +48,16 @@ def main() -> None:
         best = ilqr(problem, options=options)
         from_lqr = ilqr(problem, options=replace(options, init="lqr"))
         careful = ilqr(problem, options=replace(options, init="nominal", mu_init=careful_mu(problem)))
-        first = best.stats.ilqr.starts[0]
+        window = best.stats.ilqr.window_run()
         diverged = all(s.start != "lqr" for s in best.stats.ilqr.starts)  # best's rule: no start from a runaway
         lower = careful.cost if diverged else min(from_lqr.cost, careful.cost)
         ratio = best.cost / lower
         counts["cases"] += 1
-        counts["window"] += first.knots < problem.N
+        counts["window"] += window is not None
         counts["above"] += ratio > 1 + 1e-6
         print(
             f"| {model}, {shape}, N={problem.N}, offset ({dx:g}, {dy:g}, {dtheta:g}) | "
-            f"{first.knots if first.knots < problem.N else '-'} | {best.cost:.6g} | {from_lqr.cost:.6g} | "
+            f"{window.knots if window else '-'} | {best.cost:.6g} | {from_lqr.cost:.6g} | "
             f"{careful.cost:.6g} | {ratio:.4f} | {'diverged: no LQR start' if diverged else 'ok'} |",
             flush=True,
         )
