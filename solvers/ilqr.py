@@ -124,6 +124,7 @@ class _Run:
     mu: float
     retries: int
     gauss_newton_steps: int
+    expansion: Expansion | None  # the LQ data at (X, U) where the run built them (not after a last step)
 
 
 def _optimize(
@@ -159,15 +160,7 @@ def _optimize(
     while True:
         if expansion is None or expansion.X is not X:  # a new iterate (a rejected step keeps the old one)
             expansion = Expansion.at(problem, X, U)
-        ddp_step = options.ddp
-        bp = backend.backward(expansion, mu, ddp_step)
-        if bp is None and ddp_step:  # DDP's Hessian is indefinite here: a Gauss-Newton step is always defined
-            ddp_step = False
-            bp = backend.backward(expansion, mu, False)
-        if bp is None:
-            status, reason = Status.FAILED, "the Gauss-Newton Quu is not positive definite (Q or R not definite)"
-            break
-        gradient_norm = _gradient_norm(bp.gradient, U, limits)
+        gradient_norm = _gradient_norm(backend.gradient(expansion), U, limits)  # before the pass: none at the end
         if gradient_norm < options.gradient_tolerance:
             status, reason = Status.CONVERGED_GRADIENT, f"gradient {gradient_norm:.2e} < {options.gradient_tolerance:g}"
             break
@@ -175,6 +168,14 @@ def _optimize(
             status, reason = Status.CONVERGED_COST_CHANGE, f"{settled}, gradient {gradient_norm:.2e}"
             break
         if iterations >= options.max_iterations:
+            break
+        ddp_step = options.ddp
+        bp = backend.backward(expansion, mu, ddp_step)
+        if bp is None and ddp_step:  # DDP's Hessian is indefinite here: a Gauss-Newton step is always defined
+            ddp_step = False
+            bp = backend.backward(expansion, mu, False)
+        if bp is None:
+            status, reason = Status.FAILED, "the Gauss-Newton Quu is not positive definite (Q or R not definite)"
             break
         iterations += 1
         step = backend.line_search(problem, X, U, bp, alphas, options.armijo, best)
@@ -220,7 +221,8 @@ def _optimize(
         if mu > options.mu_max:
             status, reason = Status.FAILED, f"no descent step found up to mu_max={options.mu_max:g}"
             break
-    return _Run(start, X, U, J, status, reason, iterations, history, mu, retries, gauss_newton_steps)
+    last = expansion if expansion.X is X else None
+    return _Run(start, X, U, J, status, reason, iterations, history, mu, retries, gauss_newton_steps, last)
 
 
 def ilqr(
@@ -280,7 +282,8 @@ def ilqr(
     X, U = run.X, run.U
     # Feedback for the final plan: the Gauss-Newton (TVLQR) gains along it, unclamped (see above).
     feedback = backend if limits is None else type(backend)(None)  # the same backend, without the box
-    final = feedback.backward(Expansion.at(problem, X, U), 0.0, False)
+    expansion = run.expansion if run.expansion is not None and run.expansion.problem is problem else None
+    final = feedback.backward(expansion or Expansion.at(problem, X, U), 0.0, False)
     gradient_norm = np.inf
     if final is not None:
         gradient_norm = _gradient_norm(final.gradient, U, limits)

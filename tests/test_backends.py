@@ -4,8 +4,8 @@ backend is tested by registering it.
 Each backend, through the `Backend` interface: the same status and J as the IPOPT optimum of
 the reference problems (to 1e-6) and as the numpy backend, with control limits where it serves
 them and a refusal naming `ilqr.backend` where it does not; its closed loops equal the plain
-loop written out here; its gradient equals finite differences of J; what a solve on it reports
-is what ran on it."""
+loop written out here; its gradient (`gradient`, and the backward pass's) equals finite
+differences of J; what a solve on it reports is what ran on it."""
 
 from __future__ import annotations
 
@@ -141,7 +141,9 @@ def test_a_backends_gradient_is_the_finite_difference_gradient(name, model):
     backend = backend_for(name, problem)
     U = problem.ur + 0.05 * np.random.default_rng(6).normal(size=problem.ur.shape)
     X = rollout(problem, U, backend=backend)
-    bp = backend.backward(Expansion.at(problem, X, U), 0.0, False)
+    expansion = Expansion.at(problem, X, U)
+    gradient = backend.gradient(expansion)  # what the solve tests for convergence, before any pass
+    bp = backend.backward(expansion, 0.0, False)
     assert bp is not None
 
     def J(V):
@@ -154,6 +156,7 @@ def test_a_backends_gradient_is_the_finite_difference_gradient(name, model):
         step[index] = h
         numeric[index] = (J(U + step) - J(U - step)) / (2 * h)
     np.testing.assert_allclose(bp.gradient, numeric, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(gradient, bp.gradient, rtol=1e-12, atol=1e-14)  # the pass's, to round-off
     # the Gauss-Newton step descends: its predicted change is negative
     assert bp.dV[0] < 0.0
 

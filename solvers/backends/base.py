@@ -55,9 +55,12 @@ class Expansion:
     @cached_property
     def adjoint(self) -> tuple[np.ndarray, np.ndarray]:
         """The costates `lam: (N, n)` and `dJ/dU = R du_k + B_k' lam_{k+1}: (N-1, m)`."""
-        terms = self.terms
-        lam = costates(self.A, terms.lx, terms.lf)
-        return lam, terms.lu + np.einsum("kji,kj->ki", self.B, lam[1:])
+        lam = costates(self.A, self.terms.lx, self.terms.lf)
+        return lam, self.control_gradient(lam)
+
+    def control_gradient(self, lam: np.ndarray) -> np.ndarray:
+        """`dJ/dU = R du_k + B_k' lam_{k+1}: (N-1, m)` from the costates `lam: (N, n)`."""
+        return self.terms.lu + np.einsum("kji,kj->ki", self.B, lam[1:])
 
 
 @dataclass(frozen=True)
@@ -87,6 +90,11 @@ class Backend(Protocol):
 
     def setup(self, model: Model) -> float:
         """Load what a solve of `model` needs (compiled kernels); the seconds it took (0 when none)."""
+        ...
+
+    def gradient(self, expansion: Expansion) -> np.ndarray:
+        """`dJ/dU: (N-1, m)` at the expansion's iterate: the adjoint gradient, as `backward` gives it
+        (asked first, so that a converged iterate costs no backward pass)."""
         ...
 
     def backward(self, expansion: Expansion, mu: float, ddp: bool) -> BackwardPass | None:
@@ -134,6 +142,9 @@ class BackendBase:
 
     def setup(self, model: Model) -> float:
         return 0.0
+
+    def gradient(self, expansion: Expansion) -> np.ndarray:
+        return expansion.adjoint[1]
 
     def dare(self, A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return dare_reduced(A, B, Q, R)

@@ -29,20 +29,32 @@ class NumbaBackend(BackendBase):
 
     def __init__(self, limits: np.ndarray | None = None):
         super().__init__(limits)
-        self._terms: tuple = (None, None)  # (expansion, DDP's second-order terms there): reused while mu is raised
+        self._costates: tuple = (None, None)  # (expansion, its costates): reused while mu is raised
+        self._terms: tuple = (None, None)  # (expansion, DDP's second-order terms there): likewise
 
     def setup(self, model: Model) -> float:
         return fast.load(model)
 
-    def _second_order(self, expansion: Expansion) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """DDP's terms `hxx: (N-1, n, n)`, `hux: (N-1, m, n)`, `huu: (N-1, m, m)` at the expansion
-        (`Model.hessian_terms`, weighted by the costates of the compiled recursion), once per expansion."""
-        cached, terms = self._terms
+    def _lam(self, expansion: Expansion) -> np.ndarray:
+        """The costates `lam: (N, n)` at the expansion (the compiled recursion), once per expansion."""
+        cached, lam = self._costates
         if cached is not expansion:
-            problem, A = expansion.problem, expansion.A
+            A = expansion.A
             lam = np.empty((A.shape[0] + 1, A.shape[1]))
             fast.kernels().costates(A, expansion.terms.lx, expansion.terms.lf, lam)
-            terms = problem.model.hessian_terms(expansion.X[:-1], expansion.U, problem.dt, lam[1:])
+            self._costates = (expansion, lam)
+        return lam
+
+    def gradient(self, expansion: Expansion) -> np.ndarray:
+        return expansion.control_gradient(self._lam(expansion))
+
+    def _second_order(self, expansion: Expansion) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """DDP's terms `hxx: (N-1, n, n)`, `hux: (N-1, m, n)`, `huu: (N-1, m, m)` at the expansion
+        (`Model.hessian_terms`, weighted by the costates), once per expansion."""
+        cached, terms = self._terms
+        if cached is not expansion:
+            problem = expansion.problem
+            terms = problem.model.hessian_terms(expansion.X[:-1], expansion.U, problem.dt, self._lam(expansion)[1:])
             self._terms = (expansion, terms)
         return terms
 
