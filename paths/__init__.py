@@ -11,6 +11,7 @@ from .files import (
     load_waypoints,
     parse_track,
     parse_waypoints,
+    yaml_position,
 )
 from .shapes import (
     DUPLICATE_TOLERANCE,
@@ -75,4 +76,5 @@ __all__ = [
     "track_edges",
     "track_excursion",
     "waypoints",
+    "yaml_position",
 ]

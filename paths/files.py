@@ -38,6 +38,13 @@ class NoAliasLoader(yaml.SafeLoader):
         return super().compose_node(parent, index)
 
 
+def yaml_position(exc: yaml.YAMLError) -> tuple[int, int] | None:
+    """Where the YAML parser found `exc`'s problem: `(line, column)`, both counted from 1, or None
+    when the error carries no position."""
+    mark = getattr(exc, "problem_mark", None)
+    return None if mark is None else (mark.line + 1, mark.column + 1)
+
+
 def frozen(a: np.ndarray) -> np.ndarray:
     """A read-only float copy of `a`."""
     a = np.array(a, dtype=float)
@@ -201,8 +208,8 @@ def _parse_yaml(text: str, source: str) -> Track:
     try:
         docs = [d for d in yaml.load_all(text, Loader=NoAliasLoader) if d is not None]  # noqa: S506 - SafeLoader
     except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f", line {mark.line + 1}" if mark is not None else ""
+        position = yaml_position(exc)
+        where = f", line {position[0]}" if position is not None else ""
         raise PathError(f"{source}{where}: not valid YAML") from None
     except RecursionError:
         raise PathError(f"{source}: nested too deeply") from None

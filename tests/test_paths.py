@@ -126,6 +126,23 @@ def test_bad_paths_say_what_is_wrong(tmp_path, text, suffix, message):
     assert str(file) in str(info.value)
 
 
+@pytest.mark.parametrize(
+    "text, where",
+    [
+        ("- [0, 0]\n- [1, @1]\n", (2, 7)),  # a character that cannot start a token
+        ("a: 1\n  b: 2\n", (2, 4)),  # a mapping value where none is allowed
+        ("- [0, 0\n", (2, 1)),  # an unclosed list: noticed at the end
+    ],
+)
+def test_yaml_position_is_the_problem_line_and_column_from_1(text, where):
+    import yaml
+
+    with pytest.raises(yaml.YAMLError) as info:
+        yaml.load(text, Loader=paths.NoAliasLoader)  # noqa: S506 - a SafeLoader subclass
+    assert paths.yaml_position(info.value) == where
+    assert paths.yaml_position(yaml.YAMLError("no position")) is None
+
+
 def test_unreadable_files(tmp_path):
     with pytest.raises(paths.PathError, match="cannot read"):
         paths.load_waypoints(tmp_path / "missing.csv")
