@@ -18,7 +18,7 @@ from typing import Any
 
 import yaml
 
-from paths import INLINE_COLUMNS, NoAliasLoader
+from paths import INLINE_COLUMNS, NoAliasLoader, yaml_position
 from solvers import get_model
 
 from .params import DEFAULTS, FILE_SHAPE, PARAMS, Param
@@ -173,10 +173,7 @@ class Config(Mapping[str, Any]):
         """A new config with `updates` applied (validated together). Updates that switch
         `path.shape` to 'file' use the file as given (`path.waypoints` null, as an upload does)
         unless they set `path.waypoints` too: the previous shape's count is not the file's."""
-        switched = updates.get("path.shape") == FILE_SHAPE and self["path.shape"] != FILE_SHAPE
-        if switched and "path.waypoints" not in updates:
-            updates = {**updates, "path.waypoints": None}
-        return Config({**self._values, **updates})
+        return Config({**self._values, **_file_as_given(self["path.shape"], updates)})
 
     def section(self, prefix: str) -> dict[str, Any]:
         """`{"x": 10, ...}` for `prefix="cost.Q"`."""
@@ -197,25 +194,34 @@ class Config(Mapping[str, Any]):
         return doc
 
     @classmethod
-    def from_nested(cls, doc: Any) -> Config:
-        """Validate a parsed YAML document; unknown keys, wrong types and ranges are errors."""
+    def from_nested(cls, doc: Any, source: str = "(top level)") -> Config:
+        """Validate a parsed YAML document (None: no settings) over the defaults; unknown keys, wrong
+        types and ranges are errors. `source` names a document that is not a mapping (e.g. a CSV file
+        given as a config)."""
         if doc is None:
             doc = {}
         if not isinstance(doc, dict):
-            raise ConfigError([("(top level)", f"expected a mapping of sections, got {type(doc).__name__}")])
+            raise ConfigError([(source, f"expected a mapping of sections, got {type(doc).__name__}")])
         flat, errors = _flatten(doc)
         version = doc.get("version", VERSION)
         if version != VERSION:
             errors.append(("version", f"{version!r} is not supported; allowed: {VERSION}"))
-        if (doc.get("path") or {}).get("shape") == FILE_SHAPE and "path.waypoints" not in flat:
-            flat["path.waypoints"] = None  # a waypoint file is used as given unless N is set
         try:
-            config = cls(flat)
+            config = cls(_file_as_given(DEFAULTS["path.shape"], flat))
         except ConfigError as exc:
             errors += exc.errors
         if errors:
             raise ConfigError(errors)
         return config
+
+
+def _file_as_given(shape: str, updates: Mapping[str, Any]) -> Mapping[str, Any]:
+    """`updates` to a config whose `path.shape` is `shape`: when they switch it to 'file' without
+    setting `path.waypoints`, with `path.waypoints` null, so the waypoint file is used as given (the
+    previous shape's waypoint count is not the file's)."""
+    if updates.get("path.shape") == FILE_SHAPE and shape != FILE_SHAPE and "path.waypoints" not in updates:
+        return {**updates, "path.waypoints": None}
+    return updates
 
 
 _SECTIONS = {key.rsplit(".", i)[0] for key in PARAMS for i in range(1, key.count(".") + 1)}
@@ -266,16 +272,14 @@ def parse_yaml(data: bytes | str, source: str = "config") -> Config:
         raise ConfigError([(source, "nested too deeply")]) from None
     if doc is None:
         raise ConfigError([(source, "is empty: no settings (an empty config is not applied)")])
-    if not isinstance(doc, dict):  # e.g. a CSV given as a config: say which file
-        raise ConfigError([(source, f"expected a mapping of sections, got {type(doc).__name__}")])
-    return Config.from_nested(doc)
+    return Config.from_nested(doc, source)
 
 
 def _yaml_problem(exc: yaml.YAMLError) -> str:
     """What the parser found wrong and where (line, column), without quoting the text."""
-    mark = getattr(exc, "problem_mark", None)
+    position = yaml_position(exc)
     problem = getattr(exc, "problem", None) or getattr(exc, "context", None) or "unreadable"
-    return problem if mark is None else f"{problem} at line {mark.line + 1}, column {mark.column + 1}"
+    return problem if position is None else f"{problem} at line {position[0]}, column {position[1]}"
 
 
 def load_yaml(path: str | Path) -> Config:
