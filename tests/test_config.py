@@ -1,14 +1,17 @@
 """The config: one parameter table, validation with named errors, YAML round trips."""
 
+import subprocess
+
 import numpy as np
 import pytest
 import yaml
 
+import paths
 from app.config import MAX_CONFIG_BYTES, Config, ConfigError, dump_yaml, load_yaml, parse_yaml, save_yaml
 from app.params import PARAMS
 from app.session import build_scenario, solve
 
-from conftest import load_reference
+from conftest import load_reference, tracktune_command
 
 
 def test_defaults_are_the_papers_setting():
@@ -154,6 +157,57 @@ def test_switching_to_a_file_uses_it_as_given_unless_N_is_set_too(tmp_path):
     assert with_n.replace({"path.shape": "file", "dt": 0.05})["path.waypoints"] == 50
     printed = parse_yaml(dump_yaml(switched))  # `tracktune config` / the dashboard's export round-trip
     assert printed["path.waypoints"] is None
+
+
+@pytest.mark.parametrize("n", [None, 9])
+def test_a_document_and_a_replace_that_switch_to_a_file_agree_on_N(n):
+    """One rule for both ways in: the file is used as given unless N is set alongside."""
+    updates = {"path.shape": "file", "path.file": "w.csv"} | ({} if n is None else {"path.waypoints": n})
+    doc = {"path": {k.removeprefix("path."): v for k, v in updates.items()}}
+    assert Config.from_nested(doc)["path.waypoints"] == Config().replace(updates)["path.waypoints"] == n
+
+
+@pytest.mark.parametrize("path", ["3", "[1, 2]", "file"])
+def test_a_path_section_that_is_not_a_mapping_is_named(path):
+    with pytest.raises(ConfigError) as info:
+        parse_yaml(f"path: {path}\ndt: 0.1\n")
+    assert info.value.errors == [("path", f"expected a section (mapping), got {yaml.safe_load(path)!r}")]
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("- 1\n", "{file}: expected a mapping of sections, got list"),
+        ("3\n", "{file}: expected a mapping of sections, got int"),
+        ("plain words\n", "{file}: expected a mapping of sections, got str"),
+        ("path: 3\n", "path: expected a section (mapping), got 3"),
+    ],
+)
+def test_solve_on_a_yaml_file_that_is_not_a_config_exits_2_naming_what_is_wrong(tmp_path, text, message):
+    file = tmp_path / "not_a_config.yaml"
+    file.write_text(text)
+    proc = subprocess.run(tracktune_command("solve", str(file)), capture_output=True, text=True, timeout=120)
+    assert (proc.returncode, proc.stdout, proc.stderr) == (2, "", f"tracktune: {message.format(file=file)}\n")
+
+
+def test_a_parsed_document_that_is_not_a_mapping_is_refused_at_the_top_level():
+    with pytest.raises(ConfigError) as info:
+        Config.from_nested([1, 2])
+    assert info.value.errors == [("(top level)", "expected a mapping of sections, got list")]
+    assert Config.from_nested(None) == Config()
+
+
+def test_a_yaml_error_is_placed_at_the_same_line_in_a_config_and_in_a_track():
+    """Both messages count lines (and the config's columns) from 1, where the parser stopped."""
+    text = "- [0, 0]\n- [1, @1]\n- [2, 2]\n"
+    line, column = 2, text.splitlines()[1].index("@") + 1
+    with pytest.raises(ConfigError) as info:
+        parse_yaml(text, "c.yaml")
+    problem = "found character '@' that cannot start any token"
+    assert info.value.errors == [("c.yaml", f"not valid YAML: {problem} at line {line}, column {column}")]
+    with pytest.raises(paths.PathError) as track_info:
+        paths.parse_track(text, "yaml", "t.yaml")
+    assert str(track_info.value) == f"t.yaml, line {line}: not valid YAML"
 
 
 def test_inline_points_are_written_one_line_each_and_read_back_exactly():
