@@ -48,7 +48,7 @@ PLAYBACK_HZ = 15.0
 MARK_INTERVAL_S = 0.25  # how often playback re-sends the plots' "now" marker
 RESULTS_WIDTH = 460  # px, the right panel
 HISTORY = ("Undo", "Redo", "Pin baseline", "Unpin")
-PLAYBACK_SPEED = Param("speed", "float", 1.0, "Playback", "seconds of the run per second", 0.1, 5.0, 0.1)
+PLAYBACK_SPEED = Param("speed ×", "float", 1.0, "Playback", "seconds of the run per second", 0.1, 5.0, 0.1)
 
 
 @dataclass(frozen=True)
@@ -123,7 +123,7 @@ class Dashboard:
             with gui.add_folder("Playback"):
                 self.play = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
                 self.time = gui.add_slider("time [s]", 0.0, 1.0, 0.01, 0.0)
-                self.speed = CheckedSlider(gui, PLAYBACK_SPEED, "speed ×", PLAYBACK_SPEED.help)
+                self.speed = CheckedSlider(gui, PLAYBACK_SPEED)
                 self.show_iterates = gui.add_checkbox("show iLQR iterates", False)
                 self.frame = gui.add_button("Frame path", icon=viser.Icon.FOCUS_CENTERED)
         with self.results_panel.add_tab("Plots", viser.Icon.CHART_LINE):

@@ -267,18 +267,18 @@ class CheckedSlider:
     out of `param`'s range the way a setting does: the reason under it, naming the field and its
     range, and the last good value kept (viser's box alone clamps silently on blur, or takes a value
     past its slider's end). Its box commits through the panel's page script once registered with
-    `Panel.add_checked`; `value` is the last good value."""
+    `Panel.add_checked`; `value` is the last good value. Its label is `param.key`, its tooltip
+    `param.help` and the range."""
 
-    def __init__(self, gui: viser.GuiApi, param: Param, label: str, hint: str = ""):
-        self.param, self.label = param, label
+    def __init__(self, gui: viser.GuiApi, param: Param):
+        self.param, self.label = param, param.key
         self._lock = threading.RLock()
         self._quiet = threading.local()
         self._good = coerce(param, param.default)
         self.revert: Callable[[str], None] | None = None  # show a text in the box (set by the panel)
         allowed = f"Allowed: {param.range_text()}"
-        self.main = gui.add_slider(
-            label, param.min, param.max, param.step, self._good, hint=f"{hint}. {allowed}" if hint else allowed
-        )
+        hint = f"{param.help}. {allowed}" if param.help else allowed
+        self.main = gui.add_slider(self.label, param.min, param.max, param.step, self._good, hint=hint)
         self.message = gui.add_markdown("", visible=False)
         self.main.on_update(lambda _: self._changed())
 

@@ -358,3 +358,20 @@ def test_a_failed_ilqr_solve_keeps_the_last_good_result(dashboard, monkeypatch):
     monkeypatch.setattr(app.jobs, "solve", real_solve)  # the next good solve is shown again
     d.controls["cost.Q.x"].main.value = 60.0
     assert d.wait_idle(60) and d.published == 2 and d.solution.scenario.config["cost.Q.x"] == 60.0
+
+
+@pytest.mark.parametrize(
+    "name, label, hint, allowed",
+    [
+        ("speed", "speed ×", "seconds of the run per second", "[0.1, 5]"),
+        ("runs", "seeds K", "closed loops per trial; K more seeds are held out", "[2, 50]"),
+        ("trials", "trials", "weights tried", "[4, 400]"),
+    ],
+)
+def test_checked_sliders_show_and_refuse_under_their_params_names(dashboard, name, label, hint, allowed):
+    slider = dashboard.speed if name == "speed" else getattr(dashboard.tune, name)
+    assert (slider.label, slider.main.label, slider.main.hint) == (label, label, f"{hint}. Allowed: {allowed}")
+    good = slider.value
+    slider.value = 1000
+    assert slider.value == good and slider.message.visible
+    assert f"`{label}`: 1000 is out of range; allowed: {allowed}" in slider.message.content
