@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+import yaml
 
 import paths
 from solvers import MODELS, get_model
@@ -135,8 +136,6 @@ def test_bad_paths_say_what_is_wrong(tmp_path, text, suffix, message):
     ],
 )
 def test_yaml_position_is_the_problem_line_and_column_from_1(text, where):
-    import yaml
-
     with pytest.raises(yaml.YAMLError) as info:
         yaml.load(text, Loader=paths.NoAliasLoader)  # noqa: S506 - a SafeLoader subclass
     assert paths.yaml_position(info.value) == where
