@@ -79,15 +79,34 @@ class ILQROptions:
             object.__setattr__(self, "backend", BackendChoice(self.backend))
         if self.line_search not in LINE_SEARCHES:
             raise ValueError(f"ilqr.line_search: unknown {self.line_search!r}; allowed: {', '.join(LINE_SEARCHES)}")
+        sizes = np.asarray(self.step_sizes, dtype=float)
+        in_range = sizes.ndim == 1 and sizes.size > 0 and np.all((sizes > 0.0) & (sizes <= 1.0))
+        if not (in_range and np.all(np.diff(sizes) < 0.0)):
+            raise ValueError(f"ilqr.step_sizes: expected step sizes in (0, 1], largest first, got {self.step_sizes!r}")
+        checks = {
+            "tolerance": self.tolerance >= 0.0,
+            "gradient_tolerance": self.gradient_tolerance >= 0.0,
+            "max_iterations": isinstance(self.max_iterations, int) and self.max_iterations >= 0,
+            "armijo": 0.0 < self.armijo < 1.0,
+            "mu_init": 0.0 <= self.mu_init <= self.mu_max,
+            "mu_min": 0.0 < self.mu_min < self.mu_max,
+            "mu_factor": self.mu_factor > 1.0,
+        }
+        allowed = {"tolerance": ">= 0", "gradient_tolerance": ">= 0", "max_iterations": "an integer >= 0",
+                   "armijo": "in (0, 1)", "mu_init": "in [0, mu_max]", "mu_min": "in (0, mu_max)", "mu_factor": "> 1"}
+        for field, ok in checks.items():
+            if not ok:
+                raise ValueError(f"ilqr.{field}: expected {allowed[field]}, got {getattr(self, field)!r}")
 
 
 @dataclass(frozen=True)
 class IterationInfo:
-    """Passed to the callback after every iteration."""
+    """Passed to the callback after every iteration: the iterate it ended at (the same one after a
+    rejected step), with its cost and gradient."""
 
     iteration: int
-    cost: float
-    gradient_norm: float
+    cost: float  # J at (X, U)
+    gradient_norm: float  # max |dJ/dU| at (X, U), projected on the box where there are limits
     step_size: float  # 0 when the step was rejected
     mu: float
     X: np.ndarray  # current states (N, n) of the run (with `init: best` first the transient window); do not modify
@@ -124,7 +143,7 @@ class _Run:
     mu: float
     retries: int
     gauss_newton_steps: int
-    expansion: Expansion | None  # the LQ data at (X, U) where the run built them (not after a last step)
+    expansion: Expansion  # the LQ data at (X, U)
 
 
 def _optimize(
@@ -156,11 +175,11 @@ def _optimize(
     iterations = retries = gauss_newton_steps = 0
     best = options.line_search == "best"
     settled = None  # why the cost test last fired, while the gradient was still above GRADIENT_SLACK tolerances
-    expansion = None
+    # the LQ data and the gradient of the iterate: built once per iterate (a rejected step keeps them), the
+    # gradient before any pass (a converged iterate needs none)
+    expansion = Expansion.at(problem, X, U)
+    gradient_norm = _gradient_norm(backend.gradient(expansion), U, limits)
     while True:
-        if expansion is None or expansion.X is not X:  # a new iterate (a rejected step keeps the old one)
-            expansion = Expansion.at(problem, X, U)
-        gradient_norm = _gradient_norm(backend.gradient(expansion), U, limits)  # before the pass: none at the end
         if gradient_norm < options.gradient_tolerance:
             status, reason = Status.CONVERGED_GRADIENT, f"gradient {gradient_norm:.2e} < {options.gradient_tolerance:g}"
             break
@@ -195,6 +214,8 @@ def _optimize(
             J_old, J = J, J - step.reduction
             X, U = step.X, step.U
             history.append(J)
+            expansion = Expansion.at(problem, X, U)
+            gradient_norm = _gradient_norm(backend.gradient(expansion), U, limits)
             delta = min(1.0 / options.mu_factor, delta / options.mu_factor)
             mu = mu * delta if mu * delta >= options.mu_min else 0.0
             relative_change = (J_old - J) / max(abs(J_old), 1e-300)
@@ -221,8 +242,7 @@ def _optimize(
         if mu > options.mu_max:
             status, reason = Status.FAILED, f"no descent step found up to mu_max={options.mu_max:g}"
             break
-    last = expansion if expansion.X is X else None
-    return _Run(start, X, U, J, status, reason, iterations, history, mu, retries, gauss_newton_steps, last)
+    return _Run(start, X, U, J, status, reason, iterations, history, mu, retries, gauss_newton_steps, expansion)
 
 
 def ilqr(
@@ -253,9 +273,10 @@ def ilqr(
     explicit backend that cannot serve the request is a `ValueError` naming `ilqr.backend`
     (unless the choice is not strict: then `backend_fallback` says what ran instead).
     """
-    begin = time.perf_counter()
     limits = None if options.control_limits is None else np.asarray(options.control_limits, dtype=float)
     backend = options.backend.select(problem, limits)
+    setup_s = backend.setup(problem.model)  # kernels load before the clock starts: `setup_time_s`, apart
+    begin = time.perf_counter()
 
     def optimize(part: TrackingProblem, name: str, U: np.ndarray, opts: ILQROptions, record: Callback | None) -> _Run:
         U = U if limits is None else np.clip(U, -limits, limits)  # start feasible
@@ -279,11 +300,16 @@ def ilqr(
         reason += f"; on the transient window the {starts} reached max_iterations"
     if tried.stopped:
         status, reason = Status.STOPPED, "stopped by callback"
+        window = [s for s in tried.outcomes if s.knots < problem.N]
+        if window:  # cancelled while the starts ran on the transient window
+            done = ", ".join(f"{s.start} start {s.iterations}" for s in window)
+            reason += (f" on the transient window (knots 0-{window[0].knots - 1}; iterations: {done}); the plan is"
+                       f" the {tried.kept_start} start's last iterate there, continued to the end")  # fmt: skip
     X, U = run.X, run.U
     # Feedback for the final plan: the Gauss-Newton (TVLQR) gains along it, unclamped (see above).
     feedback = backend if limits is None else type(backend)(None)  # the same backend, without the box
-    expansion = run.expansion if run.expansion is not None and run.expansion.problem is problem else None
-    final = feedback.backward(expansion or Expansion.at(problem, X, U), 0.0, False)
+    expansion = run.expansion if run.expansion.problem is problem else Expansion.at(problem, X, U)
+    final = feedback.backward(expansion, 0.0, False)
     gradient_norm = np.inf
     if final is not None:
         gradient_norm = _gradient_norm(final.gradient, U, limits)
@@ -301,5 +327,5 @@ def ilqr(
         gauss_newton_steps=run.gauss_newton_steps,
         sequential_rollouts=backend.sequential_rollouts,
     )
-    stats = SolverStats(run.iterations, tuple(run.history), elapsed, reason=reason, ilqr=facts)
+    stats = SolverStats(run.iterations, tuple(run.history), elapsed, setup_s, reason, ilqr=facts)
     return evaluate_controller(problem, "ilqr", AffineLaw(X, U, gains), plant, status, stats, backend=backend)

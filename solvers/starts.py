@@ -242,10 +242,12 @@ def solve_best(
     end = window.N - 1
     first = solve_from_starts(window, [(name, U[:end]) for name, U in starts], options, optimize, callback)
     U = continued(problem, first.kept, lqr, backend)
+    if first.stopped:  # cancelled in the window: its best iterate, continued, is the answer (no further run)
+        if not np.all(np.isfinite(U)):  # the LQR tail ran away from there: the nominal controls after the window
+            U = np.concatenate([first.kept.U, problem.ur[end:]])
+        run, outcome = run_once(problem, first.kept_start, U, replace(options, max_iterations=0), optimize, None)
+        return Starts(run, first.kept_start, first.outcomes + (outcome,), True)
     if not np.all(np.isfinite(U)):  # the LQR tail ran away from the window's last state: no window
         return solve_from_starts(problem, starts, options, optimize, callback)
-    if first.stopped:  # cancelled in the window: its best iterate, continued, is the answer (no further run)
-        run = optimize(problem, first.kept_start, U, replace(options, max_iterations=0), None)
-        return Starts(run, first.kept_start, first.outcomes, True)
     run, outcome = run_once(problem, first.kept_start, U, options, optimize, callback)  # plain: no careful mu
     return Starts(run, first.kept_start, first.outcomes + (outcome,), False)

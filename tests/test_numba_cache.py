@@ -127,3 +127,30 @@ def test_solve_reports_the_kernel_setup_apart_from_the_solve(tmp_path):
     assert "setup_time_s" in doc and doc["setup_time_s"] >= 0.0
     assert fast.setup_time_s() >= doc["setup_time_s"]
     assert solve(build_scenario(Config({"path.waypoints": 300}))).setup_time_s == 0.0, "loaded once per process"
+
+
+API = """
+import json
+from solvers import ILQROptions, fast, ilqr
+from app.config import Config
+from app.session import build_scenario
+
+problem = build_scenario(Config({"path.waypoints": 300})).problem
+options = ILQROptions(backend="numba", ddp=True)
+first, second = ilqr(problem, options=options), ilqr(problem, options=options)
+print(json.dumps({"setup": [first.stats.setup_time_s, second.stats.setup_time_s], "loaded": fast.setup_time_s(),
+                  "costs": [first.cost, second.cost]}))
+"""
+
+
+def test_the_solvers_api_reports_kernel_loading_apart_from_the_solve(tmp_path):
+    """`ilqr()` on numba in a fresh process: the first solve's `setup_time_s` is the kernels' loading (all of
+    this process's, counted before its solve clock starts), the second's 0 (the same problem, the same J)."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")}  # a cold cache: compiling, seconds
+    done = subprocess.run([sys.executable, "-c", API], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr
+    run = json.loads(done.stdout.strip().splitlines()[-1])
+    first, second = run["setup"]
+    assert first > 0.0 and second == 0.0
+    assert first == pytest.approx(run["loaded"], rel=1e-9)  # every kernel loaded in the first solve's setup
+    assert run["costs"][0] == run["costs"][1]

@@ -216,12 +216,37 @@ def test_max_iterations_status():
 
 
 def test_failed_status_when_regularization_runs_out():
-    # Steps so short that no reduction can satisfy Armijo at any mu: the schedule must end in "failed".
+    # Full steps only, far from the reference: every full step leaves its linear prediction (the trust region
+    # rejects it), mu rises past a low mu_max, and the schedule must end in "failed".
     problem, _ = _reference_unicycle()
-    options = ILQROptions(tolerance=0, gradient_tolerance=0, init="nominal", armijo=2.0, mu_max=1e3)
-    result = ilqr(problem, options=options)
-    assert result.status == "failed" and "mu_max" in result.reason
+    far = problem.with_x0(problem.x0 + np.array([-5.0, 5.0, 3.0]))
+    options = ILQROptions(tolerance=0, gradient_tolerance=0, init="nominal", step_sizes=(1.0,), mu_max=1e-3)
+    result = ilqr(far, options=options)
+    assert result.status == "failed" and "mu_max=0.001" in result.reason
+    assert result.stats.ilqr.starts[0].first_step == 0.0  # no step was taken
     assert np.isfinite(result.cost) and result.cost == pytest.approx(result.cost_history[-1], rel=1e-12)
+
+
+@pytest.mark.parametrize(
+    "change, field",
+    [
+        ({"step_sizes": (0.25, 0.5, 1.0)}, "step_sizes"),  # smallest first: backtracking would take the smallest
+        ({"step_sizes": ()}, "step_sizes"),
+        ({"step_sizes": (2.0, 1.0)}, "step_sizes"),
+        ({"armijo": 2.0}, "armijo"),
+        ({"armijo": 0.0}, "armijo"),
+        ({"max_iterations": -1}, "max_iterations"),
+        ({"max_iterations": 2.5}, "max_iterations"),
+        ({"tolerance": -1e-6}, "tolerance"),
+        ({"gradient_tolerance": float("nan")}, "gradient_tolerance"),
+        ({"mu_factor": 1.0}, "mu_factor"),
+        ({"mu_min": 0.0}, "mu_min"),
+        ({"mu_init": 1e11}, "mu_init"),  # above mu_max: the first accepted step would end in "failed"
+    ],
+)
+def test_options_out_of_range_name_the_field(change, field):
+    with pytest.raises(ValueError, match=rf"^ilqr\.{field}: expected "):
+        ILQROptions(**change)
 
 
 def test_stop_in_the_reference_uses_documented_fallback():

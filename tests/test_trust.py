@@ -214,8 +214,11 @@ def test_a_cancel_in_the_transient_window_gives_a_plan_for_the_whole_horizon():
     problem = long_bell("unicycle3", 1000)
     result = ilqr(problem, options=TIGHT, callback=lambda info: Signal.STOP if info.iteration == 2 else None)
     assert result.status == Status.STOPPED
-    (outcome,) = result.stats.ilqr.starts
-    assert outcome.status == Status.STOPPED and outcome.knots < 1000
+    window, whole = result.stats.ilqr.starts  # the cancelled run, and its plan continued (evaluated, no iteration)
+    assert window.status == Status.STOPPED and window.knots < 1000 and window.iterations == 2
+    assert whole.knots == 1000 and whole.iterations == 0 and whole.cost == pytest.approx(result.cost, rel=1e-12)
+    assert result.stats.ilqr.all_iterations == 2
+    assert f"on the transient window (knots 0-{window.knots - 1}; iterations: lqr start 2)" in result.reason
     assert result.plan_states.shape == (1000, 3) and result.plan_controls.shape == (999, 2)
     assert np.allclose(result.plan_states, rollout(problem, result.plan_controls), atol=1e-9)
 
@@ -238,7 +241,9 @@ def test_a_cancelled_start_runs_no_further_start():
 
     result = ilqr(sc.problem, options=ilqr_options(sc.config), callback=cancel_in_the_first_start)
     assert result.status == Status.STOPPED and seen == [1]
-    assert len(result.stats.ilqr.starts) == 1 and result.stats.ilqr.starts[0].status == Status.STOPPED
+    starts = result.stats.ilqr.starts  # the cancelled run on the window, then its plan evaluated on the whole horizon
+    assert [s.iterations for s in starts] == [1, 0] and starts[0].status == Status.STOPPED
+    assert starts[-1].knots == sc.problem.N and starts[-1].cost == pytest.approx(result.cost, rel=1e-12)
 
 
 def test_init_best_keeps_the_lower_final_cost_not_the_lower_start():
