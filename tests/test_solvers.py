@@ -175,6 +175,18 @@ def test_callback_stop_ends_with_best_iterate():
     )
 
 
+def test_the_callback_gets_each_iterate_with_its_own_cost_and_gradient():
+    problem, _ = _reference_unicycle()
+    seen = []
+    ilqr(problem, options=ILQROptions(init="nominal", ddp=True), callback=lambda info: seen.append(info) and None)
+    assert len(seen) >= 3
+    for info in seen:
+        X = rollout(problem, info.U)
+        assert info.cost == pytest.approx(problem.cost(X, info.U), rel=1e-9)
+        gradient = np.abs(cost_gradient(problem, info.U)).max()
+        assert info.gradient_norm == pytest.approx(gradient, rel=1e-6, abs=1e-8)  # abs: round-off near the optimum
+
+
 def test_warm_start_from_the_optimum_needs_no_iterations():
     problem, data = _reference_unicycle()
     first = ilqr(problem, options=TIGHT[True])
