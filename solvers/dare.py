@@ -113,7 +113,7 @@ def dare_reduced(
     N1 = AorT @ Qoo @ Bo  # cross weight x_r' N1 u
     R1_inv_N1T = np.linalg.solve(R1, N1.transpose(0, 2, 1))
     if not np.allclose(R1, R1[:1]):
-        return dare_batch(A, B, Q, R)  # the batched SDA takes one R
+        return batch(A, B, Q, R)  # the batched SDA takes one R
     S_rest, converged = batch(Arr - Br @ R1_inv_N1T, Br, Q1 - N1 @ R1_inv_N1T, R1[0])
     S = np.zeros((N, n, n))
     S[:, rest[:, None] & rest[None, :]] = S_rest.reshape(N, -1)

@@ -42,11 +42,39 @@ def _scipy_dare(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> t
         raise np.linalg.LinAlgError(f"DARE has no solution ({exc})") from None
     if not np.all(np.isfinite(S)):
         raise np.linalg.LinAlgError("DARE solution is not finite")
-    K = np.linalg.solve(R + B.T @ S @ B, B.T @ S @ A)
-    radius = np.abs(np.linalg.eigvals(A - B @ K)).max()
+    K = _gains(A[None], B[None], R, S[None])[0]
+    radius = _radius(A[None], B[None], K[None])[0]
     if not radius < STABLE_RADIUS:
         raise np.linalg.LinAlgError(f"closed loop not stable (spectral radius {radius:.6f})")
     return S, K
+
+
+def _gains(A: np.ndarray, B: np.ndarray, R: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """The LQR gains `K = (R + B'SB)^-1 B'SA: (N, m, n)` of the cost-to-go `S: (N, n, n)` at every knot
+    (`A: (N, n, n)`, `B: (N, n, m)`); not finite where `R + B'SB` is singular."""
+    with np.errstate(all="ignore"):
+        BtS = B.transpose(0, 2, 1) @ S
+        return np.linalg.solve(R + BtS @ B, BtS @ A)
+
+
+def _radius(A: np.ndarray, B: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """The spectral radius `(N,)` of every knot's closed loop `A - B K`."""
+    with np.errstate(all="ignore"):
+        return np.abs(np.linalg.eigvals(A - B @ K)).max(axis=-1)
+
+
+def _stabilizing(
+    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, S: np.ndarray, converged: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The gains `K: (N, m, n)` of a batch's DARE solutions `S: (N, n, n)` and the mask `(N,)` of the knots
+    whose solution is taken: `converged`, finite gains and, where Q is only semidefinite (the doubling
+    also converges where Q does not see a mode, to a solution that does not stabilize it), a stable closed
+    loop `A - B K` (spectral radius below `STABLE_RADIUS`)."""
+    K = _gains(A, B, R, S)
+    taken = converged & np.isfinite(K).all(axis=(1, 2))
+    if np.linalg.eigvalsh(Q).min() <= 0.0:
+        taken &= _radius(A, B, K) < STABLE_RADIUS
+    return K, taken
 
 
 def dare_value(
@@ -54,9 +82,10 @@ def dare_value(
 ) -> np.ndarray | None:
     """The stabilizing DARE solution `S: (n, n)` of one knot `(A: (n, n), B: (n, m), Q, R)` (the
     infinite-horizon cost-to-go `x'Sx / 2` of the linear loop), by `dare` (`dare_reduced`, or a
-    backend's `Backend.dare`) and else scipy's; None where there is none."""
+    backend's `Backend.dare`, taken where it stabilizes the loop: `_stabilizing`) and else scipy's;
+    None where there is none."""
     S, converged = dare(A[None], B[None], Q, R)
-    if converged[0]:
+    if _stabilizing(A[None], B[None], Q, R, S, converged)[1][0]:
         return S[0]
     try:
         S = _scipy_dare(A, B, Q, R)[0]
@@ -79,14 +108,7 @@ def per_waypoint_gains(
     """
     N, n, m = B.shape
     S, converged = dare(A, B, Q, R)
-    with np.errstate(all="ignore"):
-        BtS = B.transpose(0, 2, 1) @ S
-        K = np.linalg.solve(R + BtS @ B, BtS @ A)
-    settled = converged & np.isfinite(K).all(axis=(1, 2))
-    if np.linalg.eigvalsh(Q).min() <= 0.0:  # SDA also converges where Q does not see a mode
-        with np.errstate(all="ignore"):
-            radius = np.abs(np.linalg.eigvals(A - B @ K)).max(axis=1)
-        settled = converged & (radius < STABLE_RADIUS)
+    K, settled = _stabilizing(A, B, Q, R, S, converged)
     undefined: dict[int, str] = {}
     for k in np.flatnonzero(~settled):
         try:

@@ -424,3 +424,27 @@ def test_control_limited_ilqr_respects_the_box_and_is_stationary():
     assert results[0].cost == pytest.approx(results[1].cost, rel=1e-9), "iLQR and DDP agree"
     free = ilqr(problem, options=ILQROptions(tolerance=0, gradient_tolerance=1e-8, max_iterations=500))
     assert results[1].cost > free.cost, "the box costs something"
+
+
+def test_dare_value_gives_only_a_stabilizing_cost_to_go():
+    """With a weight of 0 on y (Q semidefinite) the doubling converges to a solution that leaves the lateral
+    mode unstabilized (spectral radius 1): `dare_value` must not take it (scipy has none either), as
+    `per_waypoint_gains` does not; with the weight back every knot's value is scipy's."""
+    import scipy.linalg
+
+    from solvers.lqr import STABLE_RADIUS, dare_value, per_waypoint_gains
+
+    problem, _ = _reference_unicycle()
+    A, B = linearize(problem, problem.r, problem.ur)
+    blind = np.diag([10.0, 0.0, 1.0])
+    _, undefined = per_waypoint_gains(A[:60], B[:60], np.diag([10.0, 1.0, 1.0]), problem.R)
+    assert not undefined
+    for k in (10, 50):
+        S, converged = dare_reduced(A[k : k + 1], B[k : k + 1], blind, problem.R)
+        K = np.linalg.solve(problem.R + B[k].T @ S[0] @ B[k], B[k].T @ S[0] @ A[k])
+        if converged[0]:  # the case to guard against: a converged doubling that does not stabilize
+            assert np.abs(np.linalg.eigvals(A[k] - B[k] @ K)).max() >= STABLE_RADIUS
+        assert dare_value(A[k], B[k], blind, problem.R) is None
+        value = dare_value(A[k], B[k], problem.Q, problem.R)
+        np.testing.assert_allclose(value, scipy.linalg.solve_discrete_are(A[k], B[k], problem.Q, problem.R),
+                                   rtol=1e-9, atol=1e-9)  # fmt: skip
