@@ -1,12 +1,13 @@
 """Parallel-in-time forms of iLQR's sequential recursions, in plain numpy.
 
 A recursion over `T` steps costs `T` rounds of small numpy calls when written as a loop, and
-at a few microseconds per call that dominates a solve. Here the horizon is cut into about
-`sqrt(T)` blocks of about `sqrt(T)` steps each, and each recursion runs (1) inside every block at
+at a few microseconds per call that dominates a solve. Here the horizon is cut into blocks of
+about `0.6 sqrt(T)` steps (`_block_length`), and each recursion runs (1) inside every block at
 once, from a placeholder start, (2) across the block boundaries (the blocks' maps composed by
-doubling, about `log2(T) / 2` rounds), and (3) inside every block again (or in one batched
-product) from the true boundary values: about `2 sqrt(T)` rounds instead of `T`, each vectorized
-over the blocks. The results are the sequential recursions' to round-off.
+doubling, `log2` of the number of blocks rounds), and (3) inside every block again (or in one
+batched product) from the true boundary values: about `1.2 sqrt(T) + log2(T)` rounds instead of
+`T` (43 at T = 1000), each vectorized over the blocks. The results are the sequential
+recursions' to round-off.
 
 - `affine_scan`: `y_{k+1} = M_k y_k + c_k` (state rollouts, costates);
 - `riccati_scan`: the backward Riccati pass of an LQ subproblem, composed block by block as
@@ -188,8 +189,15 @@ def riccati_scan(
     variables `du = w - luu^{-1} lux [dx;1]` a step is `(F, C, J)`: the dynamics without
     control, `B luu^{-1} B'`, and the remaining state cost; a run of steps composes in closed
     form (Sarkka & Garcia-Fernandez 2023, Lemma 8, with the drift and linear terms in the
-    extra state). Composing one step onto a run inverts only an `m x m` matrix (Woodbury);
-    applying a run to a cost-to-go, one `(n+1) x (n+1)`. The arrays are the horizon in time order
+    extra state). A run `i` followed by a run `j`, each `(A, C, J)` on `[dx; 1]`, composes to
+
+        A = A_j (I + C_i J_j)^-1 A_i
+        C = A_j (I + C_i J_j)^-1 C_i A_j' + C_j
+        J = A_i' (I + J_j C_i)^-1 J_j A_i + J_i
+
+    (`A`: the run's dynamics without control, `C`: its `B luu^-1 B'`, `J`: the state cost seen
+    from its start); the terminal cost is the run `(0, 0, [Pf, pf; pf', 0])`. Composing one step
+    onto a run inverts only an `m x m` matrix (Woodbury); two runs, one `(n+1) x (n+1)`. The arrays are the horizon in time order
     cut into `(blocks, L, ...)` (step `j` of every block: `[:, j]`), and a step of (1) or (3) is a
     few products with the stacked dynamics `G = [B, A]` (in (1) `[B, F]`) and stage Hessian `H`
     over `[du; dx; 1]`.
