@@ -404,7 +404,8 @@ class Dashboard:
             self.plots.show(solution, baseline, k)
             pin_note = "\n\n*The pinned baseline tracks another reference (path, dt or N): not compared.*"
             self.results.content = results_markdown(solution, baseline) + (pin_note if other_path else "")
-            self.derived.content = f"*{solution.scenario.describe()}*"
+            cautions = "".join(f"\n\n⚠ {note}" for note in solution.scenario.cautions())
+            self.derived.content = f"*{solution.scenario.describe()}*{cautions}"
             self._show_waypoint_count(solution)
             self.progress.visible = solution.preview  # the config's solve still runs
             self._render_status()

@@ -65,13 +65,7 @@ def format_table(solution: Solution) -> str:
     """The comparison as a plain-text table, with the scenario line above it."""
     rows = [header_row(solution), *comparison_rows(solution)]
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
-    lines = [solution.scenario.describe()]
-    spec = plant_spec(solution.scenario.config)
-    if spec.noisy:
-        lines.append(
-            f"one closed loop per controller on the noisy plant (seed {spec.seed}): one draw of the noise; "
-            "`tracktune compare` gives means over many seeds"
-        )
+    lines = [solution.scenario.describe(), *solution.scenario.cautions()]
     if solution.lqr_error:
         lines.append(f"LQR: {solution.lqr_error}")
     if solution.setup_time_s > 0:
@@ -173,5 +167,6 @@ def solution_json(solution: Solution) -> dict[str, Any]:
         "reference": {"states": problem.r.tolist(), "controls": problem.ur.tolist()},
         "cost": {"Q": problem.Q.tolist(), "R": problem.R.tolist(), "Qf": problem.Qf.tolist()},
         "plant": plant_json(solution),
+        "cautions": list(solution.scenario.cautions()),
         "controllers": controllers,
     }

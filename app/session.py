@@ -69,6 +69,31 @@ class Scenario:
         fraction, outside = paths.track_excursion(states[:, :2], self.kinematics.positions, self.half_widths)
         return {"max_track_fraction": fraction, "knots_outside_track": float(outside)}
 
+    def cautions(self) -> tuple[str, ...]:
+        """What the numbers of this scenario do not say by themselves, one sentence each (shown beside
+        them by the CLI, the JSON and the dashboard): on a noisy plant a closed loop is one draw of the
+        noise; with the plant's limits on, a reference that asks for more than they allow cannot be
+        followed there by any controller."""
+        notes = []
+        spec = plant_spec(self.config)
+        if spec.noisy:
+            notes.append(
+                f"one closed loop per controller on the noisy plant (seed {spec.seed}): one draw of the noise; "
+                "`tracktune compare` (the dashboard's Monte Carlo) gives means over many seeds"
+            )
+        if self.config["plant.limits.enabled"]:
+            ur = self.problem.ur
+            for i, (name, key, unit) in enumerate((("v", "plant.limits.v_max", "m/s"),
+                                                    ("omega", "plant.limits.omega_max", "rad/s"))):  # fmt: skip
+                over = np.abs(ur[:, i]) > self.config[key]
+                if over.any():
+                    notes.append(
+                        f"the reference asks for |{name}| up to {np.abs(ur[:, i]).max():.4g} {unit}, above {key} "
+                        f"= {self.config[key]:g}, on {int(over.sum())} of {len(ur)} knots: no controller can follow "
+                        "it there (lower the path's speed or raise the limit)"
+                    )
+        return tuple(notes)
+
     def describe(self) -> str:
         k = self.kinematics
         stops = f", stops at knots {k.stops}" if k.stops else ""

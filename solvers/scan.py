@@ -197,10 +197,10 @@ def riccati_scan(
 
     (`A`: the run's dynamics without control, `C`: its `B luu^-1 B'`, `J`: the state cost seen
     from its start); the terminal cost is the run `(0, 0, [Pf, pf; pf', 0])`. Composing one step
-    onto a run inverts only an `m x m` matrix (Woodbury); two runs, one `(n+1) x (n+1)`. The arrays are the horizon in time order
-    cut into `(blocks, L, ...)` (step `j` of every block: `[:, j]`), and a step of (1) or (3) is a
-    few products with the stacked dynamics `G = [B, A]` (in (1) `[B, F]`) and stage Hessian `H`
-    over `[du; dx; 1]`.
+    onto a run inverts only an `m x m` matrix (Woodbury); two runs, one `(n+1) x (n+1)`. The arrays
+    are the horizon in time order cut into `(blocks, L, ...)` (step `j` of every block: `[:, j]`),
+    and a step of (1) or (3) is a few products with the stacked dynamics `G = [B, A]` (in (1)
+    `[B, F]`) and stage Hessian `H` over `[du; dx; 1]`.
     """
     T, n, m = B.shape
     L = _block_length(T)

@@ -196,3 +196,29 @@ def test_solve_into_a_closed_pipe_ends_quietly():
     err = proc.stderr.read().decode()
     proc.stderr.close()
     assert proc.wait(timeout=120) == 0 and "Traceback" not in err, err
+
+
+def test_a_reference_beyond_the_limits_and_a_noise_draw_are_said(tmp_path, capsys):
+    """The reference asks for 1.23 m/s (the bell's default speed profile) but the plant allows 0.8: the table and
+    the JSON say so, with the field, the value and on how many knots; on a noisy plant they say the closed loop is
+    one draw of the noise (seed named). The default config has neither."""
+    from app.cli import main
+
+    out = tmp_path / "s.json"
+    settings = ["--set", "plant.limits.enabled=true", "--set", "plant.limits.v_max=0.8",
+                "--set", "plant.process_noise.x=0.01", "--set", "plant.seed=7"]  # fmt: skip
+    assert main(["solve", *settings, "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    doc = json.loads(out.read_text())
+    v_ref = np.array(doc["reference"]["controls"])[:, 0]
+    over = int((np.abs(v_ref) > 0.8).sum())
+    assert over > 0
+    beyond = [c for c in doc["cautions"] if "plant.limits.v_max = 0.8" in c]
+    assert len(beyond) == 1 and f"on {over} of {len(v_ref)} knots" in beyond[0]
+    assert f"up to {np.abs(v_ref).max():.4g} m/s" in beyond[0]
+    assert not any("omega" in c for c in doc["cautions"])  # omega_max (default) is not exceeded
+    assert any("(seed 7): one draw of the noise" in c for c in doc["cautions"])
+    for caution in doc["cautions"]:
+        assert caution in printed
+    assert main(["solve", "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["cautions"] == []

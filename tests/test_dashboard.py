@@ -78,6 +78,24 @@ def test_a_slider_change_resolves_and_redraws(dashboard):
     assert d.latencies[-1] > 0
 
 
+def test_the_path_line_says_what_the_numbers_do_not(dashboard):
+    """On a noisy plant the table is one draw of the noise, and a reference beyond the plant's limits cannot be
+    followed: both under the path line, as `tracktune solve` prints them; gone when they no longer hold."""
+    d = dashboard
+    assert "⚠" not in d.derived.content
+    for key, value in (("plant.limits.enabled", True), ("plant.limits.v_max", 0.8), ("plant.process_noise.x", 0.01)):
+        published = d.published
+        d.controls[key].main.value = value
+        assert d.wait_idle(60) and d.published == published + 1, d.status.content
+    cautions = d.solution.scenario.cautions()
+    assert len(cautions) == 2 and "plant.limits.v_max = 0.8" in cautions[1] and "one draw of the noise" in cautions[0]
+    for caution in cautions:
+        assert f"⚠ {caution}" in d.derived.content
+    d.controls["plant.limits.enabled"].main.value = False
+    assert d.wait_idle(60)
+    assert "plant.limits.v_max" not in d.derived.content and "one draw of the noise" in d.derived.content
+
+
 @pytest.fixture(params=[None, 0.0], ids=["no previews", "previews"])
 def any_dashboard(request):
     """A dashboard without previews, and one that previews every change (`preview_after_s=0`)."""
