@@ -242,7 +242,7 @@ class Control:
             label = self.label + (" ●" if value != default else "")
             if self.main.label != label:
                 self.main.label = label
-            text = refusal_html(refused) if refused else ""
+            text = refusal_html(f"{refused}; kept {format_value(p, value)}") if refused else ""
             if self.message.content != text:
                 self.message.content = text
             self.message.visible = bool(refused)

@@ -115,8 +115,7 @@ class DashboardState:
                     candidate = self._check(candidate)
             except ConfigError as exc:
                 return self._refuse(exc, changes)
-            for key in changes:
-                self.refused.pop(key, None)
+            corrected = [self.refused.pop(key, None) for key in changes] != [None] * len(changes)
             now, one = self._clock(), next(iter(changes)) if len(changes) == 1 else None
             drag = self._drag
             dragging = (
@@ -126,6 +125,8 @@ class DashboardState:
             if candidate == self.config:
                 if dragging:
                     self._drag = Drag(one, now, len(self.undo_stack))
+                if corrected:  # a good value after a refused one: the refusal no longer applies
+                    self.notice = ""
                 return Outcome(Verdict.UNCHANGED, self.config, self.revision)
             self.refused.clear()
             outcome = self._accept(candidate, what, record=not dragging)

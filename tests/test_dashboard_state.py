@@ -446,3 +446,17 @@ def test_a_failed_solve_drops_the_preview_and_keeps_the_last_solution():
     state.accept_preview(preview(build_scenario(outcome.config), first.ilqr.plan_controls), outcome.revision)
     assert state.fail(outcome.revision, "iLQR failed (test)")
     assert state.shown is first and "Kept the last good result" in state.status_markdown()
+
+
+def test_the_current_value_typed_after_a_refused_one_clears_the_refusal(dashboard):
+    """Trial: `4` in the heading offset was refused; then its current value typed again (no change to apply)
+    left "4.0 ... out of range" in the status line. A refused box says which value it kept."""
+    d = dashboard
+    control = d.controls["initial_offset.dtheta"]
+    kept = d.config["initial_offset.dtheta"]
+    control.commit("4")
+    assert "⚠ Not applied" in d.state.notice and "out of range" in control.message.content
+    assert f"kept {kept:g}" in control.message.content
+    control.commit(f"{kept}")
+    assert d.state.notice == "" and not control.message.visible and "initial_offset.dtheta" not in d.state.refused
+    assert "out of range" not in d.status.content
