@@ -71,10 +71,15 @@ class Scenario:
 
     def cautions(self) -> tuple[str, ...]:
         """What the numbers of this scenario do not say by themselves, one sentence each (shown beside
-        them by the CLI, the JSON and the dashboard): on a noisy plant a closed loop is one draw of the
-        noise; with the plant's limits on, a reference that asks for more than they allow cannot be
-        followed there by any controller."""
+        them by the CLI, the JSON and the dashboard): a path file that another shape leaves unused; on a
+        noisy plant a closed loop is one draw of the noise; with the plant's limits on, a reference that
+        asks for more than they allow cannot be followed there by any controller."""
         notes = []
+        if self.config["path.shape"] != FILE_SHAPE and self.config["path.file"] is not None:
+            notes.append(
+                f"path.file ({self.config['path.file']}) is not used: path.shape is {self.config['path.shape']!r} "
+                f"(set path.shape={FILE_SHAPE} to track the file)"
+            )
         spec = plant_spec(self.config)
         if spec.noisy:
             notes.append(

@@ -222,3 +222,16 @@ def test_a_reference_beyond_the_limits_and_a_noise_draw_are_said(tmp_path, capsy
         assert caution in printed
     assert main(["solve", "--json", str(out)]) == 0
     assert json.loads(out.read_text())["cautions"] == []
+
+
+def test_a_path_file_another_shape_leaves_unused_is_said(tmp_path):
+    from app.cli import main
+
+    track, out = tmp_path / "track.csv", tmp_path / "s.json"
+    track.write_text("x,y\n0,0\n1,0\n2,1\n3,1\n")
+    assert main(["solve", "--quiet", "--set", f"path.file={track}", "--json", str(out)]) == 0
+    (caution,) = json.loads(out.read_text())["cautions"]
+    assert caution == f"path.file ({track}) is not used: path.shape is 'bell' (set path.shape=file to track the file)"
+    as_file = ["--set", "path.shape=file", "--set", f"path.file={track}"]
+    assert main(["solve", "--quiet", *as_file, "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["cautions"] == []
