@@ -233,23 +233,35 @@ def _parse_yaml(text: str, source: str) -> Track:
         raise PathError(f"{source}: expected a YAML list of [x, y] rows or a nav_msgs/Path (poses: ...)")
     for i, p in enumerate(data):
         if len(p) != 2:
-            raise PathError(f"{source}, row {i}: expected 2 values [x, y], got {len(p)}")
-        if not all(_is_number(v) for v in p):
-            raise PathError(f"{source}, row {i}: every coordinate must be a number")
+            raise PathError(f"{source}, point {i + 1}: expected 2 values [x, y], got {len(p)}")
+        text = next((v for v in p if not _is_number(v)), None)
+        if text is not None:
+            hint = ""
+            if isinstance(text, str) and _is_float_text(text):  # YAML 1.1 reads 1e7 (no dot) as text
+                hint = f" ({text!r} is text to YAML: write it with a dot and a signed exponent, e.g. 1.0e+7)"
+            raise PathError(f"{source}, point {i + 1}: every coordinate must be a number{hint}")
     return _track(np.array(data, dtype=float).reshape(-1, 2), {}, source)
 
 
+def _is_float_text(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def _track(points: np.ndarray, columns: dict, source: str, lines: list[int] | None = None) -> Track:
-    """Check the values (errors name the data line, or the row for YAML) and build the track."""
+    """Check the values (errors name the data line, or for YAML the point, counted from 1) and build the track."""
 
     def where(i: int) -> str:
-        return f"line {lines[i]}" if lines is not None else f"row {i}"
+        return f"line {lines[i]}" if lines is not None else f"point {i + 1}"
 
     try:
         points = check_waypoints(points, where)
     except PathError as exc:
         message = str(exc)
-        raise PathError(f"{source}{', ' if message.startswith(('line ', 'row ')) else ': '}{message}") from None
+        raise PathError(f"{source}{', ' if message.startswith(('line ', 'point ')) else ': '}{message}") from None
     for name, values in columns.items():
         bad = np.flatnonzero(~np.isfinite(values))
         if bad.size and name in (*SPEED_NAMES, RIGHT_WIDTH, LEFT_WIDTH):
