@@ -81,8 +81,9 @@ def coerce(param: Param, value: Any) -> Any:
         if number != int(number):
             raise ValueError(f"{value!r} is not a whole number; allowed: {param.range_text()}")
         number = int(number)
-    if not param.min <= number <= param.max:
-        raise ValueError(f"{value!r} is out of range; allowed: {param.range_text()}")
+    if not param.min <= number <= param.max:  # a whole-number field's value as one (25000, not 25000.0)
+        shown = number if param.kind == "int" or isinstance(value, str) else value
+        raise ValueError(f"{shown!r} is out of range; allowed: {param.range_text()}")
     return number
 
 

@@ -8,6 +8,7 @@ declared from the models' state and control names and path parameters from `path
 from __future__ import annotations
 
 from dataclasses import dataclass
+from decimal import ROUND_CEILING, ROUND_FLOOR, Decimal
 from typing import Any
 
 import numpy as np
@@ -60,8 +61,23 @@ class Param:
             return f"a list of {self.min:g} to {self.max:g} rows [x, y] (2 to 5 numbers, all of one length)" + (
                 " or null" if self.nullable else ""
             )
-        bounds = f"[{self.min:d}, {self.max:d}]" if self.kind == "int" else f"[{self.min:g}, {self.max:g}]"
+        if self.kind == "int":
+            bounds = f"[{self.min:d}, {self.max:d}]"
+        else:
+            bounds = f"[{bound_text(self.min, ROUND_CEILING)}, {bound_text(self.max, ROUND_FLOOR)}]"
         return bounds + (" or null" if self.nullable else "")
+
+
+def bound_text(x: float, rounding: str) -> str:
+    """`x` in at most 7 significant digits, rounded (`decimal.ROUND_CEILING` for a lower bound, `ROUND_FLOOR` for
+    an upper one) so that the number shown is inside the range: typing what the range says is accepted (pi as
+    an upper bound reads 3.141592, not 3.14159 nor 3.141593)."""
+    exact = f"{x:g}"
+    if float(exact) == x:
+        return exact
+    value = Decimal(x)
+    step = Decimal(1).scaleb(value.adjusted() - 6)
+    return f"{float(value.quantize(step, rounding=rounding)):.7g}"  # 7 digits at most: .7g shows them as they are
 
 
 def _state_names() -> list[str]:

@@ -35,7 +35,8 @@ def test_a_box_outside_the_config_refuses_out_of_range_and_keeps_the_last_good_v
     enter(page, box, text, how)
     wait_until(lambda: slider.message.visible, message=f"the refusal under {slider.label}")
     assert slider.label in slider.message.content and allowed in slider.message.content
-    page.get_by_text(f"{slider.label}: {float(text)!r} is out of range").wait_for()
+    read = int(text) if slider.param.kind == "int" else float(text)  # a whole-number field's value shows as one
+    page.get_by_text(f"{slider.label}: {read!r} is out of range").wait_for()
     assert slider.value == good and slider.main.value == good, "the last good value is kept"
     assert box.input_value() == text, "the typed text stays while the box has the focus"
     ARTIFACTS.mkdir(exist_ok=True)

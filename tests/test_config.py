@@ -267,3 +267,18 @@ def test_bad_inline_points_name_the_field():
         with_uploaded_path(Config(), "t.csv", b"0,0\n1,1\n2,oops\n")
     with pytest.raises(ConfigError, match="path.points: .*UTF-8"):
         with_uploaded_path(Config(), "t.csv", b"\xff\xfe0,0\n")
+
+
+def test_a_refusal_shows_the_number_as_the_field_reads_it_and_a_range_that_is_inside():
+    """Trial: a whole-number field echoed 25000.0 (the dashboard reads typed text as a float); the heading's range
+    read [-3.14159, 3.14159] (pi rounded to the nearest): typing the bound it shows must be accepted."""
+    from app.config import coerce
+
+    with pytest.raises(ValueError, match=r"^25000 is out of range; allowed: \[3, 20000\]"):
+        coerce(PARAMS["path.waypoints"], 25000.0)
+    with pytest.raises(ValueError, match=r"^-1 is out of range"):
+        coerce(PARAMS["plant.seed"], -1.0)
+    heading = PARAMS["initial_offset.dtheta"]
+    low, high = (float(b) for b in heading.range_text().strip("[]").split(", "))
+    assert (low, high) == (-3.141592, 3.141592) and coerce(heading, high) == high and coerce(heading, low) == low
+    assert PARAMS["cost.R.v"].range_text() == "[0.0001, 1000]"  # bounds shown exactly stay as they are
