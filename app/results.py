@@ -237,7 +237,10 @@ def trajectories_csv(solution: Solution, baseline: Solution | None) -> bytes:
     `<key>_u_<control>`, and with a `baseline` its time `pinned_t` and `pinned_<key>_...` columns.
     One row per knot; controls (N-1 of them) and a shorter baseline leave their last cells empty."""
     problem = solution.scenario.problem
-    columns: list[tuple[str, np.ndarray]] = [("t", np.arange(problem.N) * problem.dt)]
+    def times(p: TrackingProblem) -> np.ndarray:  # k dt to 12 decimals: 0.3, not 0.30000000000000004
+        return np.round(np.arange(p.N) * p.dt, 12)
+
+    columns: list[tuple[str, np.ndarray]] = [("t", times(problem))]
 
     def add(prefix: str, p: TrackingProblem, X: np.ndarray, U: np.ndarray) -> None:
         columns.extend((f"{prefix}{name}", X[:, i]) for i, name in enumerate(p.model.state_names))
@@ -249,7 +252,7 @@ def trajectories_csv(solution: Solution, baseline: Solution | None) -> bytes:
             add(f"{key}_", problem, result.states, result.controls)
     if baseline is not None:
         bp = baseline.scenario.problem
-        columns.append(("pinned_t", np.arange(bp.N) * bp.dt))
+        columns.append(("pinned_t", times(bp)))
         for key, result in baseline.controllers().items():
             if result is not None:
                 add(f"pinned_{key}_", bp, result.states, result.controls)

@@ -164,7 +164,8 @@ def test_trajectories_csv_parses_back(noisy_mpc, default):
 
     problem = noisy_mpc.scenario.problem
     assert len(rows) == max(problem.N, default.scenario.problem.N)
-    np.testing.assert_array_equal(column("t"), np.arange(problem.N) * problem.dt)
+    np.testing.assert_allclose(column("t"), np.arange(problem.N) * problem.dt, rtol=0, atol=1e-12)
+    assert columns["t"][3] == repr(round(3 * problem.dt, 12))  # 0.3, not 0.30000000000000004
     for i, name in enumerate(problem.model.state_names):
         np.testing.assert_array_equal(column(f"ref_{name}"), problem.r[:, i])
     for key, result in noisy_mpc.controllers().items():
