@@ -532,24 +532,30 @@ class Dashboard:
             self.state.note(f"**Saved** {path}" + (f" (previous version kept as {backup.name})" if backup else ""))
         self._render_status()
 
-    def _load(self, read: Callable[[], Config], what: str) -> None:
-        """Apply the config `read()` returns (an upload); a bad file is refused, nothing changes."""
+    def _load(self, read: Callable[[], Config], what: Callable[[Config], str]) -> None:
+        """Apply the config `read()` returns (an upload), said by `what(config)`; a bad file is refused,
+        nothing changes."""
         try:
             config = read()
         except ConfigError as exc:
             with self.state.lock:
                 self._after(self.state.refuse_config(exc), list(self.controls))
             return
-        self._apply_config(config, what)
+        self._apply_config(config, what(config))
 
     def _on_upload(self, event: viser.GuiEvent) -> None:
         file = self.upload.value
-        self._load(lambda: parse_yaml(file.content, source=file.name or "upload"), f"loaded {file.name}")
+        self._load(lambda: parse_yaml(file.content, source=file.name or "upload"), lambda _: f"loaded {file.name}")
 
     def _on_upload_path(self, event: viser.GuiEvent) -> None:
         file = self.upload_path.value
-        name = file.name or "upload.csv"
-        self._load(lambda: with_uploaded_path(self.state.config, name, file.content), f"path from {name}")
+        name, laps = file.name or "upload.csv", self.state.config["path.laps"]
+
+        def what(config: Config) -> str:
+            once = f" (an open path: `path.laps` {laps} → 1)" if config["path.laps"] != laps else ""
+            return f"path from {name}{once}"
+
+        self._load(lambda: with_uploaded_path(self.state.config, name, file.content), what)
 
     def _on_reset(self, event: viser.GuiEvent) -> None:
         """Ask first (a modal in the browser that pressed it); from Python, reset at once."""

@@ -193,8 +193,9 @@ def config_waypoints(config: Config, base_dir: Path | None = None) -> np.ndarray
 def with_uploaded_path(config: Config, name: str, data: bytes) -> Config:
     """`config` driving the path file `name` (YAML by its extension, else delimited text: see
     `paths.files`) whose bytes are `data`: its points (with the speed and half-width columns
-    when it has them) are kept inline in `path.points`, so the config is self-contained.
-    `ConfigError` naming `path.points` when the file is unusable."""
+    when it has them) are kept inline in `path.points`, so the config is self-contained; an open
+    path is driven once (`path.laps` 1: more laps were the previous, closed path's). `ConfigError`
+    naming `path.points` when the file is unusable."""
     source = Path(name).name or "upload"
     try:
         track = paths.parse_track(paths.decode(data, source), paths.file_format(source), source)
@@ -202,9 +203,11 @@ def with_uploaded_path(config: Config, name: str, data: bytes) -> Config:
         raise ConfigError([("path.points", str(exc))]) from None
     if len(track.points) > MAX_INLINE_POINTS:
         raise ConfigError([("path.points", f"{source}: {len(track.points)} points; at most {MAX_INLINE_POINTS}")])
-    return config.replace(
-        {"path.shape": FILE_SHAPE, "path.file": source, "path.points": track.rows(), "path.waypoints": None}
-    )
+    updates = {"path.shape": FILE_SHAPE, "path.file": source, "path.points": track.rows(), "path.waypoints": None}
+    closed = {"auto": paths.is_closed(track.points), "closed": True, "open": False}[config["path.closed"]]
+    if config["path.laps"] > 1 and not closed:  # the previous path's laps: an open path is driven once
+        updates["path.laps"] = 1
+    return config.replace(updates)
 
 
 def build_scenario(config: Config, base_dir: Path | None = None, waypoints: np.ndarray | None = None) -> Scenario:

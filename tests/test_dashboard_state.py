@@ -238,6 +238,24 @@ def test_an_unusable_path_upload_changes_nothing(dashboard):
     assert d.solution.scenario.config["path.points"] == ((0.0, 0.0), (1.0, 1.0), (2.0, 1.0), (3.0, 0.0))
 
 
+def test_an_open_path_uploaded_after_a_closed_one_of_two_laps_is_driven_once(dashboard):
+    """Trial: with `path.laps: 2` (a circle) an open track's upload was refused whole ("more than one lap needs a
+    closed path"); the laps were the previous path's. Now it is driven once, and the status says so."""
+    from viser import UploadedFile
+
+    d = dashboard
+    for key, value in (("path.shape", "circle"), ("path.laps", 2)):
+        d.controls[key].main.value = value
+        assert d.wait_idle(60) and d.config[key] == value, d.status.content
+    rows = b"".join(b"%d,%d\n" % (i, i % 3) for i in range(40))  # a zigzag: open
+    d.upload_path._impl.value = UploadedFile("open.csv", b"x,y\n" + rows)
+    d._on_upload_path(None)
+    assert d.wait_idle(60)
+    assert d.config["path.shape"] == "file" and d.config["path.laps"] == 1 and len(d.config["path.points"]) == 40
+    assert "an open path: `path.laps` 2 → 1" in d.status.content
+    assert d.solution.scenario.config == d.config and not d.solution.scenario.closed
+
+
 def test_choosing_the_file_shape_without_a_path_says_how_to_get_one(dashboard):
     d = dashboard
     d.controls["path.shape"].main.value = "file"
