@@ -38,6 +38,8 @@ from solvers.sim import evaluate_controller
 from .config import Config, ConfigError
 from .params import FILE_SHAPE, MAX_INLINE_POINTS
 
+FAST_AS_GIVEN = 10.0  # m/s: a file driven one point per dt faster than this is said (a full-scale track, likely)
+
 
 @dataclass(frozen=True)
 class Scenario:
@@ -71,7 +73,8 @@ class Scenario:
 
     def cautions(self) -> tuple[str, ...]:
         """What the numbers of this scenario do not say by themselves, one sentence each (shown beside
-        them by the CLI, the JSON and the dashboard): a path file that another shape leaves unused; on a
+        them by the CLI, the JSON and the dashboard): a path file that another shape leaves unused, or
+        one driven as given faster than `FAST_AS_GIVEN` (a full-scale track on a small robot); on a
         noisy plant a closed loop is one draw of the noise; with the plant's limits on, a reference that
         asks for more than they allow cannot be followed there by any controller."""
         notes = []
@@ -79,6 +82,13 @@ class Scenario:
             notes.append(
                 f"path.file ({self.config['path.file']}) is not used: path.shape is {self.config['path.shape']!r} "
                 f"(set path.shape={FILE_SHAPE} to track the file)"
+            )
+        as_given = self.config["path.shape"] == FILE_SHAPE and self.config["path.speed"] == 0.0
+        if as_given and self.config["path.waypoints"] is None and self.kinematics.mean_speed > FAST_AS_GIVEN:
+            notes.append(
+                f"the file's points are driven one per dt ({self.config['dt']:g} s): a nominal speed of "
+                f"{self.kinematics.mean_speed:.3g} m/s; set path.speed (m/s) for your robot, or path.scale for a "
+                "full-scale track"
             )
         spec = plant_spec(self.config)
         if spec.noisy:

@@ -235,3 +235,20 @@ def test_a_path_file_another_shape_leaves_unused_is_said(tmp_path):
     as_file = ["--set", "path.shape=file", "--set", f"path.file={track}"]
     assert main(["solve", "--quiet", *as_file, "--json", str(out)]) == 0
     assert json.loads(out.read_text())["cautions"] == []
+
+
+def test_a_file_driven_as_given_at_a_race_cars_speed_is_said(tmp_path):
+    """Trial: the full-scale TUM tracks, one point per dt, ran at about 50 m/s with no word on it."""
+    from app.cli import main
+
+    track, out = tmp_path / "big.csv", tmp_path / "s.json"
+    s = np.linspace(0.0, 400.0, 81)  # 5 m between points, one per 0.1 s: 50 m/s
+    track.write_text("x,y\n" + "".join(f"{x},{0.01 * x * x}\n" for x in s))
+    as_file = ["--set", "path.shape=file", "--set", f"path.file={track}"]
+    assert main(["solve", "--quiet", *as_file, "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    (caution,) = doc["cautions"]
+    assert caution.startswith("the file's points are driven one per dt (0.1 s): a nominal speed of ")
+    assert "set path.speed (m/s) for your robot, or path.scale" in caution
+    assert main(["solve", "--quiet", *as_file, "--set", "path.speed=1.0", "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["cautions"] == []
