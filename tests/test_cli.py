@@ -228,7 +228,7 @@ def test_a_path_file_another_shape_leaves_unused_is_said(tmp_path):
     from app.cli import main
 
     track, out = tmp_path / "track.csv", tmp_path / "s.json"
-    track.write_text("x,y\n0,0\n1,0\n2,1\n3,1\n")
+    track.write_text("x,y\n0,0\n0.1,0\n0.2,0.1\n0.3,0.1\n")  # about 1 m/s, one point per dt
     assert main(["solve", "--quiet", "--set", f"path.file={track}", "--json", str(out)]) == 0
     (caution,) = json.loads(out.read_text())["cautions"]
     assert caution == f"path.file ({track}) is not used: path.shape is 'bell' (set path.shape=file to track the file)"
