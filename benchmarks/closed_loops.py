@@ -26,10 +26,10 @@ sys.path.insert(0, str(ROOT))
 
 from app.config import Config  # noqa: E402
 from app.session import build_scenario, plant_spec, solve  # noqa: E402
-from solvers import fast  # noqa: E402
+from solvers import BackendChoice, fast  # noqa: E402
 from solvers.closedloops import closed_loops  # noqa: E402
 from solvers.plants import Plant  # noqa: E402
-from solvers.problem import plant_loop  # noqa: E402
+from solvers.sim import plant_loop  # noqa: E402
 
 PLANT = {  # a noisy, delayed, lagged, limited robot (benchmarks/tune_quality.py tunes for it too)
     "plant.process_noise.x": 0.01,
@@ -67,12 +67,13 @@ def bench_case(problem, spec, plan, N: int, K: int, repeat: int) -> None:
     reference = one_at_a_time()
     rows = [("one seed at a time (loop)", one_at_a_time)]
     for backend in ("numpy", "numba") if fast.AVAILABLE else ("numpy",):
-        batch = closed_loops(problem, *plan, spec, seeds, backend=backend)
+        batch = closed_loops(problem, *plan, spec, seeds, BackendChoice(backend))
         atol = 0.0 if backend == "numpy" else 1e-12
         for i, (X, U, _) in enumerate(reference):
             np.testing.assert_allclose(batch.states[i], X, rtol=0, atol=atol)
             np.testing.assert_allclose(batch.controls[i], U, rtol=0, atol=atol)
-        rows.append((f"batched over seeds ({backend})", partial(closed_loops, problem, *plan, spec, seeds, backend)))
+        run = partial(closed_loops, problem, *plan, spec, seeds, BackendChoice(backend))
+        rows.append((f"batched over seeds ({backend})", run))
     base = None
     for name, fn in rows:
         t = median_time(fn, repeat if K * N <= 10_000 or "loop" not in name else max(1, repeat // 2))

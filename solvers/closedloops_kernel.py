@@ -2,7 +2,10 @@
 
 A plain module-level kernel that calls the models' `step_into` compiled here, so that numba's
 on-disk cache holds it across processes (a kernel built around a step passed in would be
-compiled again in every process).
+compiled again in every process). The kernel's `model` argument is the model's place in
+`models.MODELS` (`MODEL_INDEX`); `_step` has one branch per model, and a model without one
+stops the import (not a silent step of another model). Which speeds move the pose comes in as
+arguments, from the model (`plants.speed_source`).
 """
 
 from __future__ import annotations
@@ -14,23 +17,27 @@ import numpy as np
 
 from .models import MODELS
 
-MODEL_INDEX = {"unicycle3": 0, "diffdrive7": 1}
-_unicycle3_step = numba.njit(cache=True)(MODELS["unicycle3"].step_into)
-_diffdrive7_step = numba.njit(cache=True)(MODELS["diffdrive7"].step_into)
+MODEL_INDEX = {name: i for i, name in enumerate(MODELS)}  # the kernel's `model` argument
+_STEPS = tuple(numba.njit(cache=True)(model.step_into) for model in MODELS.values())
+if len(_STEPS) != 2:
+    raise ImportError(f"closedloops_kernel: `_step` has a branch for 2 models, models.MODELS has {len(_STEPS)}")
+_step_0, _step_1 = _STEPS
 
 
 @numba.njit(cache=True)
 def _step(model, x, u, dt, out):
     if model == 0:
-        _unicycle3_step(x, u, dt, out)
+        _step_0(x, u, dt, out)
+    elif model == 1:
+        _step_1(x, u, dt, out)
     else:
-        _diffdrive7_step(x, u, dt, out)
+        raise ValueError("closedloops_kernel: no step for this model index")
 
 
 @numba.njit(cache=True)
 def loops(
     model, x0, plan_X, plan_U, K, sensor, actuator, process, dt, delay, alpha, limits, scale, continuous, substeps,
-    pose_from_state, X, applied, commands,
+    speed_from_state, speed_v, speed_omega, X, applied, commands,
 ):  # fmt: skip
     S, N, n = X.shape
     m = plan_U.shape[1]
@@ -58,8 +65,8 @@ def loops(
                 applied[s, k, j] = a * scale[j]
             _step(model, X[s, k], applied[s, k], dt, nxt)
             if continuous:
-                v = X[s, k, 3] if pose_from_state else applied[s, k, 0]
-                w = X[s, k, 4] if pose_from_state else applied[s, k, 1]
+                v = X[s, k, speed_v] if speed_from_state else applied[s, k, speed_v]
+                w = X[s, k, speed_omega] if speed_from_state else applied[s, k, speed_omega]
                 px, py, pt = X[s, k, 0], X[s, k, 1], X[s, k, 2]
                 for _ in range(substeps):
                     k1x, k1y = v * math.cos(pt), v * math.sin(pt)

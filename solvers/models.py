@@ -25,6 +25,14 @@ class Model(ABC):
     control_names: tuple[str, ...]
 
     @property
+    @abstractmethod
+    def speed_states(self) -> tuple[int, int] | None:
+        """Which speeds move the pose during a step: the indices of the state entries (v m/s,
+        omega rad/s) of the step's starting state, or None where the controls (v m/s, omega rad/s)
+        themselves move it. Each model sets it (a model without it cannot be made), so that the
+        continuous plant and the compiled closed loops drive every model's pose by its own rule."""
+
+    @property
     def n(self) -> int:
         return len(self.state_names)
 
@@ -98,6 +106,7 @@ class Unicycle3(Model):
     name = "unicycle3"
     state_names = ("x", "y", "theta")
     control_names = ("v", "omega")
+    speed_states = None  # the controls are the speeds
 
     def step(self, X, U, dt):
         theta, v, omega = X[..., 2], U[..., 0], U[..., 1]
@@ -161,6 +170,7 @@ class DiffDrive7(Model):
     name = "diffdrive7"
     state_names = ("x", "y", "theta", "v", "omega", "dv", "domega")
     control_names = ("v", "omega")
+    speed_states = (3, 4)  # the state's v, omega: a control reaches the pose one step later
 
     def step(self, X, U, dt):
         theta, v, omega = X[..., 2], X[..., 3], X[..., 4]

@@ -18,6 +18,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .backends import BackendChoice
 from .closedloops import closed_loops
 from .ilqr import ILQROptions
 from .mpc import mpc
@@ -47,10 +48,17 @@ def _fixed(result: ControllerResult) -> tuple[np.ndarray, np.ndarray, np.ndarray
 
 
 def run_block(
-    problem: TrackingProblem, controllers: dict[str, Controller], spec: PlantSpec, seeds: range, keep: int = 0
+    problem: TrackingProblem,
+    controllers: dict[str, Controller],
+    spec: PlantSpec,
+    seeds: range,
+    keep: int = 0,
+    backend: BackendChoice = BackendChoice(),
 ) -> dict[str, dict[str, np.ndarray]]:
     """`{controller: {"cost": (S,), metric: (S,), "xy": (kept, N, 2)}}` of one block of seeds;
-    "xy" holds the paths of the seeds below `spec.seed + keep`. A task of `monte_carlo`."""
+    "xy" holds the paths of the seeds below `spec.seed + keep`. The fixed controllers' loops run
+    as `backend` selects (`closedloops.closed_loops`), MPC on its options' backend. A task of
+    `monte_carlo`."""
     out = {}
     kept = [i for i, seed in enumerate(seeds) if seed - spec.seed < keep]
     for name, controller in controllers.items():
@@ -64,7 +72,7 @@ def run_block(
             values = {key: np.array([row[key] for row in rows]) for key in rows[0]}
             states = np.array([r.states for r in runs])
         else:
-            loops = closed_loops(problem, *_fixed(controller), spec, seeds)
+            loops = closed_loops(problem, *_fixed(controller), spec, seeds, backend)
             values, states = loops.measures(problem), loops.states
         values["xy"] = states[kept, :, :2]
         out[name] = values
@@ -87,13 +95,15 @@ def monte_carlo(
     keep_paths: int = 0,
     executor: Executor | None = None,
     workers: int | None = None,
+    backend: BackendChoice = BackendChoice(),
 ) -> dict[str, dict[str, np.ndarray]]:
     """`{controller: {metric: (runs,) values}}` of `runs` closed loops on `spec`'s plant (the
     applied controls and the true states), and the xy paths `(keep_paths, N, 2)` of the first
     `keep_paths` runs under `"xy"`.
 
     The blocks run on `executor` when given (`workers`: how many it has, for the block size),
-    else on `jobs` worker processes (default: the machine's cores; 1 runs here).
+    else on `jobs` worker processes (default: the machine's cores; 1 runs here). `backend`: the
+    caller's choice (the one its solves ran on), for the fixed controllers' loops (`run_block`).
     `progress(done, runs)` is called as blocks finish; returning `Signal.STOP` cancels what has not
     started (the result then holds the runs done so far).
     """
@@ -101,7 +111,7 @@ def monte_carlo(
         jobs = max(1, min(jobs or os.cpu_count() or 1, runs))
         if jobs > 1:
             with ProcessPoolExecutor(jobs) as pool:
-                return monte_carlo(problem, controllers, spec, runs, None, progress, keep_paths, pool, jobs)
+                return monte_carlo(problem, controllers, spec, runs, None, progress, keep_paths, pool, jobs, backend)
     blocks = seed_blocks(spec.seed, runs, workers or jobs or 1)
     parts: list[dict] = []
     done = 0
@@ -114,10 +124,12 @@ def monte_carlo(
 
     if executor is None:
         for block in blocks:
-            if finished(run_block(problem, controllers, spec, block, keep_paths)):
+            if finished(run_block(problem, controllers, spec, block, keep_paths, backend)):
                 break
     else:
-        futures = [executor.submit(run_block, problem, controllers, spec, block, keep_paths) for block in blocks]
+        futures = [
+            executor.submit(run_block, problem, controllers, spec, block, keep_paths, backend) for block in blocks
+        ]
         for future in futures:  # in order: the same result as a serial run
             if finished(future.result()):
                 for f in futures:

@@ -24,8 +24,9 @@ realization depends on the seed only, so every controller run with a seed meets 
 noise, and turning one noise on leaves the others' draws unchanged.
 
 `continuous` integrates x' = v cos(theta), y' = v sin(theta), theta' = omega with RK4, driven
-by the speeds the model moves the pose with (the applied control for unicycle3, the delayed
-state v, omega for diffdrive7); the model's other states update as in the model.
+by the speeds the model moves the pose with (`Model.speed_states`: the applied control for
+unicycle3, the delayed state v, omega for diffdrive7); the model's other states update as in
+the model.
 
 Everything here is batched over leading axes: `Plant` runs one seed step by step (MPC and the
 reference loop use it), `solvers.closedloops` runs many seeds at once through the same steps.
@@ -111,9 +112,18 @@ def draw_noise(spec: PlantSpec, periods: int, seeds: list[int] | range) -> Noise
     return NoiseDraws(**{name: np.array(values).reshape(len(seeds), periods, -1) for name, values in draws.items()})
 
 
+def speed_source(model: Model) -> tuple[bool, tuple[int, int]]:
+    """Where the (v, omega) that move the model's pose in a step are (`Model.speed_states`):
+    `(True, their state indices)`, or `(False, (0, 1))`: the applied control (v, omega)."""
+    return (False, (0, 1)) if model.speed_states is None else (True, model.speed_states)
+
+
 def pose_speeds(model: Model, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The (v, omega) the model moves its pose with during this step. `x: (..., n)`, `u: (..., m)`."""
-    return (x[..., 3], x[..., 4]) if model.name == "diffdrive7" else (u[..., 0], u[..., 1])
+    """The (v, omega) (m/s, rad/s) the model moves its pose with during this step from `x: (..., n)`
+    with the applied `u: (..., m)`."""
+    from_state, (v, omega) = speed_source(model)
+    source = x if from_state else u
+    return source[..., v], source[..., omega]
 
 
 def rk4_unicycle(pose: np.ndarray, v, omega, dt: float, substeps: int) -> np.ndarray:

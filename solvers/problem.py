@@ -12,17 +12,40 @@ A leaf of the solvers: rollouts and closed loops live in `solvers.sim`, the recu
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 from .models import Model
 
-Plant = Callable[[np.ndarray, np.ndarray], np.ndarray]
-"""A plant maps the state `(n,)` and the command `(m,)` to the next state `(n,)`; the closed
-loops take a `plants.Plant`, which also has `observe(x)` and the applied `history`."""
+
+@runtime_checkable
+class Plant(Protocol):
+    """What a closed loop on a plant uses (the type of every `plant=` argument), one control
+    period at a time: `observe(x: (n,)) -> (n,)` the state as the controller sees it,
+    `plant(x: (n,), u: (m,)) -> (n,)` the next true state for the command `u`, and `history`
+    the applied controls `(m,)` so far (what the robot ran, one per call). The project's is
+    `plants.Plant(model, dt, PlantSpec(...))`; `check_plant` refuses anything else by name."""
+
+    history: list[np.ndarray]
+
+    def observe(self, x: np.ndarray) -> np.ndarray: ...
+
+    def __call__(self, x: np.ndarray, u: np.ndarray) -> np.ndarray: ...
+
+
+def check_plant(plant: object) -> Plant:
+    """`plant` itself where it has what `Plant` lists; `TypeError` naming `plant` otherwise (a bare
+    step function has no `observe` nor `history`)."""
+    if not isinstance(plant, Plant):
+        missing = [name for name in ("observe", "history", "__call__") if not hasattr(plant, name)]
+        raise TypeError(
+            f"plant: expected a solvers.Plant (observe(x), plant(x, u) and the applied history), such as "
+            f"plants.Plant(model, dt, PlantSpec(...)); got {type(plant).__name__} without {', '.join(missing)}"
+        )
+    return plant
 
 
 class ProblemError(ValueError):
@@ -257,9 +280,11 @@ class Status(str, Enum):
     gradient within `GRADIENT_SLACK` times `gradient_tolerance`), `stalled` (that cost test
     fired but the gradient is still far above: not an optimum), `max_iterations`, `stopped`
     (by the caller), `failed` (no descent direction up to `mu_max`).
-    LQR: `ok`, or `diverged` (the closed loop ran away: `closed_loop_diverged`).
-    MPC: the worst of its windows' statuses (`worst_status`).
-    A closed loop as run (`ControllerResult.closed_loop`): `ok`, or `diverged` (`closed_loop_escape`).
+    LQR: `ok`, or `diverged` where its closed loop is not finite or `lqr.closed_loop_sensitivity`
+    (the amplification of a change of x0) passes `lqr.DIVERGED_SENSITIVITY`.
+    MPC: the worst of its windows' statuses (`worst_status`), `stats.reason` naming a window at it.
+    A closed loop as run (`ControllerResult.closed_loop`): `ok`, or `diverged` where
+    `problem.closed_loop_escape` finds that it ran away from the path.
     """
 
     CONVERGED_GRADIENT = "converged_gradient"

@@ -11,7 +11,7 @@ import numpy as np
 
 from .backends import Backend, BackendChoice, Expansion
 from .plants import feedback
-from .problem import Plant, Status, TrackingProblem
+from .problem import Plant, Status, TrackingProblem, check_plant
 from .results import AffineLaw, ControllerResult, SolverStats, measured_result
 
 DEFAULT_CHOICE = BackendChoice()  # "auto" with the default thresholds
@@ -48,7 +48,9 @@ def plant_loop(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The closed loop on a stateful `plants.Plant`, one period at a time from the problem's x0:
     the law acts on what the plant lets the controller see (`plant.observe`). Returns the true
-    states `(N, n)`, the applied controls `(N-1, m)` (what the robot ran) and the commands `(N-1, m)`."""
+    states `(N, n)`, the applied controls `(N-1, m)` (what the robot ran) and the commands `(N-1, m)`;
+    `TypeError` naming `plant` where it is not a `problem.Plant`."""
+    check_plant(plant)
     N = plan_states.shape[0]
     X, commands = np.empty((N, problem.model.n)), np.empty(plan_controls.shape)
     X[0] = problem.x0

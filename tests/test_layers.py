@@ -5,6 +5,7 @@ counting imports inside functions and under TYPE_CHECKING (they hide a cycle, no
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -109,3 +110,20 @@ def test_the_backends_import_no_rollout_or_controller_module():
     assert len(backends) >= 4, backends  # the registry, the interface and the backends are seen
     bad = {(name, m) for name in backends for m in GRAPH[name] if m.startswith(BELOW_CONTROLLERS)}
     assert not bad, f"backends import what is above them: {sorted(bad)}"
+
+
+def _top(name: str) -> str:
+    """`solvers.backends.base` -> `solvers.backends`: a package counts as one layer."""
+    return ".".join(name.split(".")[:2])
+
+
+def test_the_solvers_docstring_lists_every_module_after_what_it_imports():
+    import solvers
+
+    paragraph = solvers.__doc__.split("Layers", 1)[1].split("\n\n", 1)[0]
+    order = [f"solvers.{word}" for word in re.findall(r"`(\w+)`", paragraph) if f"solvers.{word}" in MODULES]
+    assert sorted(order) == sorted({_top(name) for name in MODULES if name.startswith("solvers.")}), order
+    for i, layer in enumerate(order):
+        imported = {_top(m) for name in MODULES if _top(name) == layer for m in GRAPH[name] if m.startswith("solvers.")}
+        later = imported - {layer} - set(order[:i])
+        assert not later, f"{layer} imports {sorted(later)}, listed after it in solvers/__init__.py"

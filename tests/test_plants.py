@@ -6,7 +6,7 @@ import pytest
 from app.config import Config
 from app.report import solution_json
 from app.session import build_scenario, plant_spec, solve
-from solvers import get_model
+from solvers import MODELS, BackendChoice, get_model
 from solvers.montecarlo import monte_carlo, summarize
 from solvers.plants import Plant, PlantSpec, rk4_unicycle
 
@@ -237,18 +237,23 @@ def test_each_new_plant_effect_changes_the_closed_loop():
 
 
 @pytest.mark.parametrize("kind", ["model", "continuous"])
-def test_batched_closed_loops_have_the_bits_of_the_one_at_a_time_loop(kind):
+@pytest.mark.parametrize("model", sorted(MODELS))
+def test_batched_closed_loops_have_the_bits_of_the_one_at_a_time_loop(kind, model):
+    """Each backend ran as chosen (numpy even where numba is installed), and every model's compiled
+    loop (its own step, its own speeds on the pose) is the numpy loop to round-off."""
     from dataclasses import replace
 
     from solvers import fast
     from solvers.closedloops import closed_loops
     from solvers.sim import plant_loop
 
-    config = Config({**ROBOT, "plant.kind": kind})
+    config = Config({**ROBOT, "plant.kind": kind, "model": model})
     solution = solve(build_scenario(config))
     problem, spec, r = solution.scenario.problem, plant_spec(config), solution.lqr
     seeds = range(20, 26)
-    batch = closed_loops(problem, r.plan_states, r.plan_controls, r.gains, spec, seeds, backend="numpy")
+    numpy, numba = BackendChoice("numpy"), BackendChoice("numba")
+    batch = closed_loops(problem, r.plan_states, r.plan_controls, r.gains, spec, seeds, backend=numpy)
+    assert batch.backend == "numpy"
     for i, seed in enumerate(seeds):
         one = plant_loop(
             problem, r.plan_states, r.plan_controls, r.gains, Plant(problem.model, 0.1, replace(spec, seed=seed))
@@ -257,7 +262,8 @@ def test_batched_closed_loops_have_the_bits_of_the_one_at_a_time_loop(kind):
             np.testing.assert_array_equal(got, want)
     assert len({float(c) for c in batch.measures(problem)["cost"]}) == len(seeds)
     if fast.AVAILABLE:
-        compiled = closed_loops(problem, r.plan_states, r.plan_controls, r.gains, spec, seeds, backend="numba")
+        compiled = closed_loops(problem, r.plan_states, r.plan_controls, r.gains, spec, seeds, backend=numba)
+        assert compiled.backend == "numba"
         np.testing.assert_allclose(compiled.states, batch.states, rtol=0, atol=1e-12)
         np.testing.assert_allclose(compiled.controls, batch.controls, rtol=0, atol=1e-12)
 
