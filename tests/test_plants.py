@@ -1,5 +1,7 @@
 """Plants: the continuous robot by RK4, noise, mismatch, limits, and Monte Carlo runs."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -241,8 +243,6 @@ def test_each_new_plant_effect_changes_the_closed_loop():
 def test_batched_closed_loops_have_the_bits_of_the_one_at_a_time_loop(kind, model):
     """Each backend ran as chosen (numpy even where numba is installed), and every model's compiled
     loop (its own step, its own speeds on the pose) is the numpy loop to round-off."""
-    from dataclasses import replace
-
     from solvers import fast
     from solvers.closedloops import closed_loops
     from solvers.sim import plant_loop
@@ -278,3 +278,69 @@ def test_monte_carlo_with_mpc_reruns_mpc_on_every_seed():
     values = monte_carlo(solution.scenario.problem, controllers, plant_spec(config), runs=3, jobs=1)
     assert values["mpc"]["cost"][0] == pytest.approx(solution.mpc.cost, rel=1e-12), "run 0: the solve's own seed"
     assert len(set(values["mpc"]["cost"])) == 3
+
+
+def test_a_model_must_say_which_speeds_move_its_pose():
+    """A new model without `speed_states` cannot be made (it would get another model's rule)."""
+    from solvers import Model, Unicycle3
+
+    methods = {k: v for k, v in vars(Unicycle3).items() if not k.startswith("__") and k != "speed_states"}
+    with pytest.raises(TypeError, match="speed_states"):
+        type("Bare", (Model,), methods)()
+
+
+def test_the_continuous_plant_moves_the_pose_by_the_models_speed_states_not_its_name():
+    from solvers import DiffDrive7, fast
+    from solvers.closedloops import closed_loops
+    from solvers.plants import move, pose_speeds
+
+    from conftest import load_reference
+
+    class ControlsMovePose(DiffDrive7):  # still named "diffdrive7"
+        speed_states = None
+
+    x, a = np.array([0.1, -0.2, 0.3, 1.0, 0.8, 0.0, 0.0]), np.array([0.4, -0.5])
+    spec, dt = PlantSpec(kind="continuous", substeps=20), 0.1
+    for model, (v, omega) in ((DiffDrive7(), (1.0, 0.8)), (ControlsMovePose(), (0.4, -0.5))):
+        assert tuple(map(float, pose_speeds(model, x, a))) == (v, omega)
+        moved = move(model, dt, spec, x, a, np.zeros(3))
+        np.testing.assert_array_equal(moved[:3], rk4_unicycle(x[:3], v, omega, dt, 20))
+    # the batched loops, numpy and compiled, take the rule from the model as well
+    problem = load_reference("bell_diffdrive7_N100")[0]
+    problem = replace(problem, model=ControlsMovePose())
+    K = np.zeros((problem.N - 1, 2, 7))
+    noisy = PlantSpec(kind="continuous", actuator_noise=(0.05, 0.05))
+    backends = ("numpy", "numba") if fast.AVAILABLE else ("numpy",)
+    loops = {b: closed_loops(problem, problem.r, problem.ur, K, noisy, range(3), BackendChoice(b)) for b in backends}
+    for b, run in loops.items():
+        assert run.backend == b
+        pose = rk4_unicycle(run.states[:, :-1, :3], run.controls[..., 0], run.controls[..., 1], problem.dt, 10)
+        np.testing.assert_allclose(run.states[:, 1:, :3], pose, rtol=0, atol=1e-12, err_msg=b)
+
+
+def test_monte_carlo_runs_the_fixed_controllers_on_the_callers_backend(tmp_path):
+    """In a fresh process: an explicit numpy choice runs the numpy loops (the numba kernel is never
+    imported, with numba installed or not); a choice of numba at every horizon runs the kernel."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    child = """
+import sys
+sys.path.insert(0, "tests")
+from conftest import load_reference
+from solvers import BackendChoice, PlantSpec, fast, per_waypoint_lqr
+from solvers.montecarlo import monte_carlo
+problem = load_reference("bell_diffdrive7_N100")[0]
+lqr = per_waypoint_lqr(problem, backend=BackendChoice("numpy"))
+choice = BackendChoice(sys.argv[1]) if sys.argv[1] != "preloaded" else BackendChoice.preloaded()
+values = monte_carlo(problem, {"lqr": lqr}, PlantSpec(process_noise=(0.01, 0.01, 0.0)), 4, jobs=1, backend=choice)
+print(len(values["lqr"]["cost"]), "solvers.closedloops_kernel" in sys.modules, fast.AVAILABLE)
+"""
+    root = Path(__file__).resolve().parents[1]
+    for choice in ("numpy", "preloaded"):
+        done = subprocess.run([sys.executable, "-c", child, choice], cwd=root, capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr
+        runs, kernel, numba = done.stdout.split()
+        assert runs == "4"
+        assert kernel == ("True" if choice == "preloaded" and numba == "True" else "False"), (choice, done.stdout)
