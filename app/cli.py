@@ -219,6 +219,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
                 progress=progress,
                 executor=pool.executor,
                 workers=pool.workers,
+                backend=solution.backends,
             )
     except KeyboardInterrupt:
         print("\ntracktune: cancelled", file=sys.stderr)

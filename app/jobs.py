@@ -256,7 +256,7 @@ class Jobs:
         try:
             values = monte_carlo(
                 solution.scenario.problem, controllers, plant_spec(config), runs, jobs=1, progress=progress,
-                keep_paths=MC_PATHS,
+                keep_paths=MC_PATHS, backend=solution.backends,
             )
         except Exception:  # never take the dashboard down
             log.exception("Monte Carlo failed")

@@ -234,7 +234,8 @@ def evaluate(
     # MPC is not part of the solve here (mpc.enabled is off): its law alone
     law = mpc_law(solution) if controller == "mpc" else getattr(solution, controller)
     spec = replace(plant_spec(config), seed=seeds.start)
-    measured = run_block(solution.scenario.problem, {controller: law}, spec, seeds)[controller]
+    problem = solution.scenario.problem
+    measured = run_block(problem, {controller: law}, spec, seeds, backend=solution.backends)[controller]
     out = {}
     for key, v in measured.items():
         if key == "xy":
