@@ -1,5 +1,5 @@
 """Closed loops per second on a noisy, delayed, lagged, limited plant: one seed at a time
-(`plants.Plant` stepped by `problem.plant_loop`, today's loop) against the loops batched
+(`plants.Plant` stepped by `sim.plant_loop`, today's loop) against the loops batched
 over the seeds (`solvers.closedloops`, numpy and numba).
 
 Every batched row is checked to equal the one-at-a-time loops (bit for bit for numpy, 1e-12
