@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .backends import Backend, BackendChoice, Expansion
-from .problem import GRADIENT_SLACK, Plant, Status, TrackingProblem
+from .problem import GRADIENT_SLACK, Plant, Status, TrackingProblem, check_plant
 from .results import AffineLaw, ControllerResult, ILQRStats, Signal, SolverStats
 from .sim import evaluate_controller, rollout
 from .starts import INITS, initial_guesses, solve_best, solve_from_starts  # noqa: F401 (INITS: for app.params)
@@ -273,6 +273,8 @@ def ilqr(
     explicit backend that cannot serve the request is a `ValueError` naming `ilqr.backend`
     (unless the choice is not strict: then `backend_fallback` says what ran instead).
     """
+    if plant is not None:
+        check_plant(plant)  # before the solve, not after it
     limits = None if options.control_limits is None else np.asarray(options.control_limits, dtype=float)
     backend = options.backend.select(problem, limits)
     setup_s = backend.setup(problem.model)  # kernels load before the clock starts: `setup_time_s`, apart

@@ -8,7 +8,7 @@ import numpy as np
 
 from .backends import Backend, BackendChoice
 from .dare import Batch, dare_reduced
-from .problem import Plant, ProblemError, Status, TrackingProblem, linearize
+from .problem import Plant, ProblemError, Status, TrackingProblem, check_plant, linearize
 from .results import AffineLaw, ControllerResult, LQRStats, SolverStats, measured_result
 from .riccati import backward_pass
 from .scan import log_growth
@@ -196,6 +196,8 @@ def per_waypoint_lqr(
     the held gain was used instead (`undefined_reasons` says why). `status` is `diverged` where
     the closed loop ran away (`closed_loop_sensitivity`), else `ok`.
     """
+    if plant is not None:
+        check_plant(plant)  # before the solve, not after it
     start = time.perf_counter()
     A, B = linearize(problem, problem.r, problem.ur)
     K, undefined = per_waypoint_gains(A, B, problem.Q, problem.R, resolve(backend, problem).dare)
@@ -219,6 +221,8 @@ def tvlqr(
 ) -> ControllerResult:
     """Finite-horizon LQR on the linearized reference (the Riccati recursion backwards with
     the problem's Q, R and Qf), law `u_k = ur_k + G_k (x_k - r_k)`."""
+    if plant is not None:
+        check_plant(plant)
     start = time.perf_counter()
     G = tvlqr_gains(problem)
     elapsed = time.perf_counter() - start
