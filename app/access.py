@@ -5,6 +5,10 @@ save folder, and a `path.file` that comes from the browser (typed, or inside an 
 is read only from inside one data folder, then kept inline in `path.points`. A dashboard exposed
 beyond this machine (`serve --allow-remote`) gets neither: downloads and uploads only.
 The CLI's own commands are the user's shell and read and write wherever they are told.
+
+Web pages are not the user either: `websocket_allowed` is the rule for the dashboard's WebSocket
+handshake (only the dashboard's own page, at a loopback name while it listens on loopback), so a
+page of another site open in the same browser cannot read or drive the dashboard.
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ from __future__ import annotations
 import ipaddress
 from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import urlsplit
 
 from .config import Config, ConfigError
 from .params import FILE_SHAPE
@@ -33,6 +38,63 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host.strip("[]")).is_loopback
     except ValueError:
         return False  # a host name other than localhost may resolve to anything
+
+
+ORIGIN_REFUSED_CLOSE_CODE = 1008  # WebSocket close code "policy violation"
+_DEFAULT_PORTS = {"http": 80, "https": 443}
+
+
+def _host_port(netloc: str, default_port: int) -> tuple[str, int] | None:
+    """`(host, port)` of an authority `host[:port]` (host lower-cased, IPv6 without brackets);
+    None when it is not one (user info, a path, a bad port, an empty host)."""
+    if not netloc or any(c in netloc for c in "@/?#\\ \t,"):
+        return None
+    try:
+        parts = urlsplit("//" + netloc)
+        port = parts.port
+    except ValueError:
+        return None
+    if not parts.hostname:
+        return None
+    return parts.hostname, default_port if port is None else port
+
+
+def websocket_allowed(origin: str | None, host_header: str | None, loopback_only: bool) -> str | None:
+    """None if a WebSocket handshake with these `Origin` and `Host` headers may connect; else the
+    reason it is refused.
+
+    A browser always sends `Origin`: it must be this dashboard's own page, i.e. its host:port equal
+    to `Host`'s (ports default to the scheme's: http 80, https 443; names compare case-insensitively),
+    and, when `loopback_only` (the server listens on loopback), `Host` must be a loopback name
+    (`localhost`, 127.0.0.0/8, `[::1]`): a page of another site that had its name re-pointed at
+    127.0.0.1 (DNS rebinding) is same-origin with itself, but carries its own name in `Host`.
+    No `Origin` (a program, not a page: it could send any Origin) is allowed."""
+    if origin is None:
+        return None
+    origin = origin.strip()
+    if origin.lower() == "null":
+        return "Origin null (a sandboxed or local-file page) is not the dashboard's page"
+    try:
+        parts = urlsplit(origin)
+    except ValueError:
+        parts = None
+    scheme = parts.scheme.lower() if parts else ""
+    if parts is None or scheme not in _DEFAULT_PORTS or parts.path or parts.query or parts.fragment:
+        return f"Origin {origin[:80]!r} is not an http(s) origin"
+    page = _host_port(parts.netloc, _DEFAULT_PORTS[scheme])
+    if page is None:
+        return f"Origin {origin[:80]!r} is not an http(s) origin"
+    if host_header is None or not host_header.strip():
+        return "the handshake has an Origin but no Host header"
+    host = _host_port(host_header.strip(), _DEFAULT_PORTS[scheme])
+    if host != page:
+        return f"Origin {origin[:80]!r} is another site than this dashboard (Host {host_header.strip()[:80]!r})"
+    if loopback_only and not is_loopback(host[0]):
+        return (
+            f"Host {host_header.strip()[:80]!r} is not a loopback name (localhost, 127.0.0.0/8, [::1]) and the "
+            "dashboard listens on this machine only (a re-pointed name: DNS rebinding)"
+        )
+    return None
 
 
 def _inside(path: Path, folder: Path) -> bool:

@@ -15,8 +15,11 @@ the Monte Carlo table and the plots.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import signal
+import socket
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -26,10 +29,18 @@ from typing import Any
 
 import numpy as np
 import viser
+import websockets
 
 from solvers import BackendChoice, fast
 
-from .access import AccessError, FileAccess, read_path_file
+from .access import (
+    ORIGIN_REFUSED_CLOSE_CODE,
+    AccessError,
+    FileAccess,
+    is_loopback,
+    read_path_file,
+    websocket_allowed,
+)
 from .config import Config, ConfigError, dump_yaml, load_yaml, parse_yaml, save_yaml
 from .controllers import BY_KEY, CONTROLLERS
 from .export import FORMATS, render_policy
@@ -84,6 +95,7 @@ class Dashboard:
         in `base_dir`, else the working directory); every solve runs on `backends`; a change
         whose last solve took longer than `preview_after_s` shows a labelled preview first (None:
         never; see `app.jobs`)."""
+        refuse_foreign_websockets(server)  # before anything of the dashboard is on the server
         self.server = server
         self.base_dir = base_dir
         self.access = access or FileAccess.local(base_dir or Path.cwd())
@@ -163,6 +175,9 @@ class Dashboard:
                 disabled=where is None,
             )
             self.save = gui.add_button("Save on the server", icon=viser.Icon.DEVICE_FLOPPY, disabled=where is None)
+            if where is None:
+                gui.add_markdown("<small>Save on the server is off: the dashboard is exposed beyond this machine "
+                                 "(`--allow-remote`). Use Export YAML.</small>")
             self.reset = gui.add_button("Reset to defaults…", icon=viser.Icon.REFRESH)
         for label, hotkey in (("Undo", "Z"), ("Redo", "Y")):
             command = gui.add_command(f"{label} last change", hotkey=hotkey, modifier="cmd/ctrl+shift")
@@ -573,6 +588,54 @@ class Dashboard:
         self._player.join(2.0)
 
 
+def refuse_foreign_websockets(server: viser.ViserServer) -> None:
+    """Close, before anything is sent to it, every WebSocket of `server` that `websocket_allowed`
+    refuses (a page of another site; a non-loopback Host while `server` listens on loopback).
+
+    viser 1.1 has no public handshake hook. Its infra server keeps the websockets connection in
+    `_live_connections[client_id]` before it runs its client-connect callbacks, and starts sending
+    (and handling what the client sent) only after them; so the check is a connect callback that
+    closes the connection with 1008 (policy violation) and drops whatever it had sent meanwhile.
+    Connections made before this call (the server runs from its construction) are closed too."""
+    infra = server._websock_server
+    loopback_only = is_loopback(server.get_host())
+
+    def refusal(connection: Any) -> str | None:
+        headers = connection.request.headers
+        origin = ", ".join(headers.get_all("Origin")) or None  # several Origin headers: refused
+        return websocket_allowed(origin, ", ".join(headers.get_all("Host")) or None, loopback_only)
+
+    async def refuse(connection: Any, reason: str) -> None:
+        print(f"tracktune: refused a WebSocket connection: {reason}", file=sys.stderr, flush=True)
+        await connection.close(ORIGIN_REFUSED_CLOSE_CODE, "origin not allowed")
+
+    async def check(client: Any) -> None:
+        connection = infra._live_connections.get(client.client_id)
+        reason = None if connection is None else refusal(connection)
+        if reason is None:
+            return
+        await refuse(connection, reason)
+        try:  # messages it sent before the close are still queued: drop them, unread
+            while True:
+                await connection.recv()
+        except websockets.exceptions.ConnectionClosed:
+            pass
+
+    infra.on_client_connect(check)
+    for connection in tuple(infra._live_connections.values()):
+        reason = refusal(connection)
+        if reason is not None:
+            asyncio.run_coroutine_threadsafe(refuse(connection, reason), infra._background_event_loop)
+
+
+def browser_url(host: str, port: int) -> str:
+    """The URL a person opens for a server bound to `host`: this machine's name for an
+    all-addresses bind (0.0.0.0, ::), which no browser can open."""
+    if host in ("0.0.0.0", "::", ""):
+        host = socket.gethostname()
+    return f"http://{f'[{host}]' if ':' in host else host}:{port}"
+
+
 def serve(
     config_path: str | None = None, host: str = "127.0.0.1", port: int = 8080, access: FileAccess | None = None
 ) -> int:
@@ -598,8 +661,12 @@ def serve(
     warmup, backends = (fast.preload, BackendChoice.preloaded()) if fast.installed() else (None, BackendChoice())
     server = viser.ViserServer(host=host, port=port, verbose=False)
     dashboard = Dashboard(server, config, base_dir, warmup, access, backends)
-    shown_host = f"[{host}]" if ":" in host else host
-    print(f"tracktune dashboard: http://{shown_host}:{server.get_port()}  (Ctrl-C to stop)", flush=True)
+    everywhere = " (listening on every address of this machine: its name or any of its addresses)"
+    print(
+        f"tracktune dashboard: {browser_url(host, server.get_port())}"
+        f"{everywhere if host in ('0.0.0.0', '::') else ''}  (Ctrl-C to stop)",
+        flush=True,
+    )
     if not access.can_save:
         print(
             f"warning: listening on {host}: the dashboard has no authentication; anyone who can reach "
