@@ -23,6 +23,7 @@ from .params import FILE_SHAPE
 
 SAVE_SUFFIXES = (".yaml", ".yml")
 MAX_PATH_FILE_BYTES = 5_000_000
+SAVE_OFF_REMOTE = "off: the dashboard is exposed beyond this machine (--allow-remote)"
 TUNNEL_HINT = "ssh -L 8080:127.0.0.1:8080 HOST"  # the safe way to reach a dashboard on another machine
 
 

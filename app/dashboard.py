@@ -35,6 +35,7 @@ from solvers import BackendChoice, fast
 
 from .access import (
     ORIGIN_REFUSED_CLOSE_CODE,
+    SAVE_OFF_REMOTE,
     AccessError,
     FileAccess,
     is_loopback,
@@ -171,13 +172,12 @@ class Dashboard:
             self.save_path = gui.add_text(
                 "save as (file name)",
                 "tracktune.yaml",
-                hint=f"a .yaml file name, saved in {where}" if where else "saving on the server is off (remote)",
+                hint=f"a .yaml file name, saved in {where}" if where else f"Save on the server is {SAVE_OFF_REMOTE}",
                 disabled=where is None,
             )
             self.save = gui.add_button("Save on the server", icon=viser.Icon.DEVICE_FLOPPY, disabled=where is None)
-            if where is None:
-                gui.add_markdown("<small>Save on the server is off: the dashboard is exposed beyond this machine "
-                                 "(`--allow-remote`). Use Export YAML.</small>")
+            # a greyed-out button shows no tooltip: say why beside it
+            self.save_off = None if where else gui.add_markdown(f"Save on the server: {SAVE_OFF_REMOTE}; use Export")
             self.reset = gui.add_button("Reset to defaults…", icon=viser.Icon.REFRESH)
         for label, hotkey in (("Undo", "Z"), ("Redo", "Y")):
             command = gui.add_command(f"{label} last change", hotkey=hotkey, modifier="cmd/ctrl+shift")
@@ -629,11 +629,11 @@ def refuse_foreign_websockets(server: viser.ViserServer) -> None:
 
 
 def browser_url(host: str, port: int) -> str:
-    """The URL a person opens for a server bound to `host`: this machine's name for an
-    all-addresses bind (0.0.0.0, ::), which no browser can open."""
-    if host in ("0.0.0.0", "::", ""):
-        host = socket.gethostname()
-    return f"http://{f'[{host}]' if ':' in host else host}:{port}"
+    """The URL a person opens for a server bound to `host`: for an all-addresses bind (0.0.0.0,
+    ::), which no browser can open, this machine's name, and a note that any of its addresses works."""
+    if host not in ("0.0.0.0", "::", ""):
+        return f"http://{f'[{host}]' if ':' in host else host}:{port}"
+    return f"http://{socket.gethostname()}:{port} (listening on every address of this machine: any of them works)"
 
 
 def serve(
@@ -661,12 +661,7 @@ def serve(
     warmup, backends = (fast.preload, BackendChoice.preloaded()) if fast.installed() else (None, BackendChoice())
     server = viser.ViserServer(host=host, port=port, verbose=False)
     dashboard = Dashboard(server, config, base_dir, warmup, access, backends)
-    everywhere = " (listening on every address of this machine: its name or any of its addresses)"
-    print(
-        f"tracktune dashboard: {browser_url(host, server.get_port())}"
-        f"{everywhere if host in ('0.0.0.0', '::') else ''}  (Ctrl-C to stop)",
-        flush=True,
-    )
+    print(f"tracktune dashboard: {browser_url(host, server.get_port())}  (Ctrl-C to stop)", flush=True)
     if not access.can_save:
         print(
             f"warning: listening on {host}: the dashboard has no authentication; anyone who can reach "

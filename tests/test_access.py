@@ -165,6 +165,7 @@ def test_serve_with_a_missing_save_dir_exits_2(tmp_path):
 def test_serve_with_consent_warns_and_turns_save_off(tmp_path):
     import re
     import signal
+    import socket
     import urllib.request
 
     proc = subprocess.Popen(
@@ -182,7 +183,9 @@ def test_serve_with_consent_warns_and_turns_save_off(tmp_path):
             lines.append(proc.stdout.readline())  # viser prints its own banner for 0.0.0.0 first
         text = "".join(lines)
         assert "no authentication" in text and "Save and server file paths are off" in text, text
-        port = re.search(r":(\d+)", text.split("tracktune dashboard:")[1]).group(1)
+        line = next(x for x in lines if "tracktune dashboard:" in x)
+        assert "0.0.0.0" not in line and f"http://{socket.gethostname()}:" in line, line  # a URL one can open
+        port = re.search(r":(\d+)", line.split("tracktune dashboard:")[1]).group(1)
         page = urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=30).read().decode()  # loopback only
         assert "<html" in page.lower()
         proc.send_signal(signal.SIGTERM)
@@ -204,6 +207,7 @@ def test_remote_dashboard_refuses_save(tmp_path):
         dash.save_path.value = "x.yaml"
         dash._on_save()
         assert "saving on the server is off" in dash.status.content
+        assert dash.save.disabled and "exposed beyond this machine (--allow-remote)" in dash.save_off.content
         assert dump_yaml(dash.config)  # the download path still works
     finally:
         dash.close()

@@ -106,7 +106,8 @@ def messages_until_quiet(ws, quiet_s=1.0):
 @pytest.mark.parametrize("origin", ["http://evil.example", "http://localhost:9100", "null"])
 def test_a_python_client_with_a_foreign_origin_is_closed_before_any_message(guarded, origin):
     server, _ = guarded
-    with connect(f"ws://127.0.0.1:{server.get_port()}", subprotocols=PROTOCOL, additional_headers={"Origin": origin}) as ws:
+    url = f"ws://127.0.0.1:{server.get_port()}"
+    with connect(url, subprotocols=PROTOCOL, additional_headers={"Origin": origin}) as ws:
         n, close = messages_until_quiet(ws, 10.0)
     assert n == 0
     assert close is not None and close.code == ORIGIN_REFUSED_CLOSE_CODE
@@ -147,7 +148,8 @@ def gui_update(handle, value: float) -> bytes:
     import msgspec.msgpack
     from viser import _messages
 
-    payload = msgspec.msgpack.encode(_messages.GuiUpdateMessage(handle._impl.uuid, {"value": value}).as_serializable_dict())
+    message = _messages.GuiUpdateMessage(handle._impl.uuid, {"value": value})
+    payload = msgspec.msgpack.encode(message.as_serializable_dict())
     return Frame(OP_BINARY, payload).serialize(mask=True, extensions=[])
 
 
@@ -184,13 +186,13 @@ def test_a_server_bound_to_all_addresses_checks_only_the_origin():
 # ---- in Chromium ----------------------------------------------------------------------------
 
 OPEN_SOCKET = """(url) => new Promise(resolve => {
-    const ws = new WebSocket(url, [%r]);
+    const ws = new WebSocket(url, [PROTOCOL]);
     ws.binaryType = 'arraybuffer';
     let messages = 0;
     ws.onmessage = () => { messages++; };
     ws.onclose = (e) => resolve({closed: true, code: e.code, messages});
     setTimeout(() => resolve({closed: false, state: ws.readyState, messages}), 20000);
-})""" % PROTOCOL[0]
+})""".replace("PROTOCOL", repr(PROTOCOL[0]))
 
 
 def test_a_page_of_another_site_in_the_same_browser_cannot_reach_the_dashboard(capfd):
