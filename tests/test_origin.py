@@ -241,7 +241,11 @@ def test_a_page_of_another_site_in_the_same_browser_cannot_reach_the_dashboard(c
                 rebound.goto(f"http://evil.example:{port}/")
                 result = rebound.evaluate(OPEN_SOCKET, f"ws://evil.example:{port}")
                 assert result == {"closed": True, "code": ORIGIN_REFUSED_CLOSE_CODE, "messages": 0}
-                assert "Connecting" in rebound.locator("body").inner_text()
+                # its viser client keeps reconnecting (each socket opens, then is closed at once: "Connected"
+                # may flash), and none of the dashboard's panels reaches it, while the own page has them
+                rebound.wait_for_timeout(2000)
+                assert "Playback" not in rebound.locator("body").inner_text()
+                assert "Playback" in own.locator("body").inner_text()
                 rebound.close()
 
                 # the dashboard's own page was not disturbed: still one client, and it still gets updates
