@@ -41,9 +41,11 @@ class ILQROptions:
     `tolerance`: stop when the relative cost change of an accepted step is below it and
     `max |dJ/dU|` is within `GRADIENT_SLACK` times `gradient_tolerance`.
     `gradient_tolerance`: stop when `max |dJ/dU|` is below it. `ddp`: add the second-order
-    dynamics terms. `init`: `"best"` (solve from LQR and from the nominal controls begun with a
-    Levenberg-Marquardt term, on the transient window where the horizon is long, `solvers.starts`;
-    keep the lowest final cost), `"nominal"` (`U = ur`) or `"lqr"` (the LQR closed-loop controls);
+    dynamics terms (off here: the Gauss-Newton iLQR; the config's `ilqr.ddp`, which the CLI and
+    the dashboard solve with, is on by default). `init`: `"best"` (solve from LQR and from the
+    nominal controls begun with a Levenberg-Marquardt term, on the transient window where the
+    horizon is long, `solvers.starts`; keep the lowest final cost), `"nominal"` (`U = ur`) or
+    `"lqr"` (the LQR closed-loop controls);
     a given `U_init` overrides it. `max_iterations` bounds each run (each start, on the window and
     on the whole horizon). The line search
     accepts a step size whose actual reduction is at least `armijo` times the expected one:

@@ -70,6 +70,8 @@ class AffinePolicy:
     `plan_states: (N, n)`, `plan_controls: (N-1, m)`, `gains: (N-1, m, n)`, `dt`: s per knot;
     `limits: (m,)` symmetric bounds |u_i| <= limits[i] (m/s, rad/s) or None; `heading_index`:
     the state entry whose difference is wrapped (None: no wrap). Arrays are copied read-only.
+    The state `x` given to `control` is the model's: for diffdrive7, after the pose, the last
+    command sent (v m/s, omega rad/s) and its change from the one before (the robot keeps them).
     """
 
     plan_states: np.ndarray
