@@ -58,6 +58,8 @@ class ILQROptions:
     unclamped TVLQR gains. `gauss_newton_retry`: where no step size is accepted for DDP's step
     (its second-order model is poor there), the iteration first tries the Gauss-Newton step
     before raising `mu` (where DDP's Hessian is indefinite it takes that step anyway).
+    An option out of its range (step sizes not in (0, 1] largest first, `armijo` not in (0, 1), ...)
+    is a `ValueError` naming `ilqr.<option>` and what is allowed.
     """
 
     tolerance: float = 1e-6
