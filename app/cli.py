@@ -80,6 +80,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_pool_arguments(compare, "runs")
     compare.add_argument("--json", metavar="OUT", help="write the per-run metrics and the summary as JSON")
     compare.add_argument("--quiet", action="store_true", help="no progress bar")
+    from .tune import DEFAULT_RUNS  # one default for the CLI and the Auto-tune tab
+
     tune = sub.add_parser("tune", help="search the weights for the closed loop on the plant (extra: tune)")
     tune.add_argument("config", nargs="?", help="YAML config to start from (its weights are the warm start)")
     tune.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=_set_help())
@@ -98,7 +100,12 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument(
         "--constraint", action="append", default=[], metavar="METRIC<=VALUE", help="bound on another metric's stat"
     )
-    tune.add_argument("--runs", type=int, default=10, help="K closed loops per trial, seeds plant.seed .. +K-1")
+    tune.add_argument(
+        "--runs",
+        type=int,
+        default=DEFAULT_RUNS,
+        help=f"K closed loops per trial, seeds plant.seed .. +K-1 (default {DEFAULT_RUNS})",
+    )
     tune.add_argument("--trials", type=int, default=40, help="trials (default 40)")
     tune.add_argument(
         "--sampler", default=None, help="coordinate, cmaes, tpe, gp or random (default coordinate; two objectives: tpe)"
@@ -350,7 +357,16 @@ def cmd_tune(args: argparse.Namespace) -> int:
     import threading
 
     from .executors import check_jobs, open_pool
-    from .tune import TuneSpec, default_sampler, metric_names, parse_constraint, result_json, run_tuning, tuned_yaml
+    from .tune import (
+        TuneSpec,
+        check_tuning,
+        default_sampler,
+        metric_names,
+        parse_constraint,
+        result_json,
+        run_tuning,
+        tuned_yaml,
+    )
 
     config, base_dir = resolve_config(args.config, args.set)
     _check_writable(args.out, "--out")
@@ -372,6 +388,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
         seed=args.seed,
         batch=args.batch,
     )
+    check_tuning(config, spec, base_dir)  # before any trial: a refusal costs nothing and writes nothing
     cancel = threading.Event()
 
     def interrupted(signum, frame) -> None:  # first Ctrl-C: finish the running batch, keep the best

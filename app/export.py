@@ -24,6 +24,8 @@ LOOKUP_NOTE = (
     "by time: knot k = floor(t / dt) serves t in [k dt, (k+1) dt); or by path (solvers.policy."
     "AffinePolicy.control_on_path): the nearest plan point ahead of the robot"
 )
+MPC_DISABLED = "mpc.enabled is false (set it, e.g. --set mpc.enabled=true)"
+"""Why there is no MPC to export or tune: it runs only with `mpc.enabled`."""
 MPC_NOTE = (
     "MPC's feedback is its re-solve every period, which no gain schedule holds: this is the MPC closed "
     "loop as an open-loop schedule (zero gains); it reproduces the MPC run only from the same x0"
@@ -39,7 +41,7 @@ def controller_policy(solution: Solution, controller: str) -> AffinePolicy:
     result = solution.controllers().get(controller)
     if result is None:
         reason = (
-            "mpc was not run: mpc.enabled is false (set it, e.g. --set mpc.enabled=true)"
+            f"mpc was not run: {MPC_DISABLED}"
             if controller == "mpc"
             else f"lqr is undefined ({solution.lqr_error})"
         )

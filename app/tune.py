@@ -48,6 +48,15 @@ from .params import PARAMS
 STATS = ("mean", "p95", "worst")
 CONTROLLERS = ("ilqr", "lqr", "mpc")
 SAMPLERS = ("coordinate", "cmaes", "tpe", "gp", "random")
+# what a sampler needs beyond optuna (module, how to install it): checked before any trial, since Optuna
+# imports it only when the sampler first samples (GP: after its 10 random start-up trials)
+SAMPLER_NEEDS = {
+    "cmaes": ("cmaes", "pip install -e '.[tune]' (package cmaes)"),
+    "gp": ("torch", "pip install torch (Optuna's GP sampler needs it; the tune extra does not install it)"),
+}
+# K closed loops per trial, in the CLI and the Auto-tune tab: the K = 10 of the measured table (README
+# "Tuning"); fewer seeds fit the weights to those seeds' noise, and the held-out K check is as small
+DEFAULT_RUNS = 10
 PENALTY = 1e3
 LOG_FLOOR = 1e-4  # lower bound of a log-scale search where the table allows 0
 # CMA-ES, measured best of the variants tried here (benchmarks/tune_quality.py, README "Tuning"): separable
@@ -94,7 +103,7 @@ class TuneSpec:
     stat: str = "mean"
     controller: str = "ilqr"
     constraints: tuple[Constraint, ...] = ()
-    runs: int = 10
+    runs: int = DEFAULT_RUNS
     trials: int = 40
     sampler: str = default_sampler(1)
     seed: int = 0
@@ -213,6 +222,47 @@ def check_spec(spec: TuneSpec, metrics: tuple[str, ...]) -> None:
     for c in spec.constraints:
         if c.metric not in metrics:
             errors.append(("--constraint", f"unknown metric {c.metric!r}; allowed: {', '.join(metrics)}"))
+    if errors:
+        raise ConfigError(errors)
+
+
+def sampler_missing(sampler: str) -> str | None:
+    """What `sampler` needs that this install lacks, with how to install it, or None."""
+    need = SAMPLER_NEEDS.get(sampler)
+    if need is None:
+        return None
+    try:
+        found = importlib.util.find_spec(need[0]) is not None
+    except (ImportError, ValueError):  # a half-imported or blocked module
+        found = False
+    return None if found else f"{sampler} needs the package {need[0]}: {need[1]}"
+
+
+def check_tuning(config: Config, spec: TuneSpec, base_dir: Path | None = None) -> None:
+    """Everything that would stop the tuning or make it meaningless, checked before any trial:
+    the `tune` extra (`ConfigError` naming `tune`), `check_spec`, the free settings, the sampler's packages
+    (`SAMPLER_NEEDS`), a noise-free plant (refused as `compare` and the Monte Carlo refuse it:
+    every seed would give the same run) and `--controller mpc` without `mpc.enabled` (refused as
+    `export` refuses it). `ConfigError` naming the CLI argument, or `plant`."""
+    from .export import MPC_DISABLED
+    from .session import NOISE_FREE, plant_spec
+
+    missing = tuning_missing()
+    if missing is not None:
+        raise ConfigError([("tune", missing)])
+    errors = []
+    for check in (lambda: check_spec(spec, metric_names(config, base_dir)), lambda: free_parameters(config, spec.free)):
+        try:
+            check()
+        except ConfigError as exc:
+            errors += exc.errors
+    why = sampler_missing(spec.sampler)
+    if why is not None:
+        errors.append(("--sampler", why))
+    if spec.controller == "mpc" and not config["mpc.enabled"]:
+        errors.append(("--controller", f"mpc: {MPC_DISABLED}"))
+    if not plant_spec(config).noisy:
+        errors.append(("plant", f"nothing to tune over seeds: {NOISE_FREE}"))
     if errors:
         raise ConfigError(errors)
 
@@ -431,15 +481,13 @@ def run_tuning(
 ) -> TuneResult:
     """Tune `config` for `spec`: `spec.trials` trials in batches of `spec.batch` on `executor`
     (None: in this thread), then the held-out check. `cancel.set()` stops after the running
-    batch; the result keeps the best so far. Bad input: `ConfigError` naming the argument;
-    the `tune` extra missing: `ConfigError` naming `tune`."""
-    try:
-        import optuna
-    except ImportError:
-        raise ConfigError([("tune", NEEDS_EXTRA)]) from None
+    batch; the result keeps the best so far. Bad input, a sampler's package missing, a
+    noise-free plant or MPC without `mpc.enabled`: `ConfigError` naming the argument;
+    the `tune` extra missing: `ConfigError` naming `tune` (`check_tuning`, before any trial)."""
     started = time.perf_counter()
-    metrics = metric_names(config, base_dir)
-    check_spec(spec, metrics)
+    check_tuning(config, spec, base_dir)
+    import optuna
+
     free = free_parameters(config, spec.free)
     cancel = cancel or threading.Event()
     K, first = spec.runs, config["plant.seed"]

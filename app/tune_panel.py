@@ -36,11 +36,13 @@ from .panel import CheckedSlider, script_html
 from .params import Param
 from .results import metric
 from .tune import (
+    DEFAULT_RUNS,
     STATS,
     Constraint,
     Trial,
     TuneResult,
     TuneSpec,
+    check_tuning,
     default_sampler,
     heldout_name,
     metric_names,
@@ -54,7 +56,7 @@ log = logging.getLogger(__name__)
 NONE = "(none)"
 PICK_RADIUS_PX = 12
 # the budget's ranges (the boxes refuse a value outside them, like a setting's)
-RUNS = Param("seeds K", "int", 6, "Auto-tune", "closed loops per trial; K more seeds are held out", 2, 50, 1)
+RUNS = Param("seeds K", "int", DEFAULT_RUNS, "Auto-tune", "closed loops per trial; K more seeds are held out", 2, 50, 1)
 TRIALS = Param("trials", "int", 24, "Auto-tune", "weights tried", 4, 400, 1)
 CHART_PADDING = (14, 24, 0, 0)  # [top, right, bottom, left] px: room for the top tick label (viser's default top is 0)
 
@@ -166,11 +168,18 @@ class TunePanel:
         )
 
     def start(self) -> None:
-        """Start a tuning of the current config in the background (one at a time)."""
+        """Start a tuning of the current config in the background (one at a time). What
+        `check_tuning` refuses (a noise-free plant, MPC off, a sampler's package missing) is
+        said in the status at once and nothing runs; the last results stay."""
         with self._lock:
             if self.missing is not None or (self._thread is not None and self._thread.is_alive()):
                 return
             config, spec = self._config(), self.spec()
+            try:
+                check_tuning(config, spec)
+            except ConfigError as exc:
+                self.status.content = refusal_markdown(exc)
+                return
             self._cancel = threading.Event()
             self.result = None
             self.apply.disabled = True
@@ -184,8 +193,7 @@ class TunePanel:
             self._plotted, self._objectives = {}, len(spec.objectives)
             self.preview.content = self.table.content = ""  # the previous run's results are not this run's
             self.pick.options, self.pick.value = (NONE,), NONE
-            noisy = "" if _noisy(config) else " The plant is noise-free: every seed gives the same run."
-            self.status.content = f"*tuning {len(spec.objectives)} objective(s), {spec.trials} trials…*{noisy}"
+            self.status.content = f"*tuning {len(spec.objectives)} objective(s), {spec.trials} trials…*"
             self._thread = threading.Thread(
                 target=self._run, args=(config, spec, self._cancel), name="tracktune-tune", daemon=True
             )
@@ -195,7 +203,7 @@ class TunePanel:
         try:
             result = run_tuning(config, spec, None, self._on_progress, cancel)
         except ConfigError as exc:
-            self._finish(None, "⚠ Not run: " + "; ".join(f"`{k}`: {m}" for k, m in exc.errors))
+            self._finish(None, refusal_markdown(exc))
             return
         except Exception as exc:  # never take the dashboard down
             log.exception("auto-tune failed")
@@ -337,10 +345,10 @@ def front_line(second: np.ndarray) -> np.ndarray:
     return line
 
 
-def _noisy(config: Config) -> bool:
-    from .session import plant_spec
-
-    return plant_spec(config).noisy
+def refusal_markdown(exc: ConfigError) -> str:
+    """The status of a tuning refused before it ran: each reason with what it names (the tab's
+    control for a CLI argument: `controller`, not `--controller`)."""
+    return "⚠ Auto-tune not run: " + "; ".join(f"`{k.removeprefix('--')}`: {m}" for k, m in exc.errors)
 
 
 def preview_markdown(result: TuneResult, trial: Trial) -> str:

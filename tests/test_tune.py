@@ -14,9 +14,18 @@ import numpy as np
 import pytest
 
 from app.cli import main
-from app.config import Config, load_yaml
+from app.config import Config, ConfigError, load_yaml
 from app.session import build_scenario, plant_spec, solve
-from app.tune import Constraint, TuneSpec, run_tuning, tuned_yaml
+from app.tune import (
+    SAMPLER_NEEDS,
+    SAMPLERS,
+    Constraint,
+    TuneSpec,
+    check_tuning,
+    run_tuning,
+    sampler_missing,
+    tuned_yaml,
+)
 from solvers.plants import Plant
 from solvers.problem import tracking_metrics
 from solvers.sim import plant_loop
@@ -31,6 +40,7 @@ ROBOT = {
     "plant.delay_steps": 1,
     "plant.seed": 4,
 }
+ROBOT_SETS = sum((["--set", f"{k}={v}"] for k, v in ROBOT.items()), [])
 SMALL = TuneSpec(free=("cost.Q.x", "cost.Q.y", "cost.R.v"), runs=3, trials=9, batch=4, seed=1)
 
 
@@ -176,7 +186,7 @@ def test_bad_input_is_exit_2_naming_the_argument(args, argument, tmp_path, capsy
 def test_cli_writes_tuned_yaml_and_every_trial(tmp_path, capsys):
     out, js = tmp_path / "TUNED.yaml", tmp_path / "trials.json"
     argv = ["tune", "--free", "cost.Q.x", "--free", "cost.R.omega", "--runs", "2", "--trials", "5", "--jobs", "1"]
-    argv += [*sum((["--set", f"{k}={v}"] for k, v in ROBOT.items()), []), "--out", str(out), "--json", str(js)]
+    argv += [*ROBOT_SETS, "--out", str(out), "--json", str(js)]
     assert main(argv) == 0
     doc = json.loads(js.read_text())
     assert doc["schema"] == "tracktune.tune/1" and len(doc["trials"]) == 5
@@ -203,7 +213,7 @@ def test_ctrl_c_stops_and_keeps_the_best(tmp_path, jobs):
         "--out",
         str(out),
     ]
-    argv += sum((["--set", f"{k}={v}"] for k, v in ROBOT.items()), [])
+    argv += ROBOT_SETS
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     seen = ""
     while "6/2000" not in seen:  # progress reached a few trials
@@ -278,8 +288,89 @@ def test_the_default_search_is_the_coordinate_search_and_improves_on_the_start(t
 
 def test_cli_two_objectives_default_to_a_front_search(tmp_path):
     out, js = tmp_path / "TUNED.yaml", tmp_path / "trials.json"
-    argv = ["tune", "--free", "cost.Q.x", "--runs", "2", "--trials", "3", "--jobs", "1", "--quiet"]
+    argv = ["tune", "--free", "cost.Q.x", "--runs", "2", "--trials", "3", "--jobs", "1", "--quiet", *ROBOT_SETS]
     argv += ["--objective", "rms_position_error", "--objective", "control_effort", "--out", str(out), "--json", str(js)]
     assert main(argv) == 0
     doc = json.loads(js.read_text())
     assert doc["provenance"]["sampler"] == "tpe" and len(doc["trials"]) == 3 and doc["best"]
+
+
+def refused(argv: list[str], tmp_path, capsys) -> str:
+    """Run `tracktune tune ... --out --json` in this process: exit 2, no traceback, nothing written;
+    the message."""
+    out, js = tmp_path / "TUNED.yaml", tmp_path / "trials.json"
+    assert main(["tune", *argv, "--out", str(out), "--json", str(js)]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "trials [" not in err, "refused before any trial"
+    assert not out.exists() and not js.exists()
+    return err
+
+
+@pytest.mark.parametrize("sampler", sorted(SAMPLER_NEEDS))
+def test_a_sampler_whose_package_is_missing_is_refused_before_any_trial(sampler, tmp_path, capsys, monkeypatch):
+    """Trial: `--sampler gp` without torch ran 10 random start-up trials, then a traceback, exit 1."""
+    module, how = SAMPLER_NEEDS[sampler]
+    monkeypatch.setitem(sys.modules, module, None)  # this install without it (an import of it now fails)
+    err = refused([*ROBOT_SETS, "--sampler", sampler, "--trials", "14", "--runs", "2"], tmp_path, capsys)
+    assert f"tracktune: --sampler: {sampler} needs the package {module}: {how}" in err
+    told = []
+    with pytest.raises(ConfigError, match=module):
+        run_tuning(Config(ROBOT), replace(SMALL, sampler=sampler), progress=lambda *a: told.append(a))
+    assert not told, "no trial ran"
+
+
+def test_every_sampler_offered_is_checked_for_what_it_needs():
+    """coordinate, tpe and random need optuna alone; cmaes and gp their package, checked up front."""
+    import importlib.util
+
+    for sampler in SAMPLERS:
+        need = SAMPLER_NEEDS.get(sampler)
+        if need is None:
+            assert sampler_missing(sampler) is None
+        else:
+            assert (sampler_missing(sampler) is None) == (importlib.util.find_spec(need[0]) is not None)
+
+
+def test_gp_without_torch_is_exit_2_in_a_fresh_process(tmp_path):
+    """The trial's command as it ran (a real install without torch), in its own process."""
+    pytest.importorskip("optuna")
+    if __import__("importlib.util").util.find_spec("torch") is not None:
+        pytest.skip("torch is installed: --sampler gp can run here")
+    out, js = tmp_path / "x.yaml", tmp_path / "x.json"
+    argv = [sys.executable, "-m", "app.cli", "tune", "--set", "plant.process_noise.x=0.01", "--sampler", "gp"]
+    argv += ["--trials", "14", "--out", str(out), "--json", str(js)]
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr[-500:]
+    assert "tracktune: --sampler: gp needs the package torch: pip install torch" in proc.stderr
+    assert "Traceback" not in proc.stderr and "trials [" not in proc.stderr
+    assert not out.exists() and not js.exists()
+
+
+def test_a_noise_free_plant_is_refused_as_compare_refuses_it(tmp_path, capsys):
+    """Trial: tuning on a noise-free plant ran, train = held-out; compare and the Monte Carlo refuse it."""
+    err = refused(["--trials", "4", "--runs", "2"], tmp_path, capsys)
+    assert "tracktune: plant: nothing to tune over seeds: the plant is noise-free" in err
+    for setting in ("plant.process_noise", "plant.actuator_noise", "plant.sensor_noise"):
+        assert setting in err
+    assert main(["compare", "--runs", "2", "--quiet"]) == 2
+    compare = capsys.readouterr().err.strip().removeprefix("tracktune: plant: ")
+    assert compare in err, "the same reason as compare's"
+    with pytest.raises(ConfigError, match="noise-free"):
+        run_tuning(Config({"path.waypoints": 30, "plant.delay_steps": 2}), SMALL)  # a delay is not noise
+
+
+def test_mpc_without_mpc_enabled_is_refused_as_export_refuses_it(tmp_path, capsys):
+    """Trial: `--controller mpc` with mpc.enabled false ran 31 s and wrote mpc.enabled: false."""
+    err = refused([*ROBOT_SETS, "--controller", "mpc", "--trials", "4", "--runs", "2"], tmp_path, capsys)
+    assert "tracktune: --controller: mpc: mpc.enabled is false (set it, e.g. --set mpc.enabled=true)" in err
+    policy = tmp_path / "policy.json"
+    argv = ["export", *ROBOT_SETS, "--controller", "mpc", "--format", "json", "--out", str(policy)]
+    assert main(argv) == 2 and not policy.exists()
+    assert "mpc.enabled is false (set it, e.g. --set mpc.enabled=true)" in capsys.readouterr().err
+    check_tuning(Config({**ROBOT, "mpc.enabled": True}), replace(SMALL, controller="mpc"))  # enabled: accepted
+
+
+def test_every_refusal_is_said_at_once(tmp_path, capsys):
+    """A noise-free plant, MPC off and a bad budget: one exit 2 naming each."""
+    err = refused(["--controller", "mpc", "--trials", "0"], tmp_path, capsys)
+    assert "tracktune: plant:" in err and "tracktune: --controller:" in err and "tracktune: --trials:" in err
