@@ -28,6 +28,63 @@ def noisy_dashboard():
     server.stop()
 
 
+@pytest.fixture
+def quiet_dashboard():
+    """The default config: a noise-free plant."""
+    import viser
+
+    from app.config import Config
+    from app.dashboard import Dashboard
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    dash = Dashboard(server, Config({"path.waypoints": 40}))
+    assert dash.wait_idle(60)
+    yield dash
+    dash.close()
+    server.stop()
+
+
+def press_run_refused(tune) -> str:
+    """Press Run; the tab refuses at once: no tuning thread, no result, no chart. The status."""
+    tune.run.value = True
+    assert tune._thread is None and tune.result is None, "nothing ran"
+    assert not tune.chart.visible and not tune.front_chart.visible and not tune.run.disabled
+    return tune.status.content
+
+
+def test_a_noise_free_plant_is_refused_at_once_naming_the_noise_settings(quiet_dashboard):
+    """Trial: the tab tuned a noise-free plant (train = held-out); compare and the Monte Carlo refuse it."""
+    from app.session import NOISE_FREE
+
+    status = press_run_refused(quiet_dashboard.tune)
+    assert status.startswith("⚠ Auto-tune not run") and f"`plant`: nothing to tune over seeds: {NOISE_FREE}" in status
+
+
+def test_mpc_without_mpc_enabled_is_refused_at_once(noisy_dashboard):
+    """Trial: tuning MPC with mpc.enabled false ran (31 s) and applied weights of a controller not shown."""
+    from app.export import MPC_DISABLED
+
+    tune = noisy_dashboard.tune
+    tune.controller.value = "MPC"
+    status = press_run_refused(tune)
+    assert f"`controller`: mpc: {MPC_DISABLED}" in status and "plant" not in status
+
+
+def test_the_tab_and_the_cli_share_one_default_k_and_their_samplers_need_only_optuna(noisy_dashboard):
+    """Trial: the tab defaulted to K = 6 seeds, the CLI to --runs 10."""
+    from app.cli import build_parser
+    from app.tune import DEFAULT_RUNS, TuneSpec, sampler_missing
+
+    tune = noisy_dashboard.tune
+    cli = build_parser().parse_args(["tune", "--out", "x.yaml"])
+    assert int(tune.runs.value) == cli.runs == TuneSpec().runs == DEFAULT_RUNS
+    assert tune.spec().runs == DEFAULT_RUNS
+    # the searches the tab runs (one objective, a front) need no package beyond optuna, which the tab checks
+    assert tune.spec().sampler == "coordinate" and sampler_missing("coordinate") is None
+    tune.objective2.value = "control_effort"
+    assert tune.spec().sampler == "tpe" and sampler_missing("tpe") is None
+
+
 def test_auto_tune_runs_reports_train_and_held_out_and_applies_undoably(noisy_dashboard):
     from app.tune import evaluate
 
@@ -168,12 +225,32 @@ POINT_JS = """([uuid, i]) => {
 }"""
 
 
+def test_in_the_browser_run_on_a_noise_free_plant_says_why_and_runs_nothing(browser_page):  # noqa: F811
+    from app.config import parse_yaml
+
+    from test_browser import close_toasts
+
+    dash, page = browser_page
+    dash._apply_config(parse_yaml("{}"), "reset")  # the defaults: a noise-free plant
+    assert dash.wait_idle(120)
+    close_toasts(page)
+    page.get_by_role("tab", name="Auto-tune", exact=True).click()
+    page.get_by_role("button", name="Run auto-tune").click()
+    page.get_by_text("Auto-tune not run").first.wait_for(timeout=30_000)
+    shown = page.get_by_text("Auto-tune not run").first.inner_text()
+    assert "nothing to tune over seeds" in shown and "plant.process_noise" in shown, shown
+    assert dash.tune._thread is None and dash.tune.result is None, "nothing ran"
+    assert page.get_by_role("button", name="Run auto-tune").is_enabled()
+
+
 def test_clicking_a_pareto_point_in_the_browser_previews_it_then_apply_and_undo(browser_page):  # noqa: F811
     from conftest import wait_until
     from test_browser import ARTIFACTS, close_toasts
 
     dash, page = browser_page
     tune = dash.tune
+    dash._apply_config(dash.config.replace(NOISY), "a noisy plant")  # tuning refuses a noise-free one
+    assert dash.wait_idle(120)
     page.get_by_role("tab", name="Auto-tune", exact=True).click()
     tune.runs.value, tune.trials.value = 2, 8
     tune.objective2.value = "control_effort"
