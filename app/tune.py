@@ -20,6 +20,9 @@ Dask cluster, `app.executors`) and are told back in order, so a run is the same 
 evaluated. The best trial and the starting point are then measured again on K held-out seeds
 (`plant.seed` + K .. +2K-1).
 
+`check_tuning` refuses, before any trial, what the search cannot do or what would mean nothing:
+a sampler's package missing, a noise-free plant, MPC without `mpc.enabled`.
+
 `run_tuning` is the engine (the CLI's `tracktune tune` and a dashboard panel call it);
 `tuned_config`, `tuned_yaml` and `result_json` write its results.
 """

@@ -4,7 +4,9 @@ Choose the objective (one metric, or two for a Pareto front), its statistic over
 the controller, an optional constraint and the budget; Run shows progress and the objective per
 trial with the best so far (two objectives: every trial in the objectives' plane with the
 Pareto front; no chart before the first trial), Cancel keeps the best found; without the
-`tune` extra Run is disabled and the tab says how to install it; the table gives the training
+`tune` extra Run is disabled and the tab says how to install it; what `app.tune.check_tuning`
+refuses (a noise-free plant, MPC with `mpc.enabled` off) Run says at once in the status, running
+nothing; the table gives the training
 and held-out values of the starting and the tuned weights. Clicking a point of either chart previews that trial (its
 objectives and weights; the dropdown picks among the best ones too); Apply puts the previewed
 trial's weights on the sliders as one undoable change.
