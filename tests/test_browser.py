@@ -480,6 +480,9 @@ def test_export_controller_downloads_the_gain_schedule_that_runs(browser_page, t
 def test_auto_tune_tab_runs_and_applies_in_the_browser(browser_page):
     pytest.importorskip("optuna")
     dash, page = browser_page
+    start = dash.config  # tuning refuses a noise-free plant: a noisy one for this test, then back
+    dash._apply_config(start.replace({"plant.process_noise.x": 0.01, "plant.process_noise.y": 0.01}), "noisy plant")
+    assert dash.wait_idle(120)
     page.get_by_role("tab", name="Auto-tune", exact=True).click()
     dash.tune.runs.value, dash.tune.trials.value = 2, 4
     before = dash.config
@@ -495,6 +498,8 @@ def test_auto_tune_tab_runs_and_applies_in_the_browser(browser_page):
     if dash.config != before:  # the best trial may be the starting weights (trial 0): then nothing to undo
         page.get_by_role("button", name="Undo").click()
         wait_until(lambda: dash.config == before, message="undo of the applied tuning")
+    dash._apply_config(start, "back to the start")
+    assert dash.wait_idle(120)
 
 
 CHARTS_FINITE_JS = """() => Object.values(window.__viserTestpoints?.uplots || {}).map(t => t.chart).map(c =>

@@ -9,6 +9,7 @@ import pytest
 import yaml
 
 from app.config import parse_yaml
+from app.tune import DEFAULT_RUNS
 
 from conftest import wait_until
 from test_browser import ARTIFACTS, browser_page, enter, export, number_box, type_into  # noqa: F401  (the fixture)
@@ -17,7 +18,7 @@ from test_browser import ARTIFACTS, browser_page, enter, export, number_box, typ
 @pytest.mark.parametrize(
     "field, tab, text, how, allowed, good, new",
     [
-        ("runs", "Auto-tune", "1", "type", "[2, 50]", 6, 3),
+        ("runs", "Auto-tune", "1", "type", "[2, 50]", DEFAULT_RUNS, 3),
         ("trials", "Auto-tune", "0", "fill", "[4, 400]", 24, 40),
         ("speed", None, "100", "type", "[0.1, 5]", 1.0, 2.5),
     ],
@@ -59,8 +60,9 @@ def test_a_box_outside_the_config_refuses_out_of_range_and_keeps_the_last_good_v
 def test_an_out_of_range_value_from_python_is_refused_too(browser_page):  # noqa: F811
     dash, _ = browser_page
     dash.tune.runs.value = 51
-    assert dash.tune.runs.value == 6 and dash.tune.runs.main.value == 6 and "[2, 50]" in dash.tune.runs.message.content
-    dash.tune.runs.value = 6
+    runs = dash.tune.runs
+    assert runs.value == DEFAULT_RUNS and runs.main.value == DEFAULT_RUNS and "[2, 50]" in runs.message.content
+    dash.tune.runs.value = DEFAULT_RUNS
     assert not dash.tune.runs.message.visible
 
 
@@ -152,6 +154,9 @@ def test_the_trials_chart_shows_from_the_first_trial_and_export_keeps_the_proven
     (the CLI's `tune --out` has one); a later edit of a weight drops it."""
     pytest.importorskip("optuna")
     dash, page = browser_page
+    noisy = {"plant.process_noise.x": 0.01, "plant.process_noise.y": 0.01}  # tuning refuses a noise-free plant
+    dash._apply_config(dash.config.replace(noisy), "noisy plant")
+    assert dash.wait_idle(120)
     page.get_by_role("tab", name="Auto-tune", exact=True).click()
     tune = dash.tune
     assert not tune.chart.visible and page.get_by_text("objective per trial").count() == 0, "no chart before a trial"
