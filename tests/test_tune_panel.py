@@ -279,6 +279,12 @@ def test_clicking_a_pareto_point_in_the_browser_previews_it_then_apply_and_undo(
     i = plotted.index(target)
     assert (x[i], y[i]) == tuple(target.values)
     cx, cy, px, py = page.evaluate(POINT_JS, [uuid, i])
+    for _ in range(50):  # until the panel's layout has settled (late content above the chart moves it)
+        page.wait_for_timeout(200)
+        settled = page.evaluate(POINT_JS, [uuid, i])
+        if settled[:2] == [cx, cy]:
+            break
+        cx, cy, px, py = settled
     assert (px, py) == tuple(target.values), "the page plots what the server sent"
     page.mouse.click(cx, cy)
     wait_until(lambda: tune.pick.value == f"trial {target.number}", message="the click to pick the trial")
