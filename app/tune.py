@@ -243,10 +243,11 @@ def sampler_missing(sampler: str) -> str | None:
 
 def check_tuning(config: Config, spec: TuneSpec, base_dir: Path | None = None) -> None:
     """Everything that would stop the tuning or make it meaningless, checked before any trial:
-    the `tune` extra (`ConfigError` naming `tune`), `check_spec`, the free settings, the sampler's packages
-    (`SAMPLER_NEEDS`), a noise-free plant (refused as `compare` and the Monte Carlo refuse it:
-    every seed would give the same run) and `--controller mpc` without `mpc.enabled` (refused as
-    `export` refuses it). `ConfigError` naming the CLI argument, or `plant`."""
+    the `tune` extra (`ConfigError` naming `tune`), `check_spec`, the free settings, the sampler's
+    packages (`SAMPLER_NEEDS`), a noise-free plant (refused as `compare` and the Monte Carlo refuse
+    it, `plant_spec(config).noisy`: every seed would give the same run) and `--controller mpc`
+    without `mpc.enabled` (refused as `export` refuses it). One `ConfigError` with every reason,
+    each naming the CLI argument, or `plant`."""
     from .export import MPC_DISABLED
     from .session import NOISE_FREE, plant_spec
 
@@ -254,11 +255,14 @@ def check_tuning(config: Config, spec: TuneSpec, base_dir: Path | None = None) -
     if missing is not None:
         raise ConfigError([("tune", missing)])
     errors = []
-    for check in (lambda: check_spec(spec, metric_names(config, base_dir)), lambda: free_parameters(config, spec.free)):
-        try:
-            check()
-        except ConfigError as exc:
-            errors += exc.errors
+    try:
+        check_spec(spec, metric_names(config, base_dir))
+    except ConfigError as exc:
+        errors += exc.errors
+    try:
+        free_parameters(config, spec.free)
+    except ConfigError as exc:
+        errors += exc.errors
     why = sampler_missing(spec.sampler)
     if why is not None:
         errors.append(("--sampler", why))

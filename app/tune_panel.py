@@ -6,10 +6,10 @@ trial with the best so far (two objectives: every trial in the objectives' plane
 Pareto front; no chart before the first trial), Cancel keeps the best found; without the
 `tune` extra Run is disabled and the tab says how to install it; what `app.tune.check_tuning`
 refuses (a noise-free plant, MPC with `mpc.enabled` off) Run says at once in the status, running
-nothing; the table gives the training
-and held-out values of the starting and the tuned weights. Clicking a point of either chart previews that trial (its
-objectives and weights; the dropdown picks among the best ones too); Apply puts the previewed
-trial's weights on the sliders as one undoable change.
+nothing; the table gives the training and held-out values of the starting and the tuned weights.
+Clicking a point of either chart previews that trial (its objectives and weights; the dropdown
+picks among the best ones too); Apply puts the previewed trial's weights on the sliders as one
+undoable change.
 
 Clicks on a chart: viser 1.1's uPlot charts send no events, so a page script (installed through
 an `add_html` element like the settings panel's, `PICK_JS`) finds the uPlot instance viser
