@@ -65,8 +65,8 @@ class AffineLaw:
 @dataclass(frozen=True)
 class StartOutcome:
     """How the optimization from one start ended: final `cost`, `status`, `iterations`, the size
-    of its first step (`first_step`: 1 the full step, 0 rejected or none), its time (`seconds`: s)
-    the knots it optimized (`knots`: the problem's N, or fewer for a run on the transient window
+    of its first step (`first_step`: 1 the full step, 0 rejected; 1 where the run took none), its
+    time (`seconds`: s), the knots it optimized (`knots`: the problem's N, or fewer for a run on the transient window
     of `init: best`, whose `cost` is then the window's) and its cost after each accepted step
     (`cost_history`, the start's first)."""
 
