@@ -156,9 +156,24 @@ def _assert_framed(image: np.ndarray) -> None:
     assert not path[80:, :3].any() and not path[80:, -3:].any(), "the path runs under a panel"  # below the tabs
 
 
+def framed_screenshot(page, name: str, timeout: float = 30.0) -> np.ndarray:
+    """A screenshot once the camera has framed the path (`_assert_framed` holds), or the last one after
+    `timeout` s: the framing reaches a page after its first frames, later on a busy machine."""
+    deadline = time.monotonic() + timeout
+    while True:
+        image = screenshot(page, name)
+        try:
+            _assert_framed(image)
+            return image
+        except AssertionError:
+            if time.monotonic() > deadline:
+                return image
+            time.sleep(0.5)
+
+
 def test_default_view_shows_every_controller_and_frames_the_path(views_page):
     dash, page, _ = views_page
-    image = screenshot(page, "views_default")
+    image = framed_screenshot(page, "views_default")
     solution = dash.solution
     gap = np.hypot(*(solution.lqr.states[:, :2] - solution.ilqr.states[:, :2]).T)
     assert np.median(gap) < 0.02  # LQR and iLQR coincide on the default exact plant
