@@ -80,9 +80,8 @@ def websocket_allowed(origin: str | None, host_header: str | None, loopback_only
     except ValueError:
         parts = None
     scheme = parts.scheme.lower() if parts else ""
-    if parts is None or scheme not in _DEFAULT_PORTS or parts.path or parts.query or parts.fragment:
-        return f"Origin {origin[:80]!r} is not an http(s) origin"
-    page = _host_port(parts.netloc, _DEFAULT_PORTS[scheme])
+    plain = parts is not None and scheme in _DEFAULT_PORTS and not (parts.path or parts.query or parts.fragment)
+    page = _host_port(parts.netloc, _DEFAULT_PORTS[scheme]) if plain else None
     if page is None:
         return f"Origin {origin[:80]!r} is not an http(s) origin"
     if host_header is None or not host_header.strip():

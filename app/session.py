@@ -96,17 +96,16 @@ class Scenario:
                 f"one closed loop per controller on the noisy plant (seed {spec.seed}): one draw of the noise; "
                 "`tracktune compare` (the dashboard's Monte Carlo) gives means over many seeds"
             )
-        if self.config["plant.limits.enabled"]:
-            ur = self.problem.ur
-            for i, (name, key, unit) in enumerate((("v", "plant.limits.v_max", "m/s"),
-                                                    ("omega", "plant.limits.omega_max", "rad/s"))):  # fmt: skip
-                over = np.abs(ur[:, i]) > self.config[key]
-                if over.any():
-                    notes.append(
-                        f"the reference asks for |{name}| up to {np.abs(ur[:, i]).max():.4g} {unit}, above {key} "
-                        f"= {self.config[key]:g}, on {int(over.sum())} of {len(ur)} knots: no controller can follow "
-                        "it there (lower the path's speed or raise the limit)"
-                    )
+        ur = self.problem.ur  # the plant's limits (inf where off) against what the reference asks
+        for i, (name, key, unit) in enumerate((("v", "plant.limits.v_max", "m/s"),
+                                                ("omega", "plant.limits.omega_max", "rad/s"))):  # fmt: skip
+            over = np.abs(ur[:, i]) > spec.limits[i]
+            if over.any():
+                notes.append(
+                    f"the reference asks for |{name}| up to {np.abs(ur[:, i]).max():.4g} {unit}, above {key} "
+                    f"= {spec.limits[i]:g}, on {int(over.sum())} of {len(ur)} knots: no controller can follow "
+                    "it there (lower the path's speed or raise the limit)"
+                )
         return tuple(notes)
 
     def describe(self) -> str:
@@ -171,9 +170,14 @@ def _remembered_path(settings: tuple) -> paths.DrivenPath:
     return _config_path(Config(dict(settings)))
 
 
+def _closed_setting(config: Config) -> bool | None:
+    """`path.closed` as a flag: True (closed), False (open), None for `auto` (the path's ends decide)."""
+    return {"auto": None, "closed": True, "open": False}[config["path.closed"]]
+
+
 def _config_path(config: Config, base_dir: Path | None = None) -> paths.DrivenPath:
     shape, timing = config["path.shape"], _timing(config)
-    closed = {"auto": None, "closed": True, "open": False}[config["path.closed"]]
+    closed = _closed_setting(config)
     try:
         if shape == FILE_SHAPE:
             track = config_track(config, base_dir)
@@ -214,7 +218,8 @@ def with_uploaded_path(config: Config, name: str, data: bytes) -> Config:
     if len(track.points) > MAX_INLINE_POINTS:
         raise ConfigError([("path.points", f"{source}: {len(track.points)} points; at most {MAX_INLINE_POINTS}")])
     updates = {"path.shape": FILE_SHAPE, "path.file": source, "path.points": track.rows(), "path.waypoints": None}
-    closed = {"auto": paths.is_closed(track.points), "closed": True, "open": False}[config["path.closed"]]
+    closed = _closed_setting(config)
+    closed = paths.is_closed(track.points) if closed is None else closed
     if config["path.laps"] > 1 and not closed:  # the previous path's laps: an open path is driven once
         updates["path.laps"] = 1
     return config.replace(updates)

@@ -241,13 +241,13 @@ def sampler_missing(sampler: str) -> str | None:
     return None if found else f"{sampler} needs the package {need[0]}: {need[1]}"
 
 
-def check_tuning(config: Config, spec: TuneSpec, base_dir: Path | None = None) -> None:
+def check_tuning(config: Config, spec: TuneSpec, base_dir: Path | None = None) -> list[FreeParam]:
     """Everything that would stop the tuning or make it meaningless, checked before any trial:
     the `tune` extra (`ConfigError` naming `tune`), `check_spec`, the free settings, the sampler's
     packages (`SAMPLER_NEEDS`), a noise-free plant (refused as `compare` and the Monte Carlo refuse
     it, `plant_spec(config).noisy`: every seed would give the same run) and `--controller mpc`
     without `mpc.enabled` (refused as `export` refuses it). One `ConfigError` with every reason,
-    each naming the CLI argument, or `plant`."""
+    each naming the CLI argument, or `plant`; else the free settings (`free_parameters`)."""
     from .export import MPC_DISABLED
     from .session import NOISE_FREE, plant_spec
 
@@ -259,8 +259,9 @@ def check_tuning(config: Config, spec: TuneSpec, base_dir: Path | None = None) -
         check_spec(spec, metric_names(config, base_dir))
     except ConfigError as exc:
         errors += exc.errors
+    free: list[FreeParam] = []
     try:
-        free_parameters(config, spec.free)
+        free = free_parameters(config, spec.free)
     except ConfigError as exc:
         errors += exc.errors
     why = sampler_missing(spec.sampler)
@@ -272,6 +273,7 @@ def check_tuning(config: Config, spec: TuneSpec, base_dir: Path | None = None) -
         errors.append(("plant", f"nothing to tune over seeds: {NOISE_FREE}"))
     if errors:
         raise ConfigError(errors)
+    return free
 
 
 def evaluate(
@@ -493,10 +495,9 @@ def run_tuning(
     noise-free plant or MPC without `mpc.enabled`: `ConfigError` naming the argument;
     the `tune` extra missing: `ConfigError` naming `tune` (`check_tuning`, before any trial)."""
     started = time.perf_counter()
-    check_tuning(config, spec, base_dir)
+    free = check_tuning(config, spec, base_dir)
     import optuna
 
-    free = free_parameters(config, spec.free)
     cancel = cancel or threading.Event()
     K, first = spec.runs, config["plant.seed"]
     train, heldout = range(first, first + K), range(first + K, first + 2 * K)

@@ -237,18 +237,11 @@ def _parse_yaml(text: str, source: str) -> Track:
         text = next((v for v in p if not _is_number(v)), None)
         if text is not None:
             hint = ""
-            if isinstance(text, str) and _is_float_text(text):  # YAML 1.1 reads 1e7 (no dot) as text
+            if isinstance(text, str) and _number(text) is not None:  # YAML 1.1 reads 1e7 (no dot) as text
                 hint = f" ({text!r} is text to YAML: write it with a dot and a signed exponent, e.g. 1.0e+7)"
             raise PathError(f"{source}, point {i + 1}: every coordinate must be a number{hint}")
     return _track(np.array(data, dtype=float).reshape(-1, 2), {}, source)
 
-
-def _is_float_text(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
 
 
 def _track(points: np.ndarray, columns: dict, source: str, lines: list[int] | None = None) -> Track:

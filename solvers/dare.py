@@ -14,12 +14,20 @@ Batch = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], tuple[np.ndar
 DARE_RESIDUAL = 1e-12  # relative DARE residual below which a doubling solution is taken (else scipy's)
 
 
+def lqr_gains(A: np.ndarray, B: np.ndarray, R: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """The LQR gains `K = (R + B'SB)^-1 B'SA: (N, m, n)` of the cost-to-go `S: (N, n, n)` at every knot
+    (`A: (N, n, n)`, `B: (N, n, m)`); not finite where `R + B'SB` is singular."""
+    with np.errstate(all="ignore"):
+        BtS = B.transpose(0, 2, 1) @ S
+        return np.linalg.solve(R + BtS @ B, BtS @ A)
+
+
 def dare_residual(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, S: np.ndarray) -> np.ndarray:
     """`(N,)`: the DARE residual `A'SA - S - A'SB (R + B'SB)^-1 B'SA + Q` of each knot, max-norm,
     relative to `max|S|`. `A: (N, n, n)`, `B: (N, n, m)`, `S: (N, n, n)`."""
+    gain = lqr_gains(A, B, R, S)
     with np.errstate(all="ignore"):  # S may be inf or NaN where the doubling diverged: then no knot is settled
-        At, BtS = A.transpose(0, 2, 1), B.transpose(0, 2, 1) @ S
-        gain = np.linalg.solve(R + BtS @ B, BtS @ A)
+        At = A.transpose(0, 2, 1)
         residual = At @ S @ A - S - At @ S @ B @ gain + Q
         return np.abs(residual).max(axis=(1, 2)) / np.abs(S).max(axis=(1, 2))
 
@@ -110,10 +118,10 @@ def dare_reduced(
     AorT, BoT = Aor.transpose(0, 2, 1), Bo.transpose(0, 2, 1)
     Q1 = Q[np.ix_(rest, rest)] + AorT @ Qoo @ Aor
     R1 = R + BoT @ Qoo @ Bo
-    N1 = AorT @ Qoo @ Bo  # cross weight x_r' N1 u
-    R1_inv_N1T = np.linalg.solve(R1, N1.transpose(0, 2, 1))
     if not np.allclose(R1, R1[:1]):
         return batch(A, B, Q, R)  # the batched SDA takes one R
+    N1 = AorT @ Qoo @ Bo  # cross weight x_r' N1 u
+    R1_inv_N1T = np.linalg.solve(R1, N1.transpose(0, 2, 1))
     S_rest, converged = batch(Arr - Br @ R1_inv_N1T, Br, Q1 - N1 @ R1_inv_N1T, R1[0])
     S = np.zeros((N, n, n))
     S[:, rest[:, None] & rest[None, :]] = S_rest.reshape(N, -1)

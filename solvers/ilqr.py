@@ -87,20 +87,18 @@ class ILQROptions:
         in_range = sizes.ndim == 1 and sizes.size > 0 and np.all((sizes > 0.0) & (sizes <= 1.0))
         if not (in_range and np.all(np.diff(sizes) < 0.0)):
             raise ValueError(f"ilqr.step_sizes: expected step sizes in (0, 1], largest first, got {self.step_sizes!r}")
-        checks = {
-            "tolerance": self.tolerance >= 0.0,
-            "gradient_tolerance": self.gradient_tolerance >= 0.0,
-            "max_iterations": isinstance(self.max_iterations, int) and self.max_iterations >= 0,
-            "armijo": 0.0 < self.armijo < 1.0,
-            "mu_init": 0.0 <= self.mu_init <= self.mu_max,
-            "mu_min": 0.0 < self.mu_min < self.mu_max,
-            "mu_factor": self.mu_factor > 1.0,
+        checks = {  # option: (in range, what is allowed)
+            "tolerance": (self.tolerance >= 0.0, ">= 0"),
+            "gradient_tolerance": (self.gradient_tolerance >= 0.0, ">= 0"),
+            "max_iterations": (isinstance(self.max_iterations, int) and self.max_iterations >= 0, "an integer >= 0"),
+            "armijo": (0.0 < self.armijo < 1.0, "in (0, 1)"),
+            "mu_init": (0.0 <= self.mu_init <= self.mu_max, "in [0, mu_max]"),
+            "mu_min": (0.0 < self.mu_min < self.mu_max, "in (0, mu_max)"),
+            "mu_factor": (self.mu_factor > 1.0, "> 1"),
         }
-        allowed = {"tolerance": ">= 0", "gradient_tolerance": ">= 0", "max_iterations": "an integer >= 0",
-                   "armijo": "in (0, 1)", "mu_init": "in [0, mu_max]", "mu_min": "in (0, mu_max)", "mu_factor": "> 1"}
-        for field, ok in checks.items():
+        for field, (ok, allowed) in checks.items():
             if not ok:
-                raise ValueError(f"ilqr.{field}: expected {allowed[field]}, got {getattr(self, field)!r}")
+                raise ValueError(f"ilqr.{field}: expected {allowed}, got {getattr(self, field)!r}")
 
 
 @dataclass(frozen=True)
@@ -300,13 +298,13 @@ def ilqr(
         tried = solve_from_starts(problem, starts, options, optimize, callback)
     run = tried.kept
     status, reason = run.status, run.reason
-    cut = [s.start for s in tried.outcomes if s.knots < problem.N and s.status == Status.MAX_ITERATIONS]
+    window = [s for s in tried.outcomes if s.knots < problem.N]  # the runs on the transient window
+    cut = [s.start for s in window if s.status == Status.MAX_ITERATIONS]
     if cut:  # the basin was chosen between runs that had not converged
         starts = f"{' and '.join(cut)} start{'s' * (len(cut) > 1)}"
         reason += f"; on the transient window the {starts} reached max_iterations"
     if tried.stopped:
         status, reason = Status.STOPPED, "stopped by callback"
-        window = [s for s in tried.outcomes if s.knots < problem.N]
         if window:  # cancelled while the starts ran on the transient window
             done = ", ".join(f"{s.start} start {s.iterations}" for s in window)
             reason += (f" on the transient window (knots 0-{window[0].knots - 1}; iterations: {done}); the plan is"

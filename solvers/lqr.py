@@ -7,7 +7,7 @@ import time
 import numpy as np
 
 from .backends import Backend, BackendChoice
-from .dare import Batch, dare_reduced
+from .dare import Batch, dare_reduced, lqr_gains
 from .problem import Plant, ProblemError, Status, TrackingProblem, check_plant, linearize
 from .results import AffineLaw, ControllerResult, LQRStats, SolverStats, measured_result
 from .riccati import backward_pass
@@ -42,19 +42,11 @@ def _scipy_dare(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> t
         raise np.linalg.LinAlgError(f"DARE has no solution ({exc})") from None
     if not np.all(np.isfinite(S)):
         raise np.linalg.LinAlgError("DARE solution is not finite")
-    K = _gains(A[None], B[None], R, S[None])[0]
+    K = lqr_gains(A[None], B[None], R, S[None])[0]
     radius = _radius(A[None], B[None], K[None])[0]
     if not radius < STABLE_RADIUS:
         raise np.linalg.LinAlgError(f"closed loop not stable (spectral radius {radius:.6f})")
     return S, K
-
-
-def _gains(A: np.ndarray, B: np.ndarray, R: np.ndarray, S: np.ndarray) -> np.ndarray:
-    """The LQR gains `K = (R + B'SB)^-1 B'SA: (N, m, n)` of the cost-to-go `S: (N, n, n)` at every knot
-    (`A: (N, n, n)`, `B: (N, n, m)`); not finite where `R + B'SB` is singular."""
-    with np.errstate(all="ignore"):
-        BtS = B.transpose(0, 2, 1) @ S
-        return np.linalg.solve(R + BtS @ B, BtS @ A)
 
 
 def _radius(A: np.ndarray, B: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -70,7 +62,7 @@ def _stabilizing(
     whose solution is taken: `converged`, finite gains and, where Q is only semidefinite (the doubling
     also converges where Q does not see a mode, to a solution that does not stabilize it), a stable closed
     loop `A - B K` (spectral radius below `STABLE_RADIUS`)."""
-    K = _gains(A, B, R, S)
+    K = lqr_gains(A, B, R, S)
     taken = converged & np.isfinite(K).all(axis=(1, 2))
     if np.linalg.eigvalsh(Q).min() <= 0.0:
         taken &= _radius(A, B, K) < STABLE_RADIUS
