@@ -3,7 +3,9 @@ Monte Carlo bundles, track edges and one robot per controller.
 
 All nodes are created once; a new solution only reassigns their `.points` / `.position` /
 `.wxyz` / `.scale` inside `server.atomic()` (viser sends a property only when it changed).
-z is up; the path lies in the ground plane.
+z is up; the path lies in the ground plane. The scene's coordinates are the world's less `TrackScene.origin`
+(the framed path's centre, in whole m): the browser draws in float32, whose steps at a UTM northing of
+5e6 m are 0.5 m; relative to the path they are micrometres (the numbers shown and solved stay the world's).
 
 Coinciding rollouts stay distinguishable by nesting: the controllers of `CONTROLLERS` are
 drawn from the widest (first, lowest) to the narrowest (last, highest), so each one shows as a
@@ -209,12 +211,17 @@ class TrackScene:
         self.reference_pose = scene.add_frame("/robots/reference", axes_length=0.3, axes_radius=0.012)
         self._states: dict[str, np.ndarray] = {}
         self._reference: np.ndarray | None = None
-        self._bounds: tuple[np.ndarray, np.ndarray] | None = None  # (lo, hi) xy of what is framed, m
+        self._bounds: tuple[np.ndarray, np.ndarray] | None = None  # (lo, hi) xy of what is framed, scene m
+        self.origin = np.zeros(2)  # world xy (m) of the scene's (0, 0): the framed path's centre
         self._distance: float | None = None  # camera distance (m) the heights are built for
         self._lock = threading.RLock()  # show / show_bundles / restack from the worker and camera threads
         self._drawn: tuple = ()  # the arguments of the last `show`
         self._bundle_paths: dict[str, np.ndarray] | None = None
         self.dt = 0.1
+
+    def to_scene(self, xy: np.ndarray) -> np.ndarray:
+        """World `xy: (..., 2)` (m) in the scene's coordinates (less `origin`), float64."""
+        return np.asarray(xy, dtype=float)[..., :2] - self.origin
 
     def level_z(self, layer: str) -> float:
         """z (m) of `layer` (a key of `LEVELS`) for the current camera distance."""
@@ -243,15 +250,18 @@ class TrackScene:
         problem = solution.scenario.problem
         reference = problem.r
         self._reference, self.dt = reference, problem.dt
-        xy = reference[:, :2]
-        shown = [xy, *(edges or ())]
+        shown = [reference[:, :2], *(np.asarray(e, dtype=float) for e in edges or ())]
         lo = np.min([p.min(axis=0) for p in shown], axis=0)
         hi = np.max([p.max(axis=0) for p in shown], axis=0)
-        if self._bounds is None or not (np.allclose(self._bounds[0], lo) and np.allclose(self._bounds[1], hi)):
-            self._bounds = (lo, hi)  # a new path: heights for its framing distance (until the camera reports)
+        same = self._bounds is not None and np.allclose(self._bounds, (lo - self.origin, hi - self.origin))
+        if not same:  # a new path: drawn about its centre, heights for its framing distance (until the camera reports)
+            self.origin = np.round((lo + hi) / 2)
+            self._bounds = (lo - self.origin, hi - self.origin)
             pose = self.camera_pose(DEFAULT_ASPECT, self.server.initial_camera.fov)
             self._distance = float(np.linalg.norm(pose[0] - pose[1]))
+        lo, hi = self._bounds
         extent = float(max(hi - lo))
+        xy = self.to_scene(reference)
         results = solution.controllers()
         with self.server.atomic():
             self.reference.points = polyline_segments(xy, self.level_z("reference"))
@@ -261,27 +271,27 @@ class TrackScene:
             for handle, edge in zip(self.edges, edges or (None, None), strict=True):
                 handle.visible = edge is not None
                 if edge is not None:
-                    handle.points = polyline_segments(np.asarray(edge, dtype=float), self.level_z("edges"))
+                    handle.points = polyline_segments(self.to_scene(edge), self.level_z("edges"))
             self._states = {}
             for i, c in enumerate(CONTROLLERS):
                 result = results.get(c.key)
                 self.rollouts[c.key].visible = self.robots[c.key].visible = result is not None
                 if result is not None:
                     self._states[c.key] = result.states
-                    self.rollouts[c.key].points = polyline_segments(result.states[:, :2], self.height(i))
+                    self.rollouts[c.key].points = polyline_segments(self.to_scene(result.states), self.height(i))
             ghosts = [] if baseline is None else [r for r in baseline.controllers().values() if r is not None]
             self.baseline.visible = bool(ghosts)
             if ghosts:
                 dash = extent / DASHES
                 cap = MAX_DRAWN // len(ghosts)
                 self.baseline.points = np.concatenate(
-                    [dashed_segments(r.states[:, :2], self.level_z("baseline"), dash, cap) for r in ghosts]
+                    [dashed_segments(self.to_scene(r.states), self.level_z("baseline"), dash, cap) for r in ghosts]
                 )
             if iterates:
                 chosen = iterates[:: max(1, len(iterates) // MAX_ITERATES)][:MAX_ITERATES]
                 cap = max(100, MAX_DRAWN // len(chosen))
                 self.iterates.points = np.concatenate(
-                    [polyline_segments(X[:, :2], self.level_z("iterates"), cap) for X in chosen]
+                    [polyline_segments(self.to_scene(X), self.level_z("iterates"), cap) for X in chosen]
                 )
             self._has_iterates = bool(iterates)
             self.iterates.visible = self._iterates_wanted and self._has_iterates
@@ -308,7 +318,7 @@ class TrackScene:
                 if handle.visible:
                     cap = max(100, MAX_DRAWN // len(xy))
                     z = self.level_z(f"bundle.{key}")  # above the rollouts and the reference
-                    handle.points = np.concatenate([polyline_segments(p, z, cap) for p in xy])
+                    handle.points = np.concatenate([polyline_segments(self.to_scene(p), z, cap) for p in xy])
 
     def restack(self, camera: viser.CameraHandle) -> None:
         """Follow `camera` (a browser's, after it moved): its clipping planes widened to its distance, the
@@ -338,14 +348,14 @@ class TrackScene:
         with self.server.atomic():
             for key, states in self._states.items():
                 i = min(k, len(states) - 1)
-                self.robots[key].position = (float(states[i, 0]), float(states[i, 1]), 0.0)
+                self.robots[key].position = (*map(float, self.to_scene(states[i])), 0.0)
                 self.robots[key].wxyz = yaw_quaternion(float(states[i, 2]))
-            self.reference_pose.position = (float(self._reference[k, 0]), float(self._reference[k, 1]), 0.0)
+            self.reference_pose.position = (*map(float, self.to_scene(self._reference[k])), 0.0)
             self.reference_pose.wxyz = yaw_quaternion(float(self._reference[k, 2]))
         return k
 
     def camera_pose(self, aspect: float, fov: float) -> tuple[np.ndarray, np.ndarray] | None:
-        """Camera position and look-at point (m) framing the path (and edges) for a canvas of
+        """Camera position and look-at point (scene m: world less `origin`) framing the path (and edges) for a canvas of
         `aspect` (width / height) with vertical field of view `fov` (rad), pitched `PITCH` down
         from the south: the closest distance at which the path's bounding box spans at most `FILL`
         of the canvas, centred in it; None before `show`."""

@@ -112,7 +112,7 @@ SHAPES: dict[str, Shape] = {
     ),
 }
 SPACINGS = ("arc_length", "parameter")
-MAX_COORDINATE = 1e6  # m; farther is a unit or file error (and squares of 1e200 overflow the cost)
+MAX_COORDINATE = 1e7  # m: a UTM northing reaches 1e7; farther is a unit or file error (1e200's square overflows J)
 MAX_WAYPOINTS = 20_000  # knots of one reference (the horizon of every solver)
 MIN_LENGTH = 1e-3  # m: a shorter path is all one point for a robot
 DUPLICATE_TOLERANCE = 1e-6  # a segment shorter than this times the median segment is a repeated point

@@ -314,7 +314,7 @@ def test_uploading_a_path_csv_moves_the_reference_and_exports_self_contained(bro
     assert dash.wait_idle(60)
     waypoints = dash.solution.scenario.waypoints
     np.testing.assert_allclose(waypoints[[0, -1]], [[0, 0], [5, 0]], atol=1e-9)
-    np.testing.assert_allclose(dash.scene.waypoints.points[:, :2], waypoints, atol=1e-5)
+    np.testing.assert_allclose(dash.scene.waypoints.points[:, :2] + dash.scene.origin, waypoints, atol=1e-5)
     text = export(page)
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     fresh = Dashboard(server, parse_yaml(text), base_dir=tmp_path / "elsewhere")

@@ -295,12 +295,13 @@ def _apply(dash, config) -> None:
     wait_until(lambda: dash.published > published and dash.worker.idle(), timeout=300, message="the solve")
 
 
-def _lines_only(page, dash, name: str) -> np.ndarray:
-    """A screenshot with the robots hidden (their discs share the lines' colours)."""
+def _lines_only(page, dash, name: str, framed: bool = False) -> np.ndarray:
+    """A screenshot with the robots hidden (their discs share the lines' colours); with `framed`, once
+    the camera has framed the path (`framed_screenshot`)."""
     for robot in dash.scene.robots.values():
         robot.visible = False
     try:
-        return screenshot(page, name)
+        return (framed_screenshot if framed else screenshot)(page, name)
     finally:
         for key in dash.solution.controllers():
             dash.scene.robots[key].visible = True
@@ -332,7 +333,7 @@ def test_a_km_size_track_is_framed_and_every_line_shows(views_page, tmp_path, so
     try:
         assert dash.solution.scenario.edges is not None
         dash.time.value = 0.0
-        image = _lines_only(page, dash, f"views_{source}")
+        image = _lines_only(page, dash, f"views_{source}", framed=True)
         _assert_every_colour(image, dash, 1500, source)
         _assert_framed(image)
         page.get_by_role("tab", name="Results", exact=True).click()  # the Playback folder's tab
@@ -349,7 +350,7 @@ def test_a_dense_figure_eight_shows_every_line(views_page):
     _apply(dash, dash.config.replace({"path.shape": "figure_eight", "path.waypoints": 5000}))
     try:
         dash.time.value = 0.0
-        image = _lines_only(page, dash, "views_figure_eight_5000")
+        image = _lines_only(page, dash, "views_figure_eight_5000", framed=True)
         _assert_every_colour(image, dash, 1500, "figure eight, 5000 waypoints")
         _assert_framed(image)
     finally:
@@ -369,7 +370,7 @@ def test_zoomed_in_on_a_km_size_track_the_lines_stay_between_its_edges(views_pag
         framed = dash.scene._distance
         left_end = dash.solution.scenario.problem.r[:, 0].min()  # the track runs along y there (up the screen)
         client = next(iter(dash.server.get_clients().values()))
-        look_at = np.array([left_end, 0.0, 0.0])
+        look_at = np.array([*dash.scene.to_scene([left_end, 0.0]), 0.0])
         with client.atomic():
             client.camera.position = look_at + 120.0 * np.array([0.0, -np.cos(np.deg2rad(58)), np.sin(np.deg2rad(58))])
             client.camera.look_at = look_at
@@ -390,6 +391,36 @@ def test_zoomed_in_on_a_km_size_track_the_lines_stay_between_its_edges(views_pag
         ]
         print(f"zoomed in: {len(rows)} rows with lines, {len(between)} of them between the track edges")
         assert len(rows) > 300 and len(between) > 0.8 * len(rows)
+    finally:
+        _apply(dash, before)
+
+
+def test_a_track_in_utm_coordinates_looks_as_it_does_at_the_origin(views_page, tmp_path):
+    """Trial: a track given in UTM coordinates (northing 5.3e6 m) was drawn in the browser's float32,
+    whose steps there are 0.5 m: the bell's lines were a staircase and the robots jumped. The scene is
+    now drawn about the path's centre: the same track at the origin and at (691000, 5334000) m gives
+    the same picture, while the solve and the numbers shown stay in the file's coordinates."""
+    from app.session import with_uploaded_path
+
+    dash, page, _ = views_page
+    before = dash.config
+    bell = dash.solution.scenario.waypoints
+    images, solutions = [], []
+    try:
+        for name, offset in (("views_bell_at_origin", (0.0, 0.0)), ("views_bell_at_utm", (691000.0, 5334000.0))):
+            file = tmp_path / f"{name}.csv"
+            file.write_text("x,y\n" + "\n".join(f"{x:.6f},{y:.6f}" for x, y in bell + offset))
+            _apply(dash, with_uploaded_path(dash.config, file.name, file.read_bytes()))
+            dash.time.value = 0.0
+            wait_until(lambda: dash.worker.idle() and not dash.solution.preview, message="the config's solve")
+            images.append(_lines_only(page, dash, name).astype(int))
+            solutions.append(dash.solution)
+        far = solutions[1].ilqr.states[:, :2]
+        np.testing.assert_allclose(far, solutions[0].ilqr.states[:, :2] + (691000.0, 5334000.0), atol=1e-6)
+        assert np.abs(dash.scene.rollouts["ilqr"].points[..., :2]).max() < 20.0, "drawn about the path's centre"
+        changed = (np.abs(images[0] - images[1]).max(axis=-1) > 60)[:, VIEW]
+        print(f"pixels that differ between the two views: {changed.sum()} of {changed.size}")
+        assert changed.sum() < 0.002 * changed.size
     finally:
         _apply(dash, before)
 

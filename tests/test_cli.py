@@ -252,3 +252,30 @@ def test_a_file_driven_as_given_at_a_race_cars_speed_is_said(tmp_path):
     assert "set path.speed (m/s) for your robot, or path.scale" in caution
     assert main(["solve", "--quiet", *as_file, "--set", "path.speed=1.0", "--json", str(out)]) == 0
     assert json.loads(out.read_text())["cautions"] == []
+
+
+def test_a_track_in_utm_coordinates_solves_as_it_does_at_the_origin(tmp_path):
+    """A track given in UTM coordinates (easting 691 km, northing 5334 km) is accepted and solved as the same
+    track at the origin: every state of the closed loops is the origin's plus the offset (to 1e-6 m), the
+    controls and J are the same (to the solve's tolerance)."""
+    from app.cli import main
+
+    offset = np.array([691000.0, 5334000.0])
+    bell = np.column_stack([np.linspace(0.0, 6.0, 60), 1.5 * np.exp(-((np.linspace(0.0, 6.0, 60) - 3.0) ** 2))])
+    docs = []
+    for name, points in (("origin", bell), ("utm", bell + offset)):
+        track = tmp_path / f"{name}.csv"
+        track.write_text("x,y\n" + "\n".join(f"{x:.6f},{y:.6f}" for x, y in points))
+        out = tmp_path / f"{name}.json"
+        assert main(["solve", "--set", "path.shape=file", "--set", f"path.file={track}", "--json", str(out)]) == 0
+        docs.append(json.loads(out.read_text()))
+    near, far = docs
+    for key in ("lqr", "ilqr"):
+        X0, X1 = (np.array(d["controllers"][key]["states"]) for d in docs)
+        np.testing.assert_allclose(X1[:, :2], X0[:, :2] + offset, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(X1[:, 2:], X0[:, 2:], rtol=0, atol=1e-6)
+        U0, U1 = (np.array(d["controllers"][key]["controls"]) for d in docs)
+        np.testing.assert_allclose(U1, U0, rtol=0, atol=1e-6)
+        there, here = far["controllers"][key], near["controllers"][key]
+        assert there["cost"] == pytest.approx(here["cost"], rel=1e-7)
+        assert there["metrics"] == pytest.approx(here["metrics"], rel=1e-6, abs=1e-8)

@@ -16,10 +16,11 @@ from conftest import failing_after, wait_until
 def scene_matches(dash):
     s = dash.solution
     for name, result in (("lqr", s.lqr), ("ilqr", s.ilqr)):
-        expected = polyline_segments(result.states[:, :2], 0.0)
+        expected = polyline_segments(dash.scene.to_scene(result.states), 0.0)
         shown = dash.scene.rollouts[name].points
         np.testing.assert_allclose(shown[..., :2], expected[..., :2], atol=1e-5)
-    np.testing.assert_allclose(dash.scene.waypoints.points[:, :2], s.scenario.problem.r[:, :2], atol=1e-5)
+    shown_waypoints = dash.scene.waypoints.points[:, :2] + dash.scene.origin
+    np.testing.assert_allclose(shown_waypoints, s.scenario.problem.r[:, :2], atol=1e-5)
 
 
 def test_initial_solve_is_on_screen(dashboard):
@@ -269,7 +270,7 @@ def test_playback_moves_the_robots_along_the_rollouts(dashboard):
     k = 50
     for name in ("lqr", "ilqr"):
         np.testing.assert_allclose(
-            d.scene.robots[name].position[:2], getattr(d.solution, name).states[k, :2], atol=1e-6
+            d.scene.robots[name].position[:2] + d.scene.origin, getattr(d.solution, name).states[k, :2], atol=1e-6
         )
     elapsed = d.plots.data("position_error")[-1]  # 1 up to the playback knot, then 0
     assert np.flatnonzero(elapsed).tolist() == list(range(k + 1))
@@ -326,7 +327,9 @@ def test_mpc_option_adds_its_rollout_to_the_scene_and_table(dashboard):
     assert d.wait_idle(60)
     assert d.solution.mpc is not None and d.solution.mpc.stats.mpc.horizon == 10
     assert d.scene.rollouts["mpc"].visible and "| MPC |" in d.results.content
-    np.testing.assert_allclose(d.scene.rollouts["mpc"].points[:, 0, :2], d.solution.mpc.states[:-1, :2], atol=1e-5)
+    np.testing.assert_allclose(
+        d.scene.rollouts["mpc"].points[:, 0, :2] + d.scene.origin, d.solution.mpc.states[:-1, :2], atol=1e-5
+    )
     d.controls["mpc.enabled"].main.value = False
     assert d.wait_idle(60)
     assert not d.scene.rollouts["mpc"].visible

@@ -231,6 +231,6 @@ def test_waypoints_near_the_float_range_are_refused_before_anything_runs(dashboa
     huge.write_text("\n".join(f"{1e200 * k},{1e200 * k * k}" for k in range(6)))
     d._apply_config(Config({"path.shape": "file", "path.file": str(huge)}), "loaded huge.yaml")
     assert d.wait_idle(60)
-    assert "path.file" in d.status.content and "line 2: a coordinate is beyond ±1e+06" in d.status.content
+    assert "path.file" in d.status.content and "line 2: a coordinate is beyond ±1e+07 m" in d.status.content
     assert d.config == config and d.solution is solution
     np.testing.assert_array_equal(d.scene.rollouts["ilqr"].points, points)

@@ -17,8 +17,9 @@ def test_reference_files_waypoints_give_their_reference_arrays(name):
     data = json.loads((DATA / f"{name}.json").read_text())
     kin = paths.kinematics(np.array(data["waypoints"]), data["dt"])
     r, ur = get_model(data["model"]["name"]).lift_reference(kin.positions, kin.headings, kin.speeds, kin.turn_rates)
-    np.testing.assert_allclose(r, data["reference"]["states"], rtol=0, atol=1e-15)
-    np.testing.assert_allclose(ur, data["reference"]["controls"], rtol=0, atol=1e-15)
+    # to a few ulps of the values (up to ~10): numpy's sin, cos and arctan2 differ by an ulp between releases
+    np.testing.assert_allclose(r, data["reference"]["states"], rtol=0, atol=1e-14)
+    np.testing.assert_allclose(ur, data["reference"]["controls"], rtol=0, atol=1e-14)
     # the paper's bell, sampled evenly in its abscissa, is the file's waypoints
     bell = paths.waypoints("bell", data["N"], spacing="parameter")
     np.testing.assert_allclose(bell, data["waypoints"], rtol=0, atol=1e-13)
