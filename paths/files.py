@@ -112,9 +112,14 @@ class Track:
 INLINE_COLUMNS = {2: (), 3: ("v",), 4: (RIGHT_WIDTH, LEFT_WIDTH), 5: ("v", RIGHT_WIDTH, LEFT_WIDTH)}
 
 
+DECIMAL_COMMA_SEPARATORS = (";", "\t")  # columns split by these may write 1,5 for 1.5 (a spreadsheet's export)
+DECIMAL_COMMA_HINT = " (decimal commas? with 1,5 for 1.5 the columns must be separated by ';' or tabs)"
+
+
 def _delimiter(line: str) -> str | None:
-    """The column separator of a data line: `;`, `,`, tab, or None for whitespace."""
-    for sep in (";", ",", "\t"):
+    """The column separator of a data line: `;`, tab, `,` (in this order: `0,5;1,5` is two decimal-comma
+    numbers), or None for whitespace."""
+    for sep in (";", "\t", ","):
         if sep in line:
             return sep
     return None
@@ -124,9 +129,11 @@ def _cells(line: str, sep: str | None) -> list[str]:
     return [c.strip() for c in (line.split(sep) if sep else line.split())]
 
 
-def _number(cell: str) -> float | None:
+def _number(cell: str, sep: str | None = None) -> float | None:
+    """`cell` as a number, None if it is not one; in columns split by a `DECIMAL_COMMA_SEPARATORS`
+    `sep`, a decimal comma reads as a point."""
     try:
-        return float(cell)
+        return float(cell.replace(",", ".") if sep in DECIMAL_COMMA_SEPARATORS else cell)
     except ValueError:
         return None
 
@@ -150,7 +157,7 @@ def _parse_delimited(text: str, source: str) -> Track:
         if line.startswith("#"):
             header = (number, line.lstrip("#").strip())
             continue
-        if _number(_cells(line, _delimiter(line))[0]) is None:
+        if _number(_cells(line, _delimiter(line))[0], _delimiter(line)) is None:
             if header is not None and not lines[header[0] - 1].lstrip().startswith("#"):
                 raise PathError(f"{source}, line {number}: expected numbers (only one header line is allowed)")
             header = (number, line)
@@ -167,8 +174,10 @@ def _parse_delimited(text: str, source: str) -> Track:
         if len(header_cells) == width:
             names = _column_names(header_cells)
         elif not lines[header[0] - 1].lstrip().startswith("#"):
+            hint = DECIMAL_COMMA_HINT if sep == "," and width == 2 * len(header_cells) else ""
             raise PathError(
-                f"{source}, line {header[0]}: the header names {len(header_cells)} columns but line {first} has {width}"
+                f"{source}, line {header[0]}: the header names {len(header_cells)} columns but line {first} has "
+                f"{width}{hint}"
             )
     if width < 2:
         raise PathError(f"{source}, line {first}: expected at least 2 values (x, y), got {width}")
@@ -186,9 +195,10 @@ def _parse_delimited(text: str, source: str) -> Track:
             raise PathError(f"{source}, line {number}: expected {width} values like line {first}, got {len(cells)}")
         row = []
         for j, cell in enumerate(cells):
-            value = _number(cell)
+            value = _number(cell, sep)
             if value is None:
-                raise PathError(f"{source}, line {number}: expected a number in column {j + 1}")
+                hint = DECIMAL_COMMA_HINT if sep == "," and re.fullmatch(r"[-+]?\d+\s+[-+]?\d+", cell) else ""
+                raise PathError(f"{source}, line {number}: expected a number in column {j + 1}{hint}")
             row.append(value)
         rows.append(row)
         row_lines.append(number)

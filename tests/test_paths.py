@@ -100,6 +100,16 @@ def test_yaml_waypoint_file(tmp_path):
     np.testing.assert_array_equal(paths.load_waypoints(file), [[0, 0], [1, 0.5], [2, 0]])
 
 
+@pytest.mark.parametrize("sep", [";", "\t"])
+def test_a_spreadsheet_export_with_decimal_commas_reads_as_its_numbers(tmp_path, sep):
+    """A spreadsheet in a German or French locale writes `1,5` for 1.5 and separates its columns by `;` (or tabs)."""
+    points = [[0.0, 0.0], [1.5, 0.5], [3.25, 1.5], [4.5, -1.0]]
+    file = tmp_path / "track.csv"
+    rows = [f"{x};{y}".replace(".", ",").replace(";", sep) for x, y in points]
+    file.write_text(f"x_m{sep}y_m\n" + "\n".join(rows) + "\n")
+    np.testing.assert_array_equal(paths.load_waypoints(file), points)
+
+
 @pytest.mark.parametrize(
     "text, suffix, message",
     [
@@ -113,6 +123,8 @@ def test_yaml_waypoint_file(tmp_path):
         ("x;y\nz;w\n0;0\n", ".csv", "line 2: expected numbers"),
         ("x,y,z\n0,0\n1,1\n", ".csv", "line 1: the header names 3 columns but line 2 has 2"),
         ("# only comments\n", ".csv", "no data lines"),
+        ("x,y\n0,0,0,0\n1,5,0,5\n3,0,1,5\n", ".csv", "header names 2 columns but line 2 has 4 .decimal commas\\?"),
+        ("0,0 0,0\n1,5 0,5\n3,0 1,5\n", ".txt", "line 1: expected a number in column 2 .decimal commas\\? .* or tabs"),
         ("5\n6\n7\n", ".csv", "line 1: expected at least 2 values"),
         ("{a: 1}", ".yaml", "expected a YAML list of \\[x, y\\] rows"),
         ("- [0, 0]\n- [1, true]\n- [2, 2]\n", ".yaml", "point 2: every coordinate must be a number"),
