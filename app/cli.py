@@ -80,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_pool_arguments(compare, "runs")
     compare.add_argument("--json", metavar="OUT", help="write the per-run metrics and the summary as JSON")
     compare.add_argument("--quiet", action="store_true", help="no progress bar")
-    from .tune import DEFAULT_RUNS  # one default for the CLI and the Auto-tune tab
+    from .tune import DEFAULT_RUNS, DEFAULT_TRIALS  # one default for the CLI and the Auto-tune tab
 
     tune = sub.add_parser("tune", help="search the weights for the closed loop on the plant (extra: tune)")
     tune.add_argument("config", nargs="?", help="YAML config to start from (its weights are the warm start)")
@@ -106,7 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=DEFAULT_RUNS,
         help=f"K closed loops per trial, seeds plant.seed .. +K-1 (default {DEFAULT_RUNS})",
     )
-    tune.add_argument("--trials", type=int, default=40, help="trials (default 40)")
+    tune.add_argument("--trials", type=int, default=DEFAULT_TRIALS, help=f"trials (default {DEFAULT_TRIALS})")
     tune.add_argument(
         "--sampler", default=None, help="coordinate, cmaes, tpe, gp or random (default coordinate; two objectives: tpe)"
     )

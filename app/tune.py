@@ -60,6 +60,9 @@ SAMPLER_NEEDS = {
 # K closed loops per trial, in the CLI and the Auto-tune tab: the K = 10 of the measured table (README
 # "Tuning"); fewer seeds fit the weights to those seeds' noise, and the held-out K check is as small
 DEFAULT_RUNS = 10
+# trials per tuning, in the CLI and the tab: two model steps of the default search on the 9 weights of the default
+# config (an iteration is 2 x 9 + 2 = 20 trials, README "Tuning"); the tab defaulted to 24, a step and 4 polls
+DEFAULT_TRIALS = 40
 PENALTY = 1e3
 LOG_FLOOR = 1e-4  # lower bound of a log-scale search where the table allows 0
 # CMA-ES, measured best of the variants tried here (benchmarks/tune_quality.py, README "Tuning"): separable
@@ -107,7 +110,7 @@ class TuneSpec:
     controller: str = "ilqr"
     constraints: tuple[Constraint, ...] = ()
     runs: int = DEFAULT_RUNS
-    trials: int = 40
+    trials: int = DEFAULT_TRIALS
     sampler: str = default_sampler(1)
     seed: int = 0
     batch: int = 4

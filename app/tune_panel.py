@@ -39,6 +39,7 @@ from .params import Param
 from .results import metric
 from .tune import (
     DEFAULT_RUNS,
+    DEFAULT_TRIALS,
     STATS,
     Constraint,
     Trial,
@@ -59,7 +60,7 @@ NONE = "(none)"
 PICK_RADIUS_PX = 12
 # the budget's ranges (the boxes refuse a value outside them, like a setting's)
 RUNS = Param("seeds K", "int", DEFAULT_RUNS, "Auto-tune", "closed loops per trial; K more seeds are held out", 2, 50, 1)
-TRIALS = Param("trials", "int", 24, "Auto-tune", "weights tried", 4, 400, 1)
+TRIALS = Param("trials", "int", DEFAULT_TRIALS, "Auto-tune", "weights tried", 4, 400, 1)
 CHART_PADDING = (14, 24, 0, 0)  # [top, right, bottom, left] px: room for the top tick label (viser's default top is 0)
 
 PICK_JS = """

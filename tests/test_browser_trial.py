@@ -9,7 +9,7 @@ import pytest
 import yaml
 
 from app.config import parse_yaml
-from app.tune import DEFAULT_RUNS
+from app.tune import DEFAULT_RUNS, DEFAULT_TRIALS
 
 from conftest import wait_until
 from test_browser import ARTIFACTS, browser_page, enter, export, number_box, type_into  # noqa: F401  (the fixture)
@@ -19,7 +19,7 @@ from test_browser import ARTIFACTS, browser_page, enter, export, number_box, typ
     "field, tab, text, how, allowed, good, new",
     [
         ("runs", "Auto-tune", "1", "type", "[2, 50]", DEFAULT_RUNS, 3),
-        ("trials", "Auto-tune", "0", "fill", "[4, 400]", 24, 40),
+        ("trials", "Auto-tune", "0", "fill", "[4, 400]", DEFAULT_TRIALS, 24),
         ("speed", None, "100", "type", "[0.1, 5]", 1.0, 2.5),
     ],
 )

@@ -70,15 +70,16 @@ def test_mpc_without_mpc_enabled_is_refused_at_once(noisy_dashboard):
     assert f"`controller`: mpc: {MPC_DISABLED}" in status and "plant" not in status
 
 
-def test_the_tab_and_the_cli_share_one_default_k_and_their_samplers_need_only_optuna(noisy_dashboard):
-    """Trial: the tab defaulted to K = 6 seeds, the CLI to --runs 10."""
+def test_the_tab_and_the_cli_share_one_default_k_and_trials_and_their_samplers_need_only_optuna(noisy_dashboard):
+    """Trial: the tab defaulted to K = 6 seeds, the CLI to --runs 10; and to 24 trials, the CLI to 40."""
     from app.cli import build_parser
-    from app.tune import DEFAULT_RUNS, TuneSpec, sampler_missing
+    from app.tune import DEFAULT_RUNS, DEFAULT_TRIALS, TuneSpec, sampler_missing
 
     tune = noisy_dashboard.tune
     cli = build_parser().parse_args(["tune", "--out", "x.yaml"])
     assert int(tune.runs.value) == cli.runs == TuneSpec().runs == DEFAULT_RUNS
     assert tune.spec().runs == DEFAULT_RUNS
+    assert int(tune.trials.value) == cli.trials == TuneSpec().trials == tune.spec().trials == DEFAULT_TRIALS == 40
     # the searches the tab runs (one objective, a front) need no package beyond optuna, which the tab checks
     assert tune.spec().sampler == "coordinate" and sampler_missing("coordinate") is None
     tune.objective2.value = "control_effort"
