@@ -77,9 +77,28 @@ def test_both_backends_give_the_same_control_limited_solve(name, ddp):
     options = ILQROptions(
         tolerance=0.0, gradient_tolerance=1e-7, max_iterations=500, init="nominal", ddp=ddp, control_limits=limits
     )
-    _, b = solve_on_both_backends(problem, options)
+    iterates, results = {}, {}
+    for backend in ("numpy", "numba"):
+        iterates[backend] = []
+        record = lambda info, out=iterates[backend]: out.append((info.cost, info.step_size, info.U.copy()))  # noqa: E731
+        results[backend] = ilqr(problem, options=replace(options, backend=backend), callback=record)
+        assert results[backend].stats.ilqr.backend == backend and results[backend].status.converged
+    # the same iterates while the cost can tell steps apart; Gauss-Newton's last steps on the box change J by
+    # 1e-14 (1e-15 of it), which the line search accepts or not by the round-off of the cost (the machine's):
+    # there the plans agree to the solve's tolerance (the gradient's 1e-7 over R's 0.1)
+    a, b = iterates["numpy"], iterates["numba"]
+    J_before, measurable, compared = results["numpy"].cost_history[0], 1e3 * np.finfo(float).eps * a[-1][0], 0
+    for (J, step_size, U_a), (_, _, U_b) in zip(a, b, strict=False):  # the counts may differ at round-off
+        if step_size > 0.0 and J_before - J <= measurable:
+            break
+        np.testing.assert_allclose(U_b, U_a, rtol=0, atol=1e-10)
+        J_before, compared = J, compared + 1
+    print(f"iterates compared to 1e-10: {compared} of {len(a)}")
+    assert compared >= len(a) // 2
+    result = results["numba"]
+    np.testing.assert_allclose(result.plan_controls, results["numpy"].plan_controls, rtol=0, atol=1e-6)
     for i in range(2):  # on the box, and at its edges somewhere
-        assert np.abs(b.plan_controls[:, i]).max() == pytest.approx(limits[i], rel=1e-12)
+        assert np.abs(result.plan_controls[:, i]).max() == pytest.approx(limits[i], rel=1e-12)
 
 
 def test_auto_uses_numba_for_control_limits_on_long_horizons():

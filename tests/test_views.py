@@ -197,7 +197,8 @@ def test_long_paths_are_decimated_in_the_scene_and_plots(server):
     for handle in (*scene.rollouts.values(), scene.reference, scene.baseline):
         if handle.visible:
             assert len(handle.points) < MAX_DRAWN
-    np.testing.assert_allclose(scene.rollouts["ilqr"].points[-1, 1, :2], long.ilqr.states[-1, :2], atol=1e-4)
+    last = scene.to_scene(long.ilqr.states[-1])
+    np.testing.assert_allclose(scene.rollouts["ilqr"].points[-1, 1, :2], last, atol=1e-4)
     with server.gui.add_folder("plots"):
         plots = Plots(server.gui)
     plots.show(long, None, N // 2)
@@ -239,11 +240,11 @@ def test_scene_draws_baseline_edges_robots_and_frames_the_path(server, default, 
     left, right = r + [0.0, 1.0], r - [0.0, 1.0]
     scene.show(noisy_mpc, default, [], edges=(left, right))
     assert all(e.visible for e in scene.edges) and scene.baseline.visible
-    np.testing.assert_allclose(scene.edges[0].points[0, 0, :2], left[0], atol=1e-5)
+    np.testing.assert_allclose(scene.edges[0].points[0, 0, :2], scene.to_scene(left[0]), atol=1e-5)
     assert all(scene.rollouts[k].visible and scene.robots[k].visible for k in noisy_mpc.controllers())
     k = scene.set_time(0.5 * (noisy_mpc.scenario.problem.N - 1) * noisy_mpc.scenario.problem.dt)
     for key, result in noisy_mpc.controllers().items():
-        np.testing.assert_allclose(scene.robots[key].position[:2], result.states[k, :2], atol=1e-6)
+        np.testing.assert_allclose(scene.robots[key].position[:2], scene.to_scene(result.states[k]), atol=1e-6)
     scene.show(default, None, [default.ilqr.states])
     assert not scene.baseline.visible and not any(e.visible for e in scene.edges)
     assert not scene.rollouts["mpc"].visible and not scene.robots["mpc"].visible
