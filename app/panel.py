@@ -209,9 +209,10 @@ class Control:
         self._on_value(self.param.key, float(f"{10 ** self.log_slider.value:.4g}"), "live")
 
     def commit(self, text: str, how: str = "enter") -> None:
-        """Apply typed `text`; `how` is "enter", "blur" (leaving the box with new text) or "leave"
-        (leaving it after Enter committed the text: nothing is applied again)."""
-        self._on_value(self.param.key, parse_text(self.param, text), how)
+        """Apply typed `text`; `how` is "enter", "blur" (leaving the box with new text), "leave"
+        (leaving it after Enter committed the text: nothing is applied again) or "escape" (the edit
+        abandoned: the box shows the value in effect again)."""
+        self._on_value(self.param.key, None if how == "escape" else parse_text(self.param, text), how)
 
     # ---- to the browser ------------------------------------------------------------------------
 
@@ -304,6 +305,10 @@ class CheckedSlider:
             if self.message.visible and self.revert is not None:
                 self.revert(format_value(self.param, self._good))
             return
+        if how == "escape":
+            if self.revert is not None:
+                self.revert(format_value(self.param, self._good), True)
+            return
         self._take(parse_text(self.param, text), how)
 
     def _take(self, raw: Any, how: str) -> None:
@@ -373,12 +378,16 @@ COMMIT_JS = r"""
   function setText(input, text) {
     Object.getOwnPropertyDescriptor(HTMLInputElement.prototype, 'value').set.call(input, text);
   }
-  st.revert = function (id, text) {
+  // the server shows `text` in a box, where it has not the focus (`focused`: there too, the box's text
+  // before the edit from now on: the answer to Escape)
+  st.revert = function (id, text, focused) {
     var l = document.querySelector('label[for="' + id + '"]');
     for (var e = l; e; e = e.parentElement) {
       var input = e.querySelector('input:not([type=checkbox]):not([type=hidden])');
       if (input) {
-        if (document.activeElement !== input) setText(input, text);
+        var here = document.activeElement === input;
+        if (focused || !here) setText(input, text);
+        if (focused && here) st.orig.set(input, text);
         return;
       }
     }
@@ -394,7 +403,7 @@ COMMIT_JS = r"""
     var b = box(ev);
     if (!b) return;
     if (ev.key === 'Enter') { send(b, 'enter'); st.sent.set(b.input, b.input.value); }
-    else if (ev.key === 'Escape' && st.orig.has(b.input)) { setText(b.input, st.orig.get(b.input)); }
+    else if (ev.key === 'Escape') { send(b, 'escape'); }  // the server puts back the value in effect
     else if (ev.key === 'ArrowUp' || ev.key === 'ArrowDown') { ev.stopImmediatePropagation(); }
   }, true);
   window.addEventListener('focusout', function (ev) {
@@ -497,7 +506,7 @@ class Panel:
         """Commit the boxes of `sliders` (built anywhere on this GUI) through the page script too."""
         for slider in sliders:
             self._by_uuid[slider.uuid] = slider
-            slider.revert = lambda text, uuid=slider.uuid: self._revert_box(uuid, text)
+            slider.revert = lambda text, focused=False, uuid=slider.uuid: self._revert_box(uuid, text, focused)
         self.script.content = self._script()
 
     def crowded(self) -> list[Control]:
@@ -543,17 +552,18 @@ class Panel:
         except (ValueError, KeyError, TypeError):
             return
         how = message.get("how")
-        control.commit(text, how if how in ("blur", "leave") else "enter")
+        control.commit(text, how if how in ("blur", "leave", "escape") else "enter")
 
     def close(self) -> None:
         self._commits.shutdown(wait=True)
 
-    def revert(self, key: str, text: str) -> None:
-        """Show `text` in the box of `key` in every page where it does not have the focus."""
-        self._revert_box(self.controls[key].uuid, text)
+    def revert(self, key: str, text: str, focused: bool = False) -> None:
+        """Show `text` in the box of `key` in every page where it does not have the focus (`focused`:
+        there too: the answer to Escape)."""
+        self._revert_box(self.controls[key].uuid, text, focused)
 
-    def _revert_box(self, uuid: str, text: str) -> None:
+    def _revert_box(self, uuid: str, text: str, focused: bool = False) -> None:
         self._revert_n += 1
         uuid = json.dumps(uuid)
-        call = f"window.__ttCommit && window.__ttCommit.revert({uuid}, {json.dumps(text)})"
+        call = f"window.__ttCommit && window.__ttCommit.revert({uuid}, {json.dumps(text)}, {json.dumps(focused)})"
         self.reverts.content = script_html(call).replace("<img ", f'<img data-n="{self._revert_n}" ', 1)

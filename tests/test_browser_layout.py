@@ -112,8 +112,8 @@ def test_no_tooltip_covers_the_box_being_edited(page_ready):
         assert not covering, ("a tooltip over the box being edited", covering, edited_box)
         page.wait_for_timeout(100)
     _shot(page, "tooltip_typing", 0, 40, 700, 260)
-    page.keyboard.press("Escape")  # back to the text before the edit
-    assert box.input_value() == format(dash.config["cost.Q.x"], "g")
+    page.keyboard.press("Escape")  # back to the value in effect
+    wait_until(lambda: box.input_value() == format(dash.config["cost.Q.x"], "g"), message="the value in effect")
     page.mouse.move(700, 450)
     box.evaluate("e => e.blur()")  # leave the box with its old text: nothing to commit
     assert dash.wait_idle(60) and dash.config["cost.Q.x"] == PARAMS["cost.Q.x"].default

@@ -187,3 +187,42 @@ def test_the_trials_chart_shows_from_the_first_trial_and_export_keeps_the_proven
     assert "provenance" not in yaml.safe_load(export(page)), "an edited weight is no longer the tuned one"
     dash._apply_config(parse_yaml("{}"), "reset")
     assert dash.wait_idle(60)
+
+
+def test_escape_puts_back_the_value_in_effect_not_the_text_before_an_earlier_enter(browser_page):  # noqa: F811
+    """Trial: `30` Enter (applied), `abc` Enter (refused), Escape: the box showed 10, the value before the 30,
+    while 30 was in effect (the slider, the table, the export); `45` then Escape showed 10 too."""
+    dash, page = browser_page
+    control = dash.controls["cost.Q.x"]
+    before = dash.config["cost.Q.x"]
+    try:
+        box = type_into(page, control, "30")
+        wait_until(lambda: dash.config["cost.Q.x"] == 30.0 and dash.wait_idle(60), message="Q.x = 30")
+        enter(page, box, "abc")
+        wait_until(lambda: control.message.visible, message="the refusal of abc")
+        page.keyboard.press("Escape")
+        wait_until(lambda: box.input_value() == "30", message="the box at the value in effect after Escape")
+        box.click()
+        page.keyboard.press("Control+A")
+        page.keyboard.type("45", delay=90)
+        page.keyboard.press("Escape")  # no Enter: nothing applied
+        wait_until(lambda: box.input_value() == "30", message="the box at 30 after 45 and Escape")
+        page.mouse.click(700, 850)  # leave the box: nothing to commit
+        page.wait_for_timeout(500)
+        assert dash.wait_idle(60) and dash.config["cost.Q.x"] == 30.0 and box.input_value() == "30"
+        # a box outside the config (the Auto-tune tab's trials) does the same
+        trials = dash.tune.trials
+        page.get_by_role("tab", name="Auto-tune", exact=True).click()
+        trials_box = number_box(page, trials)
+        enter(page, trials_box, "8")
+        wait_until(lambda: trials.value == 8, message="trials = 8")
+        trials_box.click()
+        page.keyboard.press("Control+A")
+        page.keyboard.type("12", delay=90)
+        page.keyboard.press("Escape")
+        wait_until(lambda: trials_box.input_value() == "8", message="the trials box at 8 after Escape")
+        assert trials.value == 8
+    finally:
+        dash.tune.trials.value = DEFAULT_TRIALS
+        dash.controls["cost.Q.x"].main.value = format(before, "g")
+        dash.wait_idle(60)
