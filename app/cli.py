@@ -9,6 +9,7 @@ import argparse
 import json
 import os
 import sys
+import tempfile
 from pathlib import Path
 
 import yaml
@@ -140,13 +141,38 @@ def _list_params() -> str:
     )
 
 
-def _json_target(path: str) -> None:
-    """Refuse a `--json` path whose folder does not exist (before solving)."""
-    folder = Path(path).resolve().parent
-    if not folder.is_dir():
-        raise ConfigError([("--json", f"folder {folder} does not exist")])
-    if Path(path).is_dir():
-        raise ConfigError([("--json", f"{path} is a folder; expected a file name")])
+def output_problem(path: str) -> str | None:
+    """Why the file `path` cannot be written, or None: checked before any work, so that none is lost, by
+    creating (and removing) the temporary file `write_atomically` writes first (a name too long, a folder
+    that takes no file...)."""
+    target = Path(path)
+    try:
+        folder = target.resolve().parent
+        if not folder.is_dir():
+            return f"folder {folder} does not exist"
+        if target.is_dir():
+            return f"{path} is a folder; expected a file name"
+        fd, probe = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=folder)
+    except OSError as exc:  # a name too long, a folder that takes no file (/proc)...
+        return f"cannot write {path} ({exc.strerror or exc})"
+    os.close(fd)
+    os.unlink(probe)
+    return None
+
+
+def check_output(argument: str, path: str | None) -> None:
+    """Refuse `path` (given as `argument`) before any work when it cannot be written (`output_problem`)."""
+    problem = None if path is None else output_problem(path)
+    if problem:
+        raise ConfigError([(argument, problem)])
+
+
+def write_output(argument: str, path: str, text: str | bytes) -> None:
+    """`write_atomically(path, text)`; a failure is a `ConfigError` naming `argument` (exit 2, no traceback)."""
+    try:
+        write_atomically(path, text, backup=False)
+    except OSError as exc:
+        raise ConfigError([(argument, f"cannot write {path}: {exc.strerror or exc}")]) from None
 
 
 def cmd_solve(args: argparse.Namespace) -> int:
@@ -154,11 +180,10 @@ def cmd_solve(args: argparse.Namespace) -> int:
     from .session import build_scenario, solve
 
     config, base_dir = resolve_config(args.config, args.set)
-    if args.json:
-        _json_target(args.json)
+    check_output("--json", args.json)
     solution = solve(build_scenario(config, base_dir))
     if args.json:
-        write_atomically(args.json, json.dumps(solution_json(solution)), backup=False)
+        write_output("--json", args.json, json.dumps(solution_json(solution)))
     if not args.quiet:
         print(format_table(solution))
     if solution.lqr_error:
@@ -204,6 +229,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from .session import NOISE_FREE, build_scenario, closed_loop_laws, plant_spec, solve
 
     config, base_dir = resolve_config(args.config, args.set)
+    check_output("--json", args.json)
     runs = config["montecarlo.runs"] if args.runs is None else _count("montecarlo.runs", args.runs, "--runs")
     if args.scheduler is None:
         check_jobs(args.jobs)
@@ -262,7 +288,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
             "summary": summary,
             "values": {n: {k: v.tolist() for k, v in vals.items() if k != "xy"} for n, vals in values.items()},
         }
-        write_atomically(args.json, json.dumps(doc), backup=False)
+        write_output("--json", args.json, json.dumps(doc))
     return 0
 
 
@@ -324,11 +350,8 @@ def cmd_export(args: argparse.Namespace) -> int:
         errors.append(("--controller", f"{args.controller!r} is not one of {', '.join(CONTROLLERS)}"))
     if args.format not in FORMATS:
         errors.append(("--format", f"{args.format!r} is not one of {', '.join(FORMATS)}"))
-    folder = Path(args.out).resolve().parent
-    if not folder.is_dir():
-        errors.append(("--out", f"folder {folder} does not exist"))
-    elif Path(args.out).is_dir():
-        errors.append(("--out", f"{args.out} is a folder; expected a file name"))
+    if problem := output_problem(args.out):
+        errors.append(("--out", problem))
     if errors:
         raise ConfigError(errors)
     config, base_dir = resolve_config(args.config, args.set)
@@ -337,20 +360,11 @@ def cmd_export(args: argparse.Namespace) -> int:
         _, content = render_policy(solution, args.controller, args.format)
     except ConfigError as exc:  # name the CLI's argument
         raise ConfigError([(f"--{k}" if k == "controller" else k, message) for k, message in exc.errors]) from None
-    try:
-        write_atomically(args.out, content, backup=False)
-    except OSError as exc:
-        raise ConfigError([("--out", f"cannot write {args.out}: {exc.strerror or exc}")]) from None
+    write_output("--out", args.out, content)
     if args.controller == "mpc":
         print(f"tracktune: note: {MPC_NOTE}", file=sys.stderr)
     print(f"wrote the {args.controller} gain schedule ({args.format}) to {args.out}; {solution.scenario.describe()}")
     return 0
-
-
-def _check_writable(path: str, argument: str) -> None:
-    folder = Path(path).resolve().parent
-    if not folder.is_dir():
-        raise ConfigError([(argument, f"folder {str(folder)!r} does not exist")])
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
@@ -370,9 +384,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
     )
 
     config, base_dir = resolve_config(args.config, args.set)
-    _check_writable(args.out, "--out")
-    if args.json:
-        _check_writable(args.json, "--json")
+    check_output("--out", args.out)
+    check_output("--json", args.json)
     if args.scheduler is None:
         check_jobs(args.jobs)
     metrics = metric_names(config, base_dir)
@@ -413,10 +426,10 @@ def cmd_tune(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGINT, previous)
     if not args.quiet:
         print(file=sys.stderr)
-    write_atomically(args.out, tuned_yaml(result), backup=False)
+    print(_tune_summary(result, pool.where))  # first: the tuned values are on screen whatever the writes do
+    write_output("--out", args.out, tuned_yaml(result))
     if args.json:
-        write_atomically(args.json, json.dumps(result_json(result)), backup=False)
-    print(_tune_summary(result, pool.where))
+        write_output("--json", args.json, json.dumps(result_json(result)))
     return 0 if result.best else 1
 
 

@@ -279,3 +279,34 @@ def test_a_track_in_utm_coordinates_solves_as_it_does_at_the_origin(tmp_path):
         there, here = far["controllers"][key], near["controllers"][key]
         assert there["cost"] == pytest.approx(here["cost"], rel=1e-7)
         assert there["metrics"] == pytest.approx(here["metrics"], rel=1e-6, abs=1e-8)
+
+
+@pytest.mark.parametrize(
+    "command, option",
+    [("solve", "--json"), ("compare", "--json"), ("export", "--out"), ("tune", "--out"), ("tune", "--json")],
+)
+def test_an_output_that_cannot_be_written_is_refused_before_any_work(tmp_path, capsys, command, option):
+    """Trial: `tune --out FOLDER` ran every trial, then crashed (IsADirectoryError, exit 1, the tuning lost);
+    `compare --json FOLDER` and a 300-character or /proc file name crashed too."""
+    from pathlib import Path
+
+    from app.cli import main
+
+    noisy = ["--set", "plant.process_noise.x=0.01"]
+    base = {
+        "solve": ["solve", "--quiet"],
+        "compare": ["compare", *noisy, "--runs", "2", "--jobs", "1"],
+        "export": ["export", "--controller", "ilqr", "--format", "json"],
+        "tune": ["tune", *noisy, "--trials", "2", "--runs", "2", "--jobs", "1", "--quiet"],
+    }[command]
+    if command == "tune" and option == "--json":
+        base = [*base, "--out", str(tmp_path / "tuned.yaml")]
+    targets = [(tmp_path, "is a folder"), (tmp_path / ("a" * 300 + ".json"), "File name too long")]
+    if Path("/proc/version").exists():  # a folder that takes no new file, even from root
+        targets.append((Path("/proc/version"), "cannot write /proc/version"))
+    for target, says in targets:
+        assert main([*base, option, str(target)]) == 2
+        captured = capsys.readouterr()
+        assert f"tracktune: {option}: " in captured.err and says in captured.err, captured.err
+        assert "Traceback" not in captured.err and "trial" not in captured.out + captured.err  # before any trial
+    assert list(tmp_path.iterdir()) == []  # nothing written, no temporary file left
