@@ -141,11 +141,15 @@ class FileAccess:
         if not name.lower().endswith(SAVE_SUFFIXES):
             raise AccessError(f"{name!r} does not end in .yaml or .yml; allowed: {allowed}")
         target = self.save_dir / name
-        for path in (target, target.with_name(target.name + ".bak")):  # the backup is written too
-            if (path.is_symlink() or path.exists()) and not _inside(path, self.save_dir):
-                raise AccessError(f"{path.name!r} leads outside {self.save_dir}; allowed: {allowed}")
-            if path.exists() and not path.is_file():
-                raise AccessError(f"{path.name!r} is not a file; allowed: {allowed}")
+        try:
+            for path in (target, target.with_name(target.name + ".bak")):  # the backup is written too
+                if (path.is_symlink() or path.exists()) and not _inside(path, self.save_dir):
+                    raise AccessError(f"{path.name!r} leads outside {self.save_dir}; allowed: {allowed}")
+                if path.exists() and not path.is_file():
+                    raise AccessError(f"{path.name!r} is not a file; allowed: {allowed}")
+        except OSError as exc:  # a name too long for the file system
+            shown = name if len(name) <= 60 else f"{name[:40]}…{name[-12:]}"
+            raise AccessError(f"{shown!r} ({len(name)} characters): {exc.strerror or exc}") from None
         return target
 
     def data_file(self, name: str) -> Path:

@@ -546,7 +546,7 @@ class Dashboard:
             with self.state.lock:
                 backup = save_yaml(path, self.state.config, self.state.shown_results(), self.tuned_provenance())
         except OSError as exc:
-            self.state.note(f"⚠ Not applied. save to {path} failed: {exc.strerror or exc}; nothing was written")
+            self.state.note(f"⚠ Not saved: writing {path} failed ({exc.strerror or exc}); nothing was written")
         else:
             self.state.note(f"**Saved** {path}" + (f" (previous version kept as {backup.name})" if backup else ""))
         self._render_status()

@@ -96,6 +96,13 @@ def test_dashboard_save_writes_only_inside_the_save_folder_keeping_a_backup(serv
     assert "Saved" in dash.status.content and Config.from_nested(yaml.safe_load((save / "tuned.yaml").read_text()))
     dash._on_save()
     assert (save / "tuned.yaml.bak").is_file() and "previous version kept" in dash.status.content
+    # trial: a 300-character name raised in the server (File name too long) and the status kept "Saved ..."
+    before = sorted(save.iterdir())
+    for length in (300, 250):  # its own stat fails; its temporary file's and backup's names are too long
+        dash.save_path.value = "a" * (length - 5) + ".yaml"
+        dash._on_save()
+        assert "Not saved" in dash.status.content and "too long" in dash.status.content, dash.status.content
+    assert sorted(save.iterdir()) == before
 
 
 def test_an_uploaded_config_naming_a_server_file_outside_the_data_folder_is_refused(served):
