@@ -28,13 +28,17 @@ RIGHT_WIDTH, LEFT_WIDTH = "w_tr_right_m", "w_tr_left_m"  # distance to the right
 YAML_SUFFIXES = (".yaml", ".yml")
 
 
+ALIASES_REFUSED = "YAML aliases (*name) are refused"
+
+
 class NoAliasLoader(yaml.SafeLoader):
-    """safe_load without anchors and aliases (no 'billion laughs' expansion)."""
+    """safe_load without aliases (no 'billion laughs' expansion): an alias is a `ComposerError` whose
+    problem is `ALIASES_REFUSED`."""
 
     def compose_node(self, parent, index):
         if self.check_event(yaml.AliasEvent):
             event = self.peek_event()
-            raise yaml.composer.ComposerError(None, None, "YAML aliases are not allowed", event.start_mark)
+            raise yaml.composer.ComposerError(None, None, ALIASES_REFUSED, event.start_mark)
         return super().compose_node(parent, index)
 
 
@@ -220,7 +224,8 @@ def _parse_yaml(text: str, source: str) -> Track:
     except yaml.YAMLError as exc:
         position = yaml_position(exc)
         where = f", line {position[0]}" if position is not None else ""
-        raise PathError(f"{source}{where}: not valid YAML") from None
+        problem = ALIASES_REFUSED if getattr(exc, "problem", None) == ALIASES_REFUSED else "not valid YAML"
+        raise PathError(f"{source}{where}: {problem}") from None
     except RecursionError:
         raise PathError(f"{source}: nested too deeply") from None
     data = docs[0] if docs else None

@@ -76,7 +76,7 @@ path: {shape: circel}
         ("cost: 3", "cost: expected a section"),
         ("cost: {Q: [1, 2]}", "cost.Q: expected a section"),
         ("dt: [0.1]", "dt: expected a single value"),
-        ("a: &x [1]\nb: *x\n", "aliases are not allowed"),
+        ("a: &x [1]\nb: *x\n", "aliases .\\*name. are refused"),
         ("!!python/object/apply:os.system ['true']", "not valid YAML"),
         ("dt: [[[[", "not valid YAML"),
         ("version: 2", "version: 2 is not supported"),

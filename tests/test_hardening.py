@@ -61,7 +61,7 @@ EXPECTED = {  # what the user is told (a part of the message)
     "scalar at the top": "expected a mapping of sections, got int",
     "list at the top": "expected a mapping of sections, got list",
     "deeply nested": "nested too deeply",
-    "YAML aliases that expand hugely": "aliases are not allowed",
+    "YAML aliases that expand hugely": "aliases (*name) are refused",
     "huge file": "larger than 4000000 bytes",
     "python object tag": "not valid YAML",
     "every field with a wrong type": "is not one of",

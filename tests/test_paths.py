@@ -130,6 +130,7 @@ def test_a_spreadsheet_export_with_decimal_commas_reads_as_its_numbers(tmp_path,
         ("- [0, 0]\n- [1, true]\n- [2, 2]\n", ".yaml", "point 2: every coordinate must be a number"),
         ("- [0, 0]\n- [1, 1e7]\n- [2, 2]\n", ".yaml", "point 2: .* .'1e7' is text to YAML"),
         ("- [0, 0\n", ".yaml", "line 2: not valid YAML"),
+        ("- &p [0, 0]\n- [1, 1]\n- *p\n", ".yaml", "line 3: YAML aliases .\\*name. are refused"),
         ("poses:\n- pose: {position: {x: 0}}\n", ".yaml", "poses\\[0\\]: expected pose.position.x"),
     ],
 )
