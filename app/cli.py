@@ -10,7 +10,9 @@ import json
 import os
 import sys
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import yaml
 
@@ -384,25 +386,37 @@ def cmd_tune(args: argparse.Namespace) -> int:
     )
 
     config, base_dir = resolve_config(args.config, args.set)
-    check_output("--out", args.out)
-    check_output("--json", args.json)
+    errors: list[tuple[str, str]] = []  # every reason at once
+
+    def gathered(check: Callable[[], Any]) -> Any:
+        try:
+            return check()
+        except ConfigError as exc:
+            errors.extend(exc.errors)
+            return None
+
+    gathered(lambda: check_output("--out", args.out))
+    gathered(lambda: check_output("--json", args.json))
     if args.scheduler is None:
-        check_jobs(args.jobs)
+        gathered(lambda: check_jobs(args.jobs))
     metrics = metric_names(config, base_dir)
     objectives = tuple(args.objective) or ("rms_position_error",)
+    constraints = [gathered(lambda c=c: parse_constraint(c, metrics)) for c in args.constraint]
     spec = TuneSpec(
         free=tuple(args.free),
         objectives=objectives,
         stat=args.stat,
         controller=args.controller,
-        constraints=tuple(parse_constraint(c, metrics) for c in args.constraint),
+        constraints=tuple(c for c in constraints if c is not None),
         runs=args.runs,
         trials=args.trials,
         sampler=args.sampler or default_sampler(len(objectives)),
         seed=args.seed,
         batch=args.batch,
     )
-    check_tuning(config, spec, base_dir)  # before any trial: a refusal costs nothing and writes nothing
+    gathered(lambda: check_tuning(config, spec, base_dir))  # before any trial: a refusal costs nothing
+    if errors:
+        raise ConfigError(errors)
     cancel = threading.Event()
 
     def interrupted(signum, frame) -> None:  # first Ctrl-C: finish the running batch, keep the best

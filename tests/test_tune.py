@@ -374,3 +374,10 @@ def test_every_refusal_is_said_at_once(tmp_path, capsys):
     """A noise-free plant, MPC off and a bad budget: one exit 2 naming each."""
     err = refused(["--controller", "mpc", "--trials", "0"], tmp_path, capsys)
     assert "tracktune: plant:" in err and "tracktune: --controller:" in err and "tracktune: --trials:" in err
+
+
+def test_the_cli_s_own_refusals_are_said_with_the_others(tmp_path, capsys):
+    """Trial: a bad --constraint or --jobs 0 was said alone, hiding the other reasons."""
+    err = refused(["--jobs", "0", "--constraint", "effort<<3", "--objective", "nosuch"], tmp_path, capsys)
+    for named in ("--jobs", "--constraint", "--objective", "plant"):
+        assert f"tracktune: {named}: " in err, (named, err)
