@@ -328,7 +328,9 @@ class Dashboard:
             config, refused = self.state.config, dict(self.state.refused)
             shape, model = config["path.shape"], get_model(config["model"])
             self.panel.show_modified(config)
-            for key in keys:
+            # a box whose refusal is no longer the latest shows none (only the latest refusal is marked)
+            stale = [k for k, c in self.controls.items() if c.message.visible and k not in refused and k not in keys]
+            for key in [*keys, *stale]:
                 control = self.controls.get(key)
                 if control is None:
                     continue

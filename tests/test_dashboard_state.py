@@ -50,6 +50,20 @@ def test_a_commit_shows_the_value_in_its_control(dashboard):
     assert d.wait_idle(60)
 
 
+def test_a_later_refusal_takes_the_earlier_one_from_under_its_box(dashboard):
+    """Trial: N `2.5` (refused), then dt `0` (refused): the N box still showed its refusal, which the status
+    no longer listed; a later accepted change took both away."""
+    d = dashboard
+    waypoints, dt = d.controls["path.waypoints"], d.controls["dt"]
+    waypoints.commit("2.5", "blur")
+    assert waypoints.message.visible and "2.5" in waypoints.message.content
+    dt.commit("0")
+    assert dt.message.visible and not waypoints.message.visible
+    d.controls["cost.Q.x"].commit("12")
+    assert not dt.message.visible and not waypoints.message.visible
+    assert d.wait_idle(60)
+
+
 def test_pin_is_an_undo_step(dashboard):
     d = dashboard
     first = d.solution
