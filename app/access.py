@@ -83,7 +83,7 @@ def websocket_allowed(origin: str | None, host_header: str | None, loopback_only
     plain = parts is not None and scheme in _DEFAULT_PORTS and not (parts.path or parts.query or parts.fragment)
     page = _host_port(parts.netloc, _DEFAULT_PORTS[scheme]) if plain else None
     if page is None:
-        return f"Origin {origin[:80]!r} is not an http(s) origin"
+        return f"Origin {origin[:80]!r} is not an http(s) page's origin (scheme://host[:port], nothing after it)"
     if host_header is None or not host_header.strip():
         return "the handshake has an Origin but no Host header"
     host = _host_port(host_header.strip(), _DEFAULT_PORTS[scheme])

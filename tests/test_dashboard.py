@@ -261,7 +261,8 @@ def test_save_to_the_server_is_atomic_with_backup(dashboard, tmp_path):
     d.access = FileAccess.local(gone)
     gone.rmdir()  # the save folder vanished: the write fails
     d.save.value = True
-    assert "Not saved: writing" in d.status.content and "failed" in d.status.content and "nothing was written" in d.status.content
+    status = d.status.content
+    assert "Not saved: writing" in status and "failed" in status and "nothing was written" in status
 
 
 def test_playback_moves_the_robots_along_the_rollouts(dashboard):
