@@ -228,7 +228,8 @@ def legend_html() -> str:
     items += [bar(hex_color(c.color), line_px(i)) + c.label for i, c in enumerate(CONTROLLERS)]
     items.append(bar(hex_color(BASELINE_COLOR), 8, "dashed") + "pinned")
     items.append(bar(hex_color(lighten(CONTROLLERS[0].color, BUNDLE_LIGHTEN)), 2) + "Monte Carlo runs (thin)")
-    return '<div style="font-size:0.85em;line-height:1.9">' + "".join(items) + "</div>"
+    kept = (f'<span style="white-space:nowrap">{item}</span>' for item in items)  # an item never breaks inside
+    return '<div style="font-size:0.85em;line-height:1.9">' + "".join(kept) + "</div>"
 
 
 def trajectories_csv(solution: Solution, baseline: Solution | None) -> bytes:
