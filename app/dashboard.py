@@ -248,8 +248,8 @@ class Dashboard:
         return config
 
     def _on_value(self, key: str, value: Any, how: str) -> None:
-        """A control's value arrived: "live" (slider, checkbox, dropdown), "enter" or "blur" (typed), "leave"
-        (a box left after Enter) or "escape" (an edit abandoned: its box shows the value in effect).
+        """A control's value arrived: "live" (slider, checkbox, dropdown), "enter" or "blur" (typed), or
+        "leave" (a box left after Enter).
 
         A refused typed value stays in its box with the reason under it until the user leaves
         the box (then the box shows the last good value again, the reason stays until another
@@ -260,9 +260,6 @@ class Dashboard:
             if how == "leave":  # Enter already committed this text: only a refused box shows the last good value
                 if key in self.state.refused:
                     self.panel.revert(key, format_value(PARAMS[key], self.state.config[key]))
-                return
-            if how == "escape":  # the edit abandoned: the value in effect, in the box being edited too
-                self.panel.revert(key, format_value(PARAMS[key], self.state.config[key]), focused=True)
                 return
             outcome = self.state.propose({key: value}, "", live=how == "live")
             if outcome.verdict is Verdict.REFUSED and key == "path.shape" and value == FILE_SHAPE:

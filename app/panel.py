@@ -210,9 +210,14 @@ class Control:
 
     def commit(self, text: str, how: str = "enter") -> None:
         """Apply typed `text`; `how` is "enter", "blur" (leaving the box with new text), "leave"
-        (leaving it after Enter committed the text: nothing is applied again) or "escape" (the edit
-        abandoned: the box shows the value in effect again)."""
-        self._on_value(self.param.key, None if how == "escape" else parse_text(self.param, text), how)
+        (leaving it after Enter committed the text: nothing is applied again)."""
+        self._on_value(self.param.key, parse_text(self.param, text), how)
+
+    def effect_text(self) -> str:
+        """The text of the value in effect, as the box shows it (the page's typed text is not sent
+        to the server: `main` holds what the server last showed)."""
+        value = self.main.value
+        return value if isinstance(value, str) else format_value(self.param, value)
 
     # ---- to the browser ------------------------------------------------------------------------
 
@@ -305,11 +310,11 @@ class CheckedSlider:
             if self.message.visible and self.revert is not None:
                 self.revert(format_value(self.param, self._good))
             return
-        if how == "escape":
-            if self.revert is not None:
-                self.revert(format_value(self.param, self._good), True)
-            return
         self._take(parse_text(self.param, text), how)
+
+    def effect_text(self) -> str:
+        """The text of the value in effect (the last good one)."""
+        return format_value(self.param, self._good)
 
     def _take(self, raw: Any, how: str) -> None:
         with self._lock:
@@ -378,19 +383,23 @@ COMMIT_JS = r"""
   function setText(input, text) {
     Object.getOwnPropertyDescriptor(HTMLInputElement.prototype, 'value').set.call(input, text);
   }
-  // the server shows `text` in a box, where it has not the focus (`focused`: there too, the box's text
-  // before the edit from now on: the answer to Escape)
-  st.revert = function (id, text, focused) {
+  function inputOf(id) {
     var l = document.querySelector('label[for="' + id + '"]');
     for (var e = l; e; e = e.parentElement) {
       var input = e.querySelector('input:not([type=checkbox]):not([type=hidden])');
-      if (input) {
-        var here = document.activeElement === input;
-        if (focused || !here) setText(input, text);
-        if (focused && here) st.orig.set(input, text);
-        return;
-      }
+      if (input) return input;
     }
+    return null;
+  }
+  // the server shows `text` in a box where it has not the focus
+  st.revert = function (id, text) {
+    var input = inputOf(id);
+    if (input && document.activeElement !== input) setText(input, text);
+  };
+  // the server's answer to Enter: `text` is the value in effect, what Escape puts back from now on
+  st.settle = function (id, text) {
+    var input = inputOf(id);
+    if (input) st.orig.set(input, text);
   };
   ['input', 'change'].forEach(function (type) {
     window.addEventListener(type, function (ev) { if (box(ev)) ev.stopImmediatePropagation(); }, true);
@@ -403,7 +412,7 @@ COMMIT_JS = r"""
     var b = box(ev);
     if (!b) return;
     if (ev.key === 'Enter') { send(b, 'enter'); st.sent.set(b.input, b.input.value); }
-    else if (ev.key === 'Escape') { send(b, 'escape'); }  // the server puts back the value in effect
+    else if (ev.key === 'Escape' && st.orig.has(b.input)) { setText(b.input, st.orig.get(b.input)); }
     else if (ev.key === 'ArrowUp' || ev.key === 'ArrowDown') { ev.stopImmediatePropagation(); }
   }, true);
   window.addEventListener('focusout', function (ev) {
@@ -490,7 +499,8 @@ class Panel:
         self._by_uuid: dict[str, Control | CheckedSlider] = {c.uuid: c for c in self.controls.values() if c.typed}
         self.script = gui.add_html(self._script())
         self.reverts = gui.add_html("")  # server -> page: show the last good value in a left box
-        self._revert_n = 0
+        self.settles = gui.add_html("")  # server -> page: the value in effect after Enter (for Escape)
+        self._script_n = 0
 
     def _script(self) -> str:
         ids = json.dumps(sorted(self._by_uuid))
@@ -506,7 +516,7 @@ class Panel:
         """Commit the boxes of `sliders` (built anywhere on this GUI) through the page script too."""
         for slider in sliders:
             self._by_uuid[slider.uuid] = slider
-            slider.revert = lambda text, focused=False, uuid=slider.uuid: self._revert_box(uuid, text, focused)
+            slider.revert = lambda text, uuid=slider.uuid: self._revert_box(uuid, text)
         self.script.content = self._script()
 
     def crowded(self) -> list[Control]:
@@ -552,18 +562,24 @@ class Panel:
         except (ValueError, KeyError, TypeError):
             return
         how = message.get("how")
-        control.commit(text, how if how in ("blur", "leave", "escape") else "enter")
+        how = how if how in ("blur", "leave") else "enter"
+        control.commit(text, how)
+        if how == "enter":  # the box keeps the focus: what Escape puts back is the value in effect now
+            self._run_in_page(self.settles, f"settle({json.dumps(message['id'])}, {json.dumps(control.effect_text())})")
 
     def close(self) -> None:
         self._commits.shutdown(wait=True)
 
-    def revert(self, key: str, text: str, focused: bool = False) -> None:
-        """Show `text` in the box of `key` in every page where it does not have the focus (`focused`:
-        there too: the answer to Escape)."""
-        self._revert_box(self.controls[key].uuid, text, focused)
+    def revert(self, key: str, text: str) -> None:
+        """Show `text` in the box of `key` in every page where it does not have the focus."""
+        self._revert_box(self.controls[key].uuid, text)
 
-    def _revert_box(self, uuid: str, text: str, focused: bool = False) -> None:
-        self._revert_n += 1
-        uuid = json.dumps(uuid)
-        call = f"window.__ttCommit && window.__ttCommit.revert({uuid}, {json.dumps(text)}, {json.dumps(focused)})"
-        self.reverts.content = script_html(call).replace("<img ", f'<img data-n="{self._revert_n}" ', 1)
+    def _revert_box(self, uuid: str, text: str) -> None:
+        self._run_in_page(self.reverts, f"revert({json.dumps(uuid)}, {json.dumps(text)})")
+
+    def _run_in_page(self, element: viser.GuiHtmlHandle, call: str) -> None:
+        """Call `window.__ttCommit.<call>` in every page, through `element` (one per kind of call, so that
+        a revert and a settle sent together do not replace each other)."""
+        self._script_n += 1
+        script = script_html(f"window.__ttCommit && window.__ttCommit.{call}")
+        element.content = script.replace("<img ", f'<img data-n="{self._script_n}" ', 1)

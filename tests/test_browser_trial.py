@@ -202,25 +202,35 @@ def test_escape_puts_back_the_value_in_effect_not_the_text_before_an_earlier_ent
         wait_until(lambda: control.message.visible, message="the refusal of abc")
         page.keyboard.press("Escape")
         wait_until(lambda: box.input_value() == "30", message="the box at the value in effect after Escape")
+        # review: Escape then at once Tab, or more keys: the abandoned text is never applied
+        revision = dash.state.revision
         box.click()
         page.keyboard.press("Control+A")
         page.keyboard.type("45", delay=90)
         page.keyboard.press("Escape")  # no Enter: nothing applied
-        wait_until(lambda: box.input_value() == "30", message="the box at 30 after 45 and Escape")
-        page.mouse.click(700, 850)  # leave the box: nothing to commit
-        page.wait_for_timeout(500)
-        assert dash.wait_idle(60) and dash.config["cost.Q.x"] == 30.0 and box.input_value() == "30"
+        assert box.input_value() == "30", "Escape puts the value in effect back at once"
+        page.keyboard.press("Tab")  # leave the box: nothing to commit
+        box.click()
+        page.keyboard.press("End")
+        page.keyboard.type("45", delay=90)
+        page.keyboard.press("Escape")
+        page.keyboard.type("7", delay=90)  # typed after Escape: added to the value in effect
+        page.keyboard.press("Enter")
+        wait_until(lambda: dash.config["cost.Q.x"] == 307.0, message="Q.x = 307 (30, then 7)")
+        assert dash.state.revision == revision + 1, "one change: the 45s were never applied"
+        assert dash.wait_idle(60) and box.input_value() == "307"
         # a box outside the config (the Auto-tune tab's trials) does the same
         trials = dash.tune.trials
         page.get_by_role("tab", name="Auto-tune", exact=True).click()
         trials_box = number_box(page, trials)
         enter(page, trials_box, "8")
         wait_until(lambda: trials.value == 8, message="trials = 8")
-        trials_box.click()
         page.keyboard.press("Control+A")
         page.keyboard.type("12", delay=90)
         page.keyboard.press("Escape")
-        wait_until(lambda: trials_box.input_value() == "8", message="the trials box at 8 after Escape")
+        assert trials_box.input_value() == "8", "the trials box at 8 after Escape"
+        page.keyboard.press("Tab")
+        page.wait_for_timeout(300)
         assert trials.value == 8
     finally:
         dash.tune.trials.value = DEFAULT_TRIALS
