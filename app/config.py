@@ -18,7 +18,7 @@ from typing import Any
 
 import yaml
 
-from paths import INLINE_COLUMNS, NoAliasLoader, yaml_position
+from paths import ALIASES_REFUSED, INLINE_COLUMNS, NoAliasLoader, yaml_position
 from solvers import get_model
 
 from .params import DEFAULTS, FILE_SHAPE, PARAMS, Param
@@ -268,7 +268,7 @@ def parse_yaml(data: bytes | str, source: str = "config") -> Config:
     try:
         doc = yaml.load(data, Loader=NoAliasLoader)  # noqa: S506 - a SafeLoader subclass
     except yaml.YAMLError as exc:
-        raise ConfigError([(source, f"not valid YAML: {_yaml_problem(exc)}")]) from None
+        raise ConfigError([(source, _yaml_problem(exc))]) from None
     except RecursionError:
         raise ConfigError([(source, "nested too deeply")]) from None
     if doc is None:
@@ -277,9 +277,11 @@ def parse_yaml(data: bytes | str, source: str = "config") -> Config:
 
 
 def _yaml_problem(exc: yaml.YAMLError) -> str:
-    """What the parser found wrong and where (line, column), without quoting the text."""
+    """What the parser found wrong and where (line, column), without quoting the text; an alias as the
+    track files say it (`ALIASES_REFUSED`)."""
     position = yaml_position(exc)
     problem = getattr(exc, "problem", None) or getattr(exc, "context", None) or "unreadable"
+    problem = problem if problem == ALIASES_REFUSED else f"not valid YAML: {problem}"
     return problem if position is None else f"{problem} at line {position[0]}, column {position[1]}"
 
 

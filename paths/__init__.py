@@ -2,6 +2,7 @@
 and path kinematics. Pure geometry and timing; knows nothing of models or controllers."""
 
 from .files import (
+    ALIASES_REFUSED,
     INLINE_COLUMNS,
     NoAliasLoader,
     Track,
@@ -52,6 +53,7 @@ __all__ = [
     "SPACINGS",
     "SPEED_PROFILES",
     "DrivenPath",
+    "ALIASES_REFUSED",
     "NoAliasLoader",
     "PathError",
     "PathKinematics",

@@ -117,16 +117,26 @@ INLINE_COLUMNS = {2: (), 3: ("v",), 4: (RIGHT_WIDTH, LEFT_WIDTH), 5: ("v", RIGHT
 
 
 DECIMAL_COMMA_SEPARATORS = (";", "\t")  # columns split by these may write 1,5 for 1.5 (a spreadsheet's export)
+DECIMAL_COMMA = re.compile(r"[-+]?\d*,\d+(?:[eE][-+]?\d+)?")  # 1,5 or -0,25e3 (no '.': no thousands separators)
 DECIMAL_COMMA_HINT = " (decimal commas? with 1,5 for 1.5 the columns must be separated by ';' or tabs)"
+THOUSANDS_HINT = " (thousands separators are not read: write 691000.5, not 691.000,5 or 691,000.5)"
 
 
 def _delimiter(line: str) -> str | None:
-    """The column separator of a data line: `;`, tab, `,` (in this order: `0,5;1,5` is two decimal-comma
-    numbers), or None for whitespace."""
-    for sep in (";", "\t", ","):
-        if sep in line:
-            return sep
-    return None
+    """The column separator of a data line: `;`, `,` or tab, or None for whitespace. A line with commas and
+    tabs is tab-separated where its tab-separated cells are decimal-comma numbers and its comma-separated
+    ones are not numbers (`0,5<tab>1,5`), else comma-separated (`0.5,<tab>1.5`)."""
+    if ";" in line:
+        return ";"
+    if "," in line:
+        tabbed = "\t" in line and all(_number(c, "\t") is not None for c in _cells(line, "\t"))
+        return "\t" if tabbed and any(_number(c) is None for c in _cells(line, ",")) else ","
+    return "\t" if "\t" in line else None
+
+
+def _thousands(cell: str) -> bool:
+    """Whether `cell` looks like a number written with thousands separators (`691.000,5`, `691,000.5`)."""
+    return bool(re.fullmatch(r"[-+]?[\d.,]*\d", cell)) and "." in cell and "," in cell
 
 
 def _cells(line: str, sep: str | None) -> list[str]:
@@ -135,9 +145,13 @@ def _cells(line: str, sep: str | None) -> list[str]:
 
 def _number(cell: str, sep: str | None = None) -> float | None:
     """`cell` as a number, None if it is not one; in columns split by a `DECIMAL_COMMA_SEPARATORS`
-    `sep`, a decimal comma reads as a point."""
+    `sep`, a decimal comma (`DECIMAL_COMMA`) reads as a point."""
+    if sep in DECIMAL_COMMA_SEPARATORS and "," in cell:
+        if not DECIMAL_COMMA.fullmatch(cell):
+            return None
+        cell = cell.replace(",", ".")
     try:
-        return float(cell.replace(",", ".") if sep in DECIMAL_COMMA_SEPARATORS else cell)
+        return float(cell)
     except ValueError:
         return None
 
@@ -161,7 +175,10 @@ def _parse_delimited(text: str, source: str) -> Track:
         if line.startswith("#"):
             header = (number, line.lstrip("#").strip())
             continue
-        if _number(_cells(line, _delimiter(line))[0], _delimiter(line)) is None:
+        first_cell = _cells(line, _delimiter(line))[0]
+        if _number(first_cell, _delimiter(line)) is None:
+            if _thousands(first_cell):
+                raise PathError(f"{source}, line {number}: expected a number in column 1{THOUSANDS_HINT}")
             if header is not None and not lines[header[0] - 1].lstrip().startswith("#"):
                 raise PathError(f"{source}, line {number}: expected numbers (only one header line is allowed)")
             header = (number, line)
@@ -177,6 +194,11 @@ def _parse_delimited(text: str, source: str) -> Track:
         header_cells = _cells(header[1], sep)
         if len(header_cells) == width:
             names = _column_names(header_cells)
+        elif sep == "," and width == 2 * len(header_cells) and set(_column_names(header_cells)) & set(X_NAMES):
+            raise PathError(  # `# x_m,y_m` over `0,5,1,5`: read as four columns, x and y would be wrong
+                f"{source}, line {first}: {width} values where the header (line {header[0]}) names "
+                f"{len(header_cells)}{DECIMAL_COMMA_HINT}"
+            )
         elif not lines[header[0] - 1].lstrip().startswith("#"):
             hint = DECIMAL_COMMA_HINT if sep == "," and width == 2 * len(header_cells) else ""
             raise PathError(
@@ -202,6 +224,7 @@ def _parse_delimited(text: str, source: str) -> Track:
             value = _number(cell, sep)
             if value is None:
                 hint = DECIMAL_COMMA_HINT if sep == "," and re.fullmatch(r"[-+]?\d+\s+[-+]?\d+", cell) else ""
+                hint = THOUSANDS_HINT if _thousands(cell) else hint
                 raise PathError(f"{source}, line {number}: expected a number in column {j + 1}{hint}")
             row.append(value)
         rows.append(row)

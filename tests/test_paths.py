@@ -100,6 +100,13 @@ def test_yaml_waypoint_file(tmp_path):
     np.testing.assert_array_equal(paths.load_waypoints(file), [[0, 0], [1, 0.5], [2, 0]])
 
 
+def test_a_comma_separated_file_aligned_by_tabs_still_reads():
+    """Review: trying tabs before commas read `0.0,<tab>0.0` as one cell `0.0,`."""
+    points = [[0.0, 0.0], [1.5, 0.5], [3.25, -1.0]]
+    text = "x,\ty\n" + "\n".join(f"{x},\t{y}" for x, y in points) + "\n"
+    np.testing.assert_array_equal(paths.parse_waypoints(text, "csv"), points)
+
+
 @pytest.mark.parametrize("sep", [";", "\t"])
 def test_a_spreadsheet_export_with_decimal_commas_reads_as_its_numbers(tmp_path, sep):
     """A spreadsheet in a German or French locale writes `1,5` for 1.5 and separates its columns by `;` (or tabs)."""
@@ -123,8 +130,12 @@ def test_a_spreadsheet_export_with_decimal_commas_reads_as_its_numbers(tmp_path,
         ("x;y\nz;w\n0;0\n", ".csv", "line 2: expected numbers"),
         ("x,y,z\n0,0\n1,1\n", ".csv", "line 1: the header names 3 columns but line 2 has 2"),
         ("# only comments\n", ".csv", "no data lines"),
-        ("x,y\n0,0,0,0\n1,5,0,5\n3,0,1,5\n", ".csv", "header names 2 columns but line 2 has 4 .decimal commas\\?"),
+        ("x,y\n0,0,0,0\n1,5,0,5\n3,0,1,5\n", ".csv", "line 2: 4 values where the header .line 1. names 2 .decimal"),
+        ("a,b\n0,0,0,0\n1,5,0,5\n3,0,1,5\n", ".csv", "header names 2 columns but line 2 has 4 .decimal commas\\?"),
         ("0,0 0,0\n1,5 0,5\n3,0 1,5\n", ".txt", "line 1: expected a number in column 2 .decimal commas\\? .* or tabs"),
+        ("# x_m,y_m\n0,5,1,5\n1,5,2,5\n3,0,1,5\n", ".csv", "line 2: 4 values where the header .line 1. names 2"),
+        ("x;y\n691.000,5;5.334.000,25\n1;2\n2;3\n", ".csv", "line 2: expected a number in column 1 .thousands"),
+        ("x;y\n1;2\n2;3\n3;691.000,5\n", ".csv", "line 4: expected a number in column 2 .thousands"),
         ("5\n6\n7\n", ".csv", "line 1: expected at least 2 values"),
         ("{a: 1}", ".yaml", "expected a YAML list of \\[x, y\\] rows"),
         ("- [0, 0]\n- [1, true]\n- [2, 2]\n", ".yaml", "point 2: every coordinate must be a number"),

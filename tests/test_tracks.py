@@ -137,7 +137,7 @@ def test_errors_name_file_and_line_and_never_echo_content(tmp_path):
 
 def test_yaml_aliases_are_refused():
     bomb = "a: &a [1, 1]\nposes: [*a, *a]\n"
-    with pytest.raises(paths.PathError, match="not valid YAML"):
+    with pytest.raises(paths.PathError, match="line 2: YAML aliases .\\*name. are refused"):
         paths.parse_track(bomb, "yaml", "bomb.yaml")
 
 
