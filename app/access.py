@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlsplit
 
-from .config import Config, ConfigError
+from .config import Config, ConfigError, write_problem
 from .params import FILE_SHAPE
 
 SAVE_SUFFIXES = (".yaml", ".yml")
@@ -147,9 +147,12 @@ class FileAccess:
                     raise AccessError(f"{path.name!r} leads outside {self.save_dir}; allowed: {allowed}")
                 if path.exists() and not path.is_file():
                     raise AccessError(f"{path.name!r} is not a file; allowed: {allowed}")
+            problem = write_problem(target)  # the temporary file the write begins with: its name is longer
         except OSError as exc:  # a name too long for the file system
-            shown = name if len(name) <= 60 else f"{name[:40]}…{name[-12:]}"
-            raise AccessError(f"{shown!r} ({len(name)} characters): {exc.strerror or exc}") from None
+            problem = exc.strerror or str(exc)
+        if problem:
+            shown = repr(name) if len(name) <= 60 else f"{name[:40]!r}…{name[-12:]!r} ({len(name)} characters)"
+            raise AccessError(f"{shown} cannot be saved: {problem}")
         return target
 
     def data_file(self, name: str) -> Path:

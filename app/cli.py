@@ -9,14 +9,13 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-from .config import Config, ConfigError, dump_yaml, load_yaml, write_atomically
+from .config import Config, ConfigError, dump_yaml, load_yaml, write_atomically, write_problem
 from .params import PARAMS
 
 
@@ -143,28 +142,9 @@ def _list_params() -> str:
     )
 
 
-def output_problem(path: str) -> str | None:
-    """Why the file `path` cannot be written, or None: checked before any work, so that none is lost, by
-    creating (and removing) the temporary file `write_atomically` writes first (a name too long, a folder
-    that takes no file...)."""
-    target = Path(path)
-    try:
-        folder = target.resolve().parent
-        if not folder.is_dir():
-            return f"folder {folder} does not exist"
-        if target.is_dir():
-            return f"{path} is a folder; expected a file name"
-        fd, probe = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=folder)
-    except OSError as exc:  # a name too long, a folder that takes no file (/proc)...
-        return f"cannot write {path} ({exc.strerror or exc})"
-    os.close(fd)
-    os.unlink(probe)
-    return None
-
-
 def check_output(argument: str, path: str | None) -> None:
-    """Refuse `path` (given as `argument`) before any work when it cannot be written (`output_problem`)."""
-    problem = None if path is None else output_problem(path)
+    """Refuse `path` (given as `argument`) before any work when it cannot be written (`config.write_problem`)."""
+    problem = None if path is None else write_problem(path)
     if problem:
         raise ConfigError([(argument, problem)])
 
@@ -352,7 +332,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         errors.append(("--controller", f"{args.controller!r} is not one of {', '.join(CONTROLLERS)}"))
     if args.format not in FORMATS:
         errors.append(("--format", f"{args.format!r} is not one of {', '.join(FORMATS)}"))
-    if problem := output_problem(args.out):
+    if problem := write_problem(args.out):
         errors.append(("--out", problem))
     if errors:
         raise ConfigError(errors)

@@ -344,12 +344,35 @@ def _umask() -> int:
     return umask
 
 
+def _temp_file(path: Path) -> tuple[int, str]:
+    """The temporary file `write_atomically` writes beside `path` first: `(fd, its name)`."""
+    return tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+
+
+def write_problem(path: str | Path) -> str | None:
+    """Why `write_atomically(path, ...)` would fail (its folder missing, a folder at `path`, a name too
+    long, a folder that takes no file), or None; it creates and removes the temporary file the write
+    begins with, so that a caller can refuse before any work."""
+    path = Path(path)
+    try:
+        if not path.parent.is_dir():
+            return f"folder {path.parent} does not exist"
+        if path.is_dir():
+            return f"{path} is a folder; expected a file name"
+        fd, probe = _temp_file(path)
+    except OSError as exc:
+        return f"cannot write {path} ({exc.strerror or exc})"
+    os.close(fd)
+    os.unlink(probe)
+    return None
+
+
 def write_atomically(path: str | Path, text: str | bytes, backup: bool = True) -> Path | None:
     """Write `text` (UTF-8) or bytes to `path` through a temp file and a rename, so a failed write
     leaves the old file intact. An existing file is first copied to `<path>.bak` (returned). The file
     keeps the old file's permissions; a new one gets the umask's (like `open`)."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = _temp_file(path)
     try:
         os.chmod(tmp, _existing_mode(path))  # mkstemp makes it owner-only
         with os.fdopen(fd, "wb") as f:

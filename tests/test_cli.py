@@ -301,7 +301,12 @@ def test_an_output_that_cannot_be_written_is_refused_before_any_work(tmp_path, c
     }[command]
     if command == "tune" and option == "--json":
         base = [*base, "--out", str(tmp_path / "tuned.yaml")]
-    targets = [(tmp_path, "is a folder"), (tmp_path / ("a" * 300 + ".json"), "File name too long")]
+    targets = [
+        (tmp_path, "is a folder"),
+        (tmp_path / ("a" * 300 + ".json"), "File name too long"),
+        (tmp_path / ("a" * 245 + ".json"), "File name too long"),  # its own name fits; the temporary file's does not
+        (tmp_path / "no_such_folder" / ".." / "x.json", "does not exist"),  # review: the write takes the path as given
+    ]
     if Path("/proc/version").exists():  # a folder that takes no new file, even from root
         targets.append((Path("/proc/version"), "cannot write /proc/version"))
     for target, says in targets:

@@ -259,10 +259,10 @@ def test_save_to_the_server_is_atomic_with_backup(dashboard, tmp_path):
     gone = tmp_path / "gone"
     gone.mkdir()
     d.access = FileAccess.local(gone)
-    gone.rmdir()  # the save folder vanished: the write fails
+    gone.rmdir()  # the save folder vanished: refused before writing (config.write_problem)
     d.save.value = True
-    status = d.status.content
-    assert "Not saved: writing" in status and "failed" in status and "nothing was written" in status
+    assert "Not saved" in d.status.content and f"folder {gone} does not exist" in d.status.content
+    assert not gone.exists()
 
 
 def test_playback_moves_the_robots_along_the_rollouts(dashboard):
