@@ -4,7 +4,7 @@ Monte Carlo bundles, track edges and one robot per controller.
 All nodes are created once; a new solution only reassigns their `.points` / `.position` /
 `.wxyz` / `.scale` inside `server.atomic()` (viser sends a property only when it changed).
 z is up; the path lies in the ground plane. The scene's coordinates are the world's less `TrackScene.origin`
-(the framed path's centre, in whole m): the browser draws in float32, whose steps at a UTM northing of
+(the reference path's centre, in whole m): the browser draws in float32, whose steps at a UTM northing of
 5e6 m are 0.5 m; relative to the path they are micrometres (the numbers shown and solved stay the world's).
 
 Coinciding rollouts stay distinguishable by nesting: the controllers of `CONTROLLERS` are
@@ -212,7 +212,7 @@ class TrackScene:
         self._states: dict[str, np.ndarray] = {}
         self._reference: np.ndarray | None = None
         self._bounds: tuple[np.ndarray, np.ndarray] | None = None  # (lo, hi) xy of what is framed, scene m
-        self.origin = np.zeros(2)  # world xy (m) of the scene's (0, 0): the framed path's centre
+        self.origin = np.zeros(2)  # world xy (m) of the scene's (0, 0): the reference path's centre
         self._distance: float | None = None  # camera distance (m) the heights are built for
         self._lock = threading.RLock()  # show / show_bundles / restack from the worker and camera threads
         self._drawn: tuple = ()  # the arguments of the last `show`
@@ -253,10 +253,13 @@ class TrackScene:
         shown = [reference[:, :2], *(np.asarray(e, dtype=float) for e in edges or ())]
         lo = np.min([p.min(axis=0) for p in shown], axis=0)
         hi = np.max([p.max(axis=0) for p in shown], axis=0)
-        same = self._bounds is not None and np.allclose(self._bounds, (lo - self.origin, hi - self.origin))
-        if not same:  # a new path: drawn about its centre, heights for its framing distance (until the camera reports)
-            self.origin = np.round((lo + hi) / 2)
-            self._bounds = (lo - self.origin, hi - self.origin)
+        # the reference's centre (not the edges': the dashboard frames the cameras again when the reference moves)
+        centre = np.round((reference[:, :2].min(axis=0) + reference[:, :2].max(axis=0)) / 2)
+        same = self._bounds is not None and np.array_equal(centre, self.origin)
+        if not (same and np.allclose(self._bounds, (lo - centre, hi - centre))):
+            # a new path: drawn about its centre, heights for its framing distance (until the camera reports)
+            self.origin = centre
+            self._bounds = (lo - centre, hi - centre)
             pose = self.camera_pose(DEFAULT_ASPECT, self.server.initial_camera.fov)
             self._distance = float(np.linalg.norm(pose[0] - pose[1]))
         lo, hi = self._bounds

@@ -233,6 +233,19 @@ def test_plots_are_finite_with_mpc_baseline_and_limits(server, noisy_mpc, defaul
     assert plots.charts["v"].data is before, "an unchanged mark sends nothing"
 
 
+def test_the_scene_is_drawn_about_the_reference_whatever_its_edges(server, default):
+    """Review: the drawing's origin followed the edges too, so new half-widths on the same reference moved the
+    drawing under a camera the dashboard does not frame again (it frames on a new reference)."""
+    scene = TrackScene(server)
+    r = default.scenario.problem.r[:, :2]
+    scene.show(default, None, [], edges=(r + [0.0, 1.0], r - [0.0, 1.0]))
+    origin, drawn = scene.origin.copy(), scene.rollouts["ilqr"].points.copy()
+    np.testing.assert_array_equal(origin, np.round((r.min(axis=0) + r.max(axis=0)) / 2))
+    scene.show(default, None, [], edges=(r + [0.0, 9.0], r - [0.0, 3.0]))
+    np.testing.assert_array_equal(scene.origin, origin)
+    np.testing.assert_array_equal(scene.rollouts["ilqr"].points[..., :2], drawn[..., :2])  # (heights follow framing)
+
+
 def test_scene_draws_baseline_edges_robots_and_frames_the_path(server, default, noisy_mpc):
     scene = TrackScene(server)
     assert scene.camera_pose(1.6, 1.3) is None
