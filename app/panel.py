@@ -209,7 +209,7 @@ class Control:
         self._on_value(self.param.key, float(f"{10 ** self.log_slider.value:.4g}"), "live")
 
     def commit(self, text: str, how: str = "enter") -> None:
-        """Apply typed `text`; `how` is "enter", "blur" (leaving the box with new text), "leave"
+        """Apply typed `text`; `how` is "enter", "blur" (leaving the box with new text) or "leave"
         (leaving it after Enter committed the text: nothing is applied again)."""
         self._on_value(self.param.key, parse_text(self.param, text), how)
 
