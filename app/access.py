@@ -147,11 +147,11 @@ class FileAccess:
                     raise AccessError(f"{path.name!r} leads outside {self.save_dir}; allowed: {allowed}")
                 if path.exists() and not path.is_file():
                     raise AccessError(f"{path.name!r} is not a file; allowed: {allowed}")
-            problem = write_problem(target)  # the temporary file the write begins with: its name is longer
-        except OSError as exc:  # a name too long for the file system
-            problem = exc.strerror or str(exc)
+        except OSError:  # a name too long for the file system: said below
+            pass
+        problem = write_problem(target)  # and the temporary file the write begins with, whose name is longer
         if problem:
-            shown = repr(name) if len(name) <= 60 else f"{name[:40]!r}…{name[-12:]!r} ({len(name)} characters)"
+            shown = repr(name) if len(name) <= 60 else f"{name[:40]!r}…{name[-12:]!r}"
             raise AccessError(f"{shown} cannot be saved: {problem}")
         return target
 

@@ -8,6 +8,7 @@ value it got and the range it allows.
 from __future__ import annotations
 
 import difflib
+import errno
 import math
 import os
 import shutil
@@ -344,6 +345,9 @@ def _umask() -> int:
     return umask
 
 
+TEMP_EXTRA = len("..") + 8 + len(".tmp")  # `_temp_file`'s name is `.NAME.<8 random characters>.tmp`
+
+
 def _temp_file(path: Path) -> tuple[int, str]:
     """The temporary file `write_atomically` writes beside `path` first: `(fd, its name)`."""
     return tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -361,7 +365,14 @@ def write_problem(path: str | Path) -> str | None:
             return f"{path} is a folder; expected a file name"
         fd, probe = _temp_file(path)
     except OSError as exc:
-        return f"cannot write {path} ({exc.strerror or exc})"
+        if exc.errno == errno.ENAMETOOLONG:
+            try:
+                longest = os.pathconf(path.parent, "PC_NAME_MAX") - TEMP_EXTRA
+            except (OSError, ValueError):
+                longest = 255 - TEMP_EXTRA
+            return (f"the file name has {len(os.fsencode(path.name))} bytes; at most {longest} fit here (the file is"
+                    f" written through a temporary one {TEMP_EXTRA} bytes longer)")  # fmt: skip
+        return f"cannot write {path}: no file can be created in {path.parent} ({exc.strerror or exc})"
     os.close(fd)
     os.unlink(probe)
     return None

@@ -101,7 +101,8 @@ def test_dashboard_save_writes_only_inside_the_save_folder_keeping_a_backup(serv
     for length in (300, 250):  # its own stat fails; its temporary file's and backup's names are too long
         dash.save_path.value = "a" * (length - 5) + ".yaml"
         dash._on_save()
-        assert "Not saved" in dash.status.content and "too long" in dash.status.content, dash.status.content
+        status = dash.status.content
+        assert "Not saved" in status and f"has {length} bytes; at most 241 fit here" in status, status
     assert sorted(save.iterdir()) == before
 
 

@@ -303,12 +303,12 @@ def test_an_output_that_cannot_be_written_is_refused_before_any_work(tmp_path, c
         base = [*base, "--out", str(tmp_path / "tuned.yaml")]
     targets = [
         (tmp_path, "is a folder"),
-        (tmp_path / ("a" * 300 + ".json"), "File name too long"),
-        (tmp_path / ("a" * 245 + ".json"), "File name too long"),  # its own name fits; the temporary file's does not
+        (tmp_path / ("a" * 300 + ".json"), "the file name has 305 bytes; at most 241 fit here"),
+        (tmp_path / ("a" * 245 + ".json"), "has 250 bytes; at most 241 fit here (the file is written through a"),
         (tmp_path / "no_such_folder" / ".." / "x.json", "does not exist"),  # review: the write takes the path as given
     ]
     if Path("/proc/version").exists():  # a folder that takes no new file, even from root
-        targets.append((Path("/proc/version"), "cannot write /proc/version"))
+        targets.append((Path("/proc/version"), "cannot write /proc/version: no file can be created in /proc"))
     for target, says in targets:
         assert main([*base, option, str(target)]) == 2
         captured = capsys.readouterr()
