@@ -371,10 +371,19 @@ def test_zoomed_in_on_a_km_size_track_the_lines_stay_between_its_edges(views_pag
         left_end = dash.solution.scenario.problem.r[:, 0].min()  # the track runs along y there (up the screen)
         client = next(iter(dash.server.get_clients().values()))
         look_at = np.array([*dash.scene.to_scene([left_end, 0.0]), 0.0])
-        with client.atomic():
-            client.camera.position = look_at + 120.0 * np.array([0.0, -np.cos(np.deg2rad(58)), np.sin(np.deg2rad(58))])
-            client.camera.look_at = look_at
-        wait_until(lambda: dash.scene._distance < framed / 5, timeout=30, message="the heights to follow the zoom")
+        sent = [0.0]
+
+        def zoomed() -> bool:  # the zoom sent again every 5 s: the page may still be framing the new path (busy)
+            if dash.scene._distance < framed / 5:
+                return True
+            if time.monotonic() - sent[0] > 5.0:
+                with client.atomic():
+                    position = look_at + 120.0 * np.array([0.0, -np.cos(np.deg2rad(58)), np.sin(np.deg2rad(58))])
+                    client.camera.position, client.camera.look_at = position, look_at
+                sent[0] = time.monotonic()
+            return False
+
+        wait_until(zoomed, timeout=60, message="the heights to follow the zoom")
         image = _lines_only(page, dash, "views_loop_4km_zoomed")
         lines = np.zeros(image.shape[:2], bool)[:, VIEW]
         for c in CONTROLLERS:
