@@ -251,10 +251,10 @@ class TrackScene:
         reference = problem.r
         self._reference, self.dt = reference, problem.dt
         shown = [reference[:, :2], *(np.asarray(e, dtype=float) for e in edges or ())]
-        lo = np.min([p.min(axis=0) for p in shown], axis=0)
-        hi = np.max([p.max(axis=0) for p in shown], axis=0)
+        lows, highs = [p.min(axis=0) for p in shown], [p.max(axis=0) for p in shown]
+        lo, hi = np.min(lows, axis=0), np.max(highs, axis=0)
         # the reference's centre (not the edges': the dashboard frames the cameras again when the reference moves)
-        centre = np.round((reference[:, :2].min(axis=0) + reference[:, :2].max(axis=0)) / 2)
+        centre = np.round((lows[0] + highs[0]) / 2)
         same = self._bounds is not None and np.array_equal(centre, self.origin)
         if not (same and np.allclose(self._bounds, (lo - centre, hi - centre))):
             # a new path: drawn about its centre, heights for its framing distance (until the camera reports)

@@ -175,8 +175,9 @@ def _parse_delimited(text: str, source: str) -> Track:
         if line.startswith("#"):
             header = (number, line.lstrip("#").strip())
             continue
-        first_cell = _cells(line, _delimiter(line))[0]
-        if _number(first_cell, _delimiter(line)) is None:
+        line_sep = _delimiter(line)
+        first_cell = _cells(line, line_sep)[0]
+        if _number(first_cell, line_sep) is None:
             if _thousands(first_cell):
                 raise PathError(f"{source}, line {number}: expected a number in column 1{THOUSANDS_HINT}")
             if header is not None and not lines[header[0] - 1].lstrip().startswith("#"):
@@ -192,15 +193,16 @@ def _parse_delimited(text: str, source: str) -> Track:
     names = [f"column{j + 1}" for j in range(width)]
     if header is not None:
         header_cells = _cells(header[1], sep)
+        doubled = sep == "," and width == 2 * len(header_cells)  # a decimal comma splits every number in two
         if len(header_cells) == width:
             names = _column_names(header_cells)
-        elif sep == "," and width == 2 * len(header_cells) and set(_column_names(header_cells)) & set(X_NAMES):
+        elif doubled and set(_column_names(header_cells)) & set(X_NAMES):
             raise PathError(  # `# x_m,y_m` over `0,5,1,5`: read as four columns, x and y would be wrong
                 f"{source}, line {first}: {width} values where the header (line {header[0]}) names "
                 f"{len(header_cells)}{DECIMAL_COMMA_HINT}"
             )
         elif not lines[header[0] - 1].lstrip().startswith("#"):
-            hint = DECIMAL_COMMA_HINT if sep == "," and width == 2 * len(header_cells) else ""
+            hint = DECIMAL_COMMA_HINT if doubled else ""
             raise PathError(
                 f"{source}, line {header[0]}: the header names {len(header_cells)} columns but line {first} has "
                 f"{width}{hint}"
