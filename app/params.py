@@ -8,7 +8,6 @@ declared from the models' state and control names and path parameters from `path
 from __future__ import annotations
 
 from dataclasses import dataclass
-from decimal import ROUND_CEILING, ROUND_FLOOR, Decimal
 from typing import Any
 
 import numpy as np
@@ -64,20 +63,17 @@ class Param:
         if self.kind == "int":
             bounds = f"[{self.min:d}, {self.max:d}]"
         else:
-            bounds = f"[{bound_text(self.min, ROUND_CEILING)}, {bound_text(self.max, ROUND_FLOOR)}]"
+            bounds = f"[{bound_text(self.min)}, {bound_text(self.max)}]"
         return bounds + (" or null" if self.nullable else "")
 
 
-def bound_text(x: float, rounding: str) -> str:
-    """`x` in at most 7 significant digits, rounded (`decimal.ROUND_CEILING` for a lower bound, `ROUND_FLOOR` for
-    an upper one) so that the number shown is inside the range: typing what the range says is accepted (pi as
-    an upper bound reads 3.141592, not 3.14159 nor 3.141593)."""
-    exact = f"{x:g}"
-    if float(exact) == x:
-        return exact
-    value = Decimal(x)
-    step = Decimal(1).scaleb(value.adjusted() - 6)
-    return f"{float(value.quantize(step, rounding=rounding)):.7g}"  # 7 digits at most: .7g shows them as they are
+def bound_text(x: float) -> str:
+    """`x` as the range shows it: `%g` where that reads back as `x`, else the shortest text that does
+    (`repr`: pi reads 3.141592653589793). The bound itself, not a rounding of it: every number the text
+    admits is accepted and every number above it refused (a rounded 3.141592 left 3.1415926 accepted
+    beyond the range it stated)."""
+    short = f"{x:g}"
+    return short if float(short) == x else repr(float(x))
 
 
 def _state_names() -> list[str]:

@@ -271,7 +271,8 @@ def test_bad_inline_points_name_the_field():
 
 def test_a_refusal_shows_the_number_as_the_field_reads_it_and_a_range_that_is_inside():
     """Trial: a whole-number field echoed 25000.0 (the dashboard reads typed text as a float); the heading's range
-    read [-3.14159, 3.14159] (pi rounded to the nearest): typing the bound it shows must be accepted."""
+    read [-3.14159, 3.14159] (pi rounded to the nearest), then [-3.141592, 3.141592] with 3.1415926 accepted
+    beyond it: the range shows the bounds themselves, typing one is accepted, one ulp past it is refused."""
     from app.config import coerce
 
     with pytest.raises(ValueError, match=r"^25000 is out of range; allowed: \[3, 20000\]"):
@@ -280,5 +281,8 @@ def test_a_refusal_shows_the_number_as_the_field_reads_it_and_a_range_that_is_in
         coerce(PARAMS["plant.seed"], -1.0)
     heading = PARAMS["initial_offset.dtheta"]
     low, high = (float(b) for b in heading.range_text().strip("[]").split(", "))
-    assert (low, high) == (-3.141592, 3.141592) and coerce(heading, high) == high and coerce(heading, low) == low
+    assert (low, high) == (-np.pi, np.pi) and coerce(heading, high) == high and coerce(heading, low) == low
+    for beyond in (np.nextafter(np.pi, 4.0), np.nextafter(-np.pi, -4.0)):
+        with pytest.raises(ValueError, match=r"out of range; allowed: \[-3\.141592653589793, 3\.141592653589793\]"):
+            coerce(heading, beyond)
     assert PARAMS["cost.R.v"].range_text() == "[0.0001, 1000]"  # bounds shown exactly stay as they are
