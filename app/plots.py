@@ -1,5 +1,5 @@
 """uPlot charts of a solution against time (s): position and heading error, v and omega (with
-the plant's limits when they are on), the cost by term, and iLQR's cost per iteration.
+the plant's limits when they are on), the cost by term, and iLQR's cost after each accepted step.
 
 Every series is finite (uPlot's scales turn NaN on a NaN): the applied controls `(N-1,)` are
 held over the last knot, a pinned baseline is interpolated onto the solution's time grid (held
@@ -19,7 +19,7 @@ from .controllers import BY_KEY
 from .metrics import plural
 from .results import cost_terms
 from .scene import COLORS, draw_indices, hex_color, lighten
-from .session import Solution
+from .session import Solution, plant_spec
 
 MAX_PLOT_POINTS = 1000  # per series: every playback mark re-sends a chart's arrays
 LIMIT_COLOR = "#d62728"
@@ -117,12 +117,12 @@ def chart_data(solution: Solution, baseline: Solution | None) -> dict[str, tuple
             color = hex_color(lighten(view.color, 0.4))
             for chart in ("position_error", "heading_error", "v", "omega"):
                 add(chart, _series(f"{view.label} pinned", color, 1.5, [3, 3]), _on_grid(t, tb, curves[chart]))
-    config = solution.scenario.config
-    if config["plant.limits.enabled"]:
-        for chart, key, unit in (("v", "plant.limits.v_max", "m/s"), ("omega", "plant.limits.omega_max", "rad/s")):
-            limit = float(config[key])
-            add(chart, _series(f"+limit {limit:g} {unit}", LIMIT_COLOR, 1.0, [2, 2]), np.full(N, limit))
-            add(chart, _series(f"-limit {limit:g} {unit}", LIMIT_COLOR, 1.0, [2, 2]), np.full(N, -limit))
+    spec = plant_spec(solution.scenario.config)
+    if np.isfinite(spec.limits).all():  # what the robot can run: the limits times the mismatch scales
+        for chart, unit, reach, scale in zip(("v", "omega"), ("m/s", "rad/s"), spec.reach, spec.mismatch, strict=True):
+            text = f"limit {reach:.4g} {unit}" + ("" if scale == 1.0 else f" (× {chart}_scale {scale:g})")
+            add(chart, _series(f"+{text}", LIMIT_COLOR, 1.0, [2, 2]), np.full(N, reach))
+            add(chart, _series(f"-{text}", LIMIT_COLOR, 1.0, [2, 2]), np.full(N, -reach))
     return out
 
 
@@ -130,7 +130,8 @@ ITERATION_TICKS = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000]  # the 
 
 
 def kept_path_history(ilqr: ControllerResult) -> tuple[tuple[float, ...], str]:
-    """iLQR's cost after each iteration on the way to the plan (the start's first), and its legend:
+    """iLQR's cost after each accepted step on the way to the plan (the start's first; an iteration whose
+    step was rejected leaves J as it was and is not drawn), and its legend:
     the kept start's run, and with `init: best` on a long horizon first that start's run on the
     transient window (its J: the window's knots plus the DARE cost-to-go at its end, which stands
     for the rest), then the whole horizon's iterations (from the window's plan continued: its start
@@ -174,11 +175,11 @@ class Plots:
             )
         self.cost = gui.add_uplot(
             placeholder[:2],
-            ({"label": "iteration"}, _series("iLQR cost J", hex_color(COLORS["ilqr"]))),
-            title="iLQR cost J per iteration",
+            ({"label": "accepted step"}, _series("iLQR cost J", hex_color(COLORS["ilqr"]))),
+            title="iLQR cost J per accepted step",
             scales={"x": {"time": False}, "y": {"distr": 3}},
             # whole iterations on x (uPlot's `incrs`: the tick steps it may take); room for "100,000" on y
-            axes=({"label": "iteration", "incrs": ITERATION_TICKS}, {"label": "J [-]", "size": 72}),
+            axes=({"label": "accepted step", "incrs": ITERATION_TICKS}, {"label": "J [-]", "size": 72}),
             aspect=1.5,
         )
         # the server's (or client's) atomic(): a chart's new series and data arrive together
@@ -211,7 +212,7 @@ class Plots:
             scales = {"x": {"time": False}, "y": {"distr": 3 if log else 1}}
             if self.cost.scales != scales:
                 self.cost.scales = scales
-            series = ({"label": "iteration"}, _series(label, hex_color(COLORS["ilqr"])))
+            series = ({"label": "accepted step"}, _series(label, hex_color(COLORS["ilqr"])))
             if tuple(self.cost.series) != series:
                 self.cost.series = series
             self.cost.data = (np.arange(len(history), dtype=float), history)
@@ -228,7 +229,7 @@ class Plots:
                     chart.data = (self._t, *ys, now)
 
     def data(self, key: str) -> tuple[np.ndarray, ...]:
-        """Current data of a chart (time axis first; `"cost"` is iLQR's cost per iteration)."""
+        """Current data of a chart (time axis first; `"cost"` is iLQR's cost after each accepted step)."""
         return tuple(self.charts[key].data) if key in self.charts else tuple(self.cost.data)
 
     def labels(self, key: str) -> list[str]:

@@ -96,15 +96,18 @@ class Scenario:
                 f"one closed loop per controller on the noisy plant (seed {spec.seed}): one draw of the noise; "
                 "`tracktune compare` (the dashboard's Monte Carlo) gives means over many seeds"
             )
-        ur = self.problem.ur  # the plant's limits (inf where off) against what the reference asks
-        for i, (name, key, unit) in enumerate((("v", "plant.limits.v_max", "m/s"),
-                                                ("omega", "plant.limits.omega_max", "rad/s"))):  # fmt: skip
-            over = np.abs(ur[:, i]) > spec.limits[i]
+        ur = self.problem.ur  # what the robot can run (limits times mismatch) against what the reference asks
+        axes = (("v", "m/s"), ("omega", "rad/s"))
+        for i, ((name, unit), reach) in enumerate(zip(axes, spec.reach, strict=True)):
+            over = np.abs(ur[:, i]) > reach
             if over.any():
+                limit, scale = f"plant.limits.{name}_max = {spec.limits[i]:g}", spec.mismatch[i]
+                if scale != 1.0:
+                    limit += f" × plant.mismatch.{name}_scale = {scale:g}: {reach:.4g} {unit}"
                 notes.append(
-                    f"the reference asks for |{name}| up to {np.abs(ur[:, i]).max():.4g} {unit}, above {key} "
-                    f"= {spec.limits[i]:g}, on {int(over.sum())} of {len(ur)} knots: no controller can follow "
-                    "it there (lower the path's speed or raise the limit)"
+                    f"the reference asks for |{name}| up to {np.abs(ur[:, i]).max():.4g} {unit}, above what the robot "
+                    f"can run ({limit}), on {int(over.sum())} of {len(ur)} knots: no controller can follow it there "
+                    "(lower the path's speed or raise the limit)"
                 )
         return tuple(notes)
 

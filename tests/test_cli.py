@@ -224,6 +224,27 @@ def test_a_reference_beyond_the_limits_and_a_noise_draw_are_said(tmp_path, capsy
     assert json.loads(out.read_text())["cautions"] == []
 
 
+def test_the_limits_caution_counts_what_the_robot_runs_with_the_mismatch():
+    """Audit: with v_max 1.2 and a wheel 10% large (v_scale 1.1) the robot runs up to 1.32 m/s and follows the
+    bell's 1.23, yet the caution said no controller could follow it on 99 of 99 knots; with v_max 1.3 and
+    v_scale 0.9 (1.17 m/s at most) it said nothing. The caution compares the reference with the limit times
+    the scale, and names both."""
+    from app.config import Config
+    from app.session import build_scenario
+
+    def cautions(v_max, v_scale):
+        settings = {"plant.limits.enabled": True, "plant.limits.v_max": v_max, "plant.mismatch.v_scale": v_scale}
+        return [c for c in build_scenario(Config(settings)).cautions() if "|v|" in c]
+
+    v_ref = np.abs(build_scenario(Config()).problem.ur[:, 0])
+    assert 1.2 < v_ref.max() < 1.2 * 1.1 and v_ref.max() > 1.3 * 0.9
+    assert cautions(1.2, 1.1) == []
+    (caution,) = cautions(1.3, 0.9)
+    over = int((v_ref > 1.3 * 0.9).sum())
+    assert "plant.limits.v_max = 1.3 × plant.mismatch.v_scale = 0.9: 1.17 m/s" in caution
+    assert f"on {over} of {len(v_ref)} knots" in caution
+
+
 def test_a_path_file_another_shape_leaves_unused_is_said(tmp_path):
     from app.cli import main
 

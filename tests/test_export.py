@@ -284,8 +284,11 @@ def test_limits_bind_in_the_limited_cases(case):
     if not case.limited:
         return
     lqr = case.doc["controllers"]["lqr"]
-    commanded = np.abs(np.array(lqr["commands"]))  # on a limited plant: the commands before saturation
-    assert commanded[:, 0].max() > LIMITS[0] and commanded[:, 1].max() > LIMITS[1], "LQR saturates both"
+    X, plan_X, plan_U, gains = (np.array(lqr[k]) for k in ("states", "plan_states", "plan_controls", "gains"))
+    law = np.abs(plan_U + np.einsum("kij,kj->ki", gains, X[:-1] - plan_X[:-1]))  # before the clamp
+    assert law[:, 0].max() > LIMITS[0] and law[:, 1].max() > LIMITS[1], "LQR saturates both"
+    commanded = np.abs(np.array(lqr["commands"]))  # the commands: clamped, as the exported law clamps them
+    assert commanded[:, 0].max() == pytest.approx(LIMITS[0]) and commanded[:, 1].max() == pytest.approx(LIMITS[1])
     applied = np.abs(np.array(lqr["controls"]))  # ... and what the robot ran
     assert applied[:, 0].max() == pytest.approx(LIMITS[0]) and applied[:, 1].max() == pytest.approx(LIMITS[1])
     ilqr = np.abs(np.array(case.doc["controllers"]["ilqr"]["controls"]))
@@ -323,6 +326,47 @@ def test_replay_from_a_perturbed_x0_matches_the_closed_loop(case, controller, tm
         np.testing.assert_allclose(other_doc["x0"], x0, rtol=0, atol=1e-12)
         np.testing.assert_allclose(other["states"], X_ref, rtol=0, atol=TOL)
     assert_every_format_replays(case, controller, x0, X_ref, U_ref, tmp_path)
+
+
+ROBOT_PLANT = {  # everything a real robot adds at once, the limits binding
+    "plant.limits.enabled": True, "plant.limits.v_max": LIMITS[0], "plant.limits.omega_max": LIMITS[1],
+    "plant.actuator_lag": 0.1, "plant.delay_steps": 1,
+    "plant.actuator_noise.v": 0.05, "plant.actuator_noise.omega": 0.05,
+    "plant.sensor_noise.x": 0.02, "plant.sensor_noise.y": 0.02, "plant.sensor_noise.theta": 0.01,
+    "plant.mismatch.v_scale": 1.05, "plant.mismatch.omega_scale": 0.95, "plant.seed": 3,
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("model", ["unicycle3", "diffdrive7"])
+@pytest.mark.parametrize("controller", ["lqr", "ilqr"])
+def test_the_exported_law_on_the_plant_is_the_closed_loop_the_solve_reports(model, controller, tmp_path):
+    """Trial (audit): with limits and actuator lag (or noise) the exported law, which clamps its command,
+    gave J 4.8158 where the solve reported 4.7912 (the solve's plant clamped after the lag). The exported
+    JSON run through the same plant (its own seed: the same noise), fed what the plant lets the robot
+    see, is the solve's closed loop: states, applied controls and commands."""
+    from app.config import Config
+    from app.session import plant_spec
+
+    settings = [f"{k}={v}" for k, v in {"model": model, **ROBOT_PLANT}.items()]
+    args = [a for s in settings for a in ("--set", s)]
+    ran = solve_json(tmp_path, args)["controllers"][controller]
+    out = tmp_path / "law.json"
+    assert run("export", *args, "--controller", controller, "--format", "json", "--out", str(out)).returncode == 0
+    policy = load_policy(out)
+    config = Config({"model": model, **ROBOT_PLANT})
+    plant = Plant(get_model(model), policy.dt, plant_spec(config))
+    X, commands = [np.array(ran["states"][0])], []
+    for k in range(policy.N - 1):
+        commands.append(policy.control_at_time(k * policy.dt, plant.observe(X[-1])))
+        X.append(plant(X[-1], commands[-1]))
+    np.testing.assert_allclose(commands, ran["commands"], rtol=0, atol=TOL)
+    np.testing.assert_allclose(plant.history, ran["controls"], rtol=0, atol=TOL)
+    np.testing.assert_allclose(X, ran["states"], rtol=0, atol=TOL)
+    law = np.array(ran["plan_controls"]) + np.einsum(
+        "kij,kj->ki", np.array(ran["gains"]), np.array(ran["states"])[:-1] - np.array(ran["plan_states"])[:-1]
+    )
+    assert np.abs(np.array(ran["commands"])).max(axis=0).tolist() == pytest.approx(list(LIMITS)), "the clamp binds"
+    assert np.abs(law).max() > max(LIMITS) or controller == "ilqr"  # LQR's law asks for more than the limits
 
 
 def test_header_compiles_alone_and_included_without_warnings(case, c_folder):
