@@ -45,7 +45,7 @@ METRICS: dict[str, Metric] = {
     "control_effort": Metric("control effort Σu²·dt", "m²/s, rad²/s", ".3f"),
     "max_track_fraction": Metric("max lateral error / half-width", "", ".3f"),  # with track bounds only
     "knots_outside_track": Metric("knots outside the track", "", "d"),
-    "ran_away": Metric("ran away from the path (share of runs)", "", ".2f"),  # Monte Carlo: closed_loop_escape
+    "ran_away": Metric("ran away from the path (share of runs)", "", ".3f"),  # Monte Carlo (<= 1000 runs): exact
     "iterations": Metric("iterations (all runs)", "", "d", None),  # iLQR: every start's, the window's too
     "solve_time_s": Metric("solve time", "ms", ".1f", None, scale=1e3),
 }
@@ -92,13 +92,16 @@ def better(
     it or printing equal to it tie), when they beat every other value by more than `threshold` and
     do not print equal to it; "≈" when no controller does; "" when the metric is not compared.
     A controller in `ran_away` (its closed loop diverged) is never better: the others are compared
-    among themselves and each is better than it; where all ran away, none is."""
+    among themselves; one left alone is better where its value is also the lowest (never where the
+    runaway's prints lower: the column does not contradict the values); where all ran away, none is."""
     if m.lower_is_better is None or len(values) < 2:
         return ""
     kept = {key: value for key, value in values.items() if key not in ran_away}
     if len(kept) < len(values):
         if len(kept) < 2:
-            return ", ".join(BY_KEY[key].label for key in kept)
+            lowest = min(values.values())
+            return ", ".join(BY_KEY[key].label for key, value in kept.items() if fmt(m, value) == fmt(m, lowest)
+                             or value <= lowest)  # fmt: skip
         values = kept
     lowest = min(values.values())
 

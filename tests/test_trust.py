@@ -373,13 +373,13 @@ def test_monte_carlo_counts_the_runs_that_ran_away(capsys):
     assert main(["compare", *runaway, *noisy]) == 0
     rows = [line.split() for line in capsys.readouterr().out.splitlines()]
     share = next(r for r in rows if r[:3] == ["ran", "away", "from"])
-    assert share[share.index("mean") + 1 :] == ["1.00", "1.00"]  # LQR, iLQR: every run; no "better" (empty)
+    assert share[share.index("mean") + 1 :] == ["1.000", "1.000"]  # LQR, iLQR: every run; no "better" (empty)
     cost = next(r for r in rows if r[:3] == ["cost", "J", "mean"])
     assert len(cost) == 5, "no controller is better when every run of each ran away"
     assert main(["compare", *noisy]) == 0
     rows = [line.split() for line in capsys.readouterr().out.splitlines()]
     share = next(r for r in rows if r[:3] == ["ran", "away", "from"])
-    assert share[share.index("mean") + 1 :] == ["0.00", "0.00", "≈"]
+    assert share[share.index("mean") + 1 :] == ["0.000", "0.000", "≈"]
 
 
 def test_the_table_of_a_noisy_plant_says_it_is_one_draw(capsys):

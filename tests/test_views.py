@@ -10,6 +10,7 @@ import viser
 
 from app.config import Config
 from app.controllers import BY_KEY
+from app.metrics import fmt
 from app.plots import MAX_PLOT_POINTS, TIME_CHARTS, Plots
 from app.results import (
     METRICS,
@@ -111,6 +112,11 @@ def test_better_only_beyond_the_stated_threshold(default):
     assert better(m, {"lqr": 1.0, "ilqr": 0.95, "mpc": 0.955}, threshold=0.01) == "iLQR, MPC"  # a tie for best
     assert better(m, {"lqr": 0.96, "ilqr": 0.95, "mpc": 0.955}, threshold=0.02) == "≈"  # all within 2 %
     assert better(METRICS["iterations"], {"lqr": 0, "ilqr": 3}) == ""  # not compared
+    # audit: LQR ran away (delay 8); iLQR, alone on the path, was "better" on control effort at 10216 against 9419
+    assert better(m, {"lqr": 9419.089, "ilqr": 10216.17}, ran_away={"lqr"}) == ""  # no verdict against the values
+    assert better(m, {"lqr": 12.0, "ilqr": 3.0}, ran_away={"lqr"}) == "iLQR"
+    assert better(m, {"lqr": 1.0, "ilqr": 3.0, "mpc": 2.0}, ran_away={"lqr"}) == "MPC"  # the others among themselves
+    assert fmt(METRICS["ran_away"], 4 / 1000) == "0.004"  # 4 of 1000 runs ran away: not 0.00
     assert better(m, {"lqr": 0.10001, "ilqr": 0.10003}, threshold=0.0) == "≈"  # they print equal
     gap = 1 - default.ilqr.metrics["rms_position_error"] / default.lqr.metrics["rms_position_error"]
     assert 0.01 < gap < 0.05
