@@ -52,8 +52,19 @@ def _set_help() -> str:
     return "override a setting, e.g. --set cost.Q.x=20 (keys: tracktune config)"
 
 
+def _version() -> str:
+    """The installed distribution's version (pyproject.toml's)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("tracktune")
+    except PackageNotFoundError:  # run from a checkout without an install
+        return "unknown (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tracktune", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = parser.add_subparsers(dest="command")
     serve = sub.add_parser("serve", help="launch the dashboard (the default)")
     serve.add_argument("--config", help="start from this YAML config")
@@ -121,7 +132,8 @@ def build_parser() -> argparse.ArgumentParser:
     config = sub.add_parser("config", help="print the resolved config as YAML (the defaults with no arguments)")
     config.add_argument("config", nargs="?", help="YAML config to resolve")
     config.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=_set_help())
-    config.add_argument("--list", action="store_true", help="list every setting with its range and help")
+    config.add_argument("--list", action="store_true",
+                        help="list every setting with its help, range and default (and its value in CONFIG / --set)")
     export = sub.add_parser("export", help="write one solved controller as a gain schedule (JSON, CSV, NPZ, C)")
     export.add_argument("config", nargs="?", help="YAML config (default: the built-in defaults)")
     export.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=_set_help())
@@ -136,10 +148,17 @@ def _yaml_scalar(value: object) -> str:
     return yaml.safe_dump(value, default_flow_style=True).removesuffix("\n...\n").strip()
 
 
-def _list_params() -> str:
-    return "\n".join(
-        f"{p.key:28s} {p.range_text():34s} default {_yaml_scalar(p.default):12} {p.help}" for p in PARAMS.values()
-    )
+def _list_params(config: Config | None = None) -> str:
+    """Every setting: its key and help, then (indented under the help) its range and default and, where
+    `config` (a CONFIG or `--set` given with `--list`) holds another value, that value."""
+    lines = []
+    for p in PARAMS.values():
+        facts = f"{p.range_text()}; default {_yaml_scalar(p.default)}"
+        value = None if config is None else config[p.key]
+        if config is not None and value != p.default:
+            facts += f"; here {len(value)} points" if p.kind == "points" else f"; here {_yaml_scalar(value)}"
+        lines += [f"{p.key:28s} {p.help}", f"{'':28s} {facts}"]
+    return "\n".join(lines)
 
 
 def check_output(argument: str, path: str | None) -> None:
@@ -496,7 +515,8 @@ def _run(args: argparse.Namespace) -> int:
             return cmd_tune(args)
         if args.command == "config":
             if args.list:
-                print(_list_params())
+                given = args.config is not None or bool(args.set)
+                print(_list_params(resolve_config(args.config, args.set)[0] if given else None))
                 return 0
             print(dump_yaml(resolve_config(args.config, args.set)[0]), end="")
             return 0

@@ -22,7 +22,7 @@ import yaml
 from paths import ALIASES_REFUSED, INLINE_COLUMNS, NoAliasLoader, yaml_position
 from solvers import get_model
 
-from .params import DEFAULTS, FILE_SHAPE, PARAMS, Param
+from .params import DEFAULTS, FILE_SHAPE, PARAMS, Param, bound_text
 
 VERSION = 1
 MAX_CONFIG_BYTES = 4_000_000  # 20,000 inline path points with speed and half-widths fit
@@ -50,7 +50,8 @@ def coerce(param: Param, value: Any) -> Any:
     if value is None:
         if param.nullable:
             return None
-        raise ValueError(f"null is not allowed; expected {param.kind} in {param.range_text()}")
+        raise ValueError(f"a value is required (null, or an empty box, is not allowed); expected {param.kind} in "
+                         f"{param.range_text()}")  # fmt: skip
     if param.kind == "bool":
         if isinstance(value, bool):
             return value
@@ -82,9 +83,9 @@ def coerce(param: Param, value: Any) -> Any:
         if number != int(number):
             raise ValueError(f"{value!r} is not a whole number; allowed: {param.range_text()}")
         number = int(number)
-    if not param.min <= number <= param.max:  # a whole-number field's value as one (25000, not 25000.0)
-        shown = number if param.kind == "int" or isinstance(value, str) else value
-        raise ValueError(f"{shown!r} is out of range; allowed: {param.range_text()}")
+    if not param.min <= number <= param.max:  # shown as typed reads: 25000 (not 25000.0), -5, 1e+09
+        shown = str(number) if param.kind == "int" else bound_text(number)
+        raise ValueError(f"{shown} is out of range; allowed: {param.range_text()}")
     return number
 
 

@@ -46,6 +46,7 @@ from .config import Config, ConfigError, dump_yaml, load_yaml, parse_yaml, save_
 from .controllers import BY_KEY, CONTROLLERS
 from .export import FORMATS, render_policy
 from .jobs import PREVIEW_AFTER_S, Jobs, MonteCarloResult, SolveRequest, monte_carlo_refusal
+from .metrics import plain_markdown
 from .panel import CheckedSlider, Panel, format_value
 from .params import DEFAULTS, FILE_SHAPE, PARAMS, Param
 from .plots import Plots
@@ -61,6 +62,8 @@ MARK_INTERVAL_S = 0.25  # how often playback re-sends the plots' "now" marker
 RESULTS_WIDTH = 460  # px, the right panel
 HISTORY = ("Undo", "Redo", "Pin baseline", "Unpin")
 PLAYBACK_SPEED = Param("speed ×", "float", 1.0, "Playback", "seconds of the run per second", 0.1, 5.0, 0.1)
+# the playback time's upper bound and step follow the run shown (`CheckedSlider.set_range`: its duration and dt)
+PLAYBACK_TIME = Param("time [s]", "float", 0.0, "Playback", "the time of the run shown", 0.0, 1.0, 0.01)
 
 
 @dataclass(frozen=True)
@@ -135,7 +138,7 @@ class Dashboard:
                 self.mc_results = gui.add_markdown("")
             with gui.add_folder("Playback"):
                 self.play = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
-                self.time = gui.add_slider("time [s]", 0.0, 1.0, 0.01, 0.0)
+                self.time = CheckedSlider(gui, PLAYBACK_TIME, on_change=lambda _: self._on_time())
                 self.speed = CheckedSlider(gui, PLAYBACK_SPEED)
                 self.show_iterates = gui.add_checkbox("show iLQR iterates", False)
                 self.frame = gui.add_button("Frame path", icon=viser.Icon.FOCUS_CENTERED)
@@ -155,7 +158,7 @@ class Dashboard:
             )
         with self.panel.tabs.add_tab("Auto-tune"):
             self.tune = TunePanel(gui, lambda: self.state.config, self._apply_config)
-        self.panel.add_checked(self.speed, self.tune.runs, self.tune.trials)  # typed like the settings
+        self.panel.add_checked(self.time, self.speed, self.tune.runs, self.tune.trials)  # typed like the settings
         with self.panel.tabs.add_tab("File"):
             self.export = gui.add_button("Export YAML", icon=viser.Icon.DOWNLOAD)
             self.upload = gui.add_upload_button("Load YAML", icon=viser.Icon.UPLOAD, mime_type="*/*")
@@ -201,7 +204,6 @@ class Dashboard:
             button.on_click(lambda _, name=name: self._on_history(name))
         self.play.on_click(lambda _: self.set_playing(None))
         self.play_plots.on_click(lambda _: self.set_playing(None))
-        self.time.on_update(lambda _: self._on_time())
         self.show_iterates.on_update(lambda _: self.scene.set_iterates_visible(self.show_iterates.value))
         self.frame.on_click(lambda _: self.scene.frame_path())
         self.export.on_click(self._on_export)
@@ -273,6 +275,7 @@ class Dashboard:
         """Show an outcome; an accepted one is solved. The boxes of `keep_text` keep what was typed."""
         if outcome.verdict is Verdict.ACCEPTED:
             self.jobs.solve(SolveRequest(outcome.config, outcome.revision, time.perf_counter(), self.state.shown))
+            self.tune.settings_changed()
             keys = list(self.controls)
         self._render_inputs(keys, keep_text)
         self._render_status()
@@ -415,9 +418,9 @@ class Dashboard:
         self._framed = problem.r[:, :2]
         with self._view_lock, self.server.atomic():
             self.scene.show(solution, baseline, self._iterates, edges=solution.scenario.edges)
-            self.time.max, self.time.step = duration, problem.dt
             if self.time.value > duration:
                 self.time.value = 0.0
+            self.time.set_range(duration, problem.dt)
             k = self.scene.set_time(self.time.value)
             self.plots.show(solution, baseline, k)
             pin_note = "\n\n*The pinned baseline tracks another reference (path, dt or N): not compared.*"
@@ -563,7 +566,8 @@ class Dashboard:
 
     def _on_upload(self, event: viser.GuiEvent) -> None:
         file = self.upload.value
-        self._load(lambda: parse_yaml(file.content, source=file.name or "upload"), lambda _: f"loaded {file.name}")
+        shown = plain_markdown(file.name or "upload")  # a file name is text, whatever its characters
+        self._load(lambda: parse_yaml(file.content, source=file.name or "upload"), lambda _: f"loaded {shown}")
 
     def _on_upload_path(self, event: viser.GuiEvent) -> None:
         file = self.upload_path.value
@@ -571,7 +575,7 @@ class Dashboard:
 
         def what(config: Config) -> str:
             once = f" (an open path: `path.laps` {laps} → 1)" if config["path.laps"] != laps else ""
-            return f"path from {name}{once}"
+            return f"path from {plain_markdown(name)}{once}"
 
         self._load(lambda: with_uploaded_path(self.state.config, name, file.content), what)
 

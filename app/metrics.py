@@ -54,6 +54,16 @@ NOT_SHOWN = ("status", "error", "reason", "closed_loop", "closed_loop_reason")  
 LARGE = 1e7  # values this large are shown in 4 significant digits (a runaway's effort: no 30-digit fixed point)
 
 
+_MARKDOWN_SPECIAL = re.compile(r"([\\`*<>~])")  # what markdown or HTML would read in a plain message
+
+
+def plain_markdown(text: str) -> str:
+    """`text` (a message, a file name) shown as it is in a markdown element: backslashes, backticks, `*`,
+    `~` and `<`, `>` escaped (`noise.*, ...` is not italics, a file named `<img ...>` is text); brackets
+    and intraword underscores, which markdown leaves as they are here, are kept."""
+    return _MARKDOWN_SPECIAL.sub(r"\\\1", text)
+
+
 def plural(count: int, word: str) -> str:
     """`1 iteration`, `2 iterations`."""
     return f"{count} {word}{'' if count == 1 else 's'}"

@@ -21,7 +21,7 @@ import math
 import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import viser
@@ -276,17 +276,34 @@ class CheckedSlider:
     `Panel.add_checked`; `value` is the last good value. Its label is `param.key`, its tooltip
     `param.help` and the range."""
 
-    def __init__(self, gui: viser.GuiApi, param: Param):
+    def __init__(self, gui: viser.GuiApi, param: Param, on_change: Callable[[Any], None] | None = None):
         self.param, self.label = param, param.key
         self._lock = threading.RLock()
         self._quiet = threading.local()
         self._good = coerce(param, param.default)
+        self._on_change = on_change  # called with each good value taken (outside the lock)
         self.revert: Callable[[str], None] | None = None  # show a text in the box (set by the panel)
-        allowed = f"Allowed: {param.range_text()}"
-        hint = f"{param.help}. {allowed}" if param.help else allowed
-        self.main = gui.add_slider(self.label, param.min, param.max, param.step, self._good, hint=hint)
+        self.main = gui.add_slider(self.label, param.min, param.max, param.step, self._good, hint=self._hint())
         self.message = gui.add_markdown("", visible=False)
         self.main.on_update(lambda _: self._changed())
+
+    def _hint(self) -> str:
+        allowed = f"Allowed: {self.param.range_text()}"
+        return f"{self.param.help}. {allowed}" if self.param.help else allowed
+
+    @property
+    def max(self) -> float:
+        return self.param.max
+
+    def set_range(self, high: float, step: float) -> None:
+        """A new upper bound and step (the playback time: the run's duration and dt); a value above it
+        becomes the bound."""
+        with self._lock:
+            self.param = replace(self.param, max=high, step=step)
+            self.main.max, self.main.step, self.main.hint = high, step, self._hint()
+            beyond = self._good > high
+        if beyond:
+            self.value = high
 
     @property
     def uuid(self) -> str:
@@ -328,9 +345,12 @@ class CheckedSlider:
                 elif how == "blur" and self.revert is not None:
                     self.revert(format_value(self.param, self._good))
                 return
-            self.message.visible = False  # first: whoever sees the new value sees no refusal
+            if self.message.visible:
+                self.message.visible = False  # first: whoever sees the new value sees no refusal
             self._good = value
             self._show(value)
+        if self._on_change is not None:  # outside the lock: the callback may take the caller's locks
+            self._on_change(value)
 
     def _show(self, value: Any) -> None:
         self._quiet.on = True

@@ -19,7 +19,7 @@ from typing import Any
 
 from .config import Config, ConfigError
 from .controllers import BY_KEY
-from .metrics import plural
+from .metrics import plain_markdown, plural
 from .session import Solution, all_iterations
 
 MAX_HISTORY = 100  # undo steps kept
@@ -64,6 +64,12 @@ def error_map(exc: Exception) -> dict[str, str]:
     if isinstance(exc, ConfigError):
         return {key: msg for key, msg in exc.errors}
     return {"": str(exc)}
+
+
+def _reasons(errors: dict[str, str]) -> str:
+    """The reasons of a refusal as markdown: each key (a setting, or a file's name) as code, its reason as
+    plain text (`plain_markdown`: a typed `<b>` or a `*` in a message is shown as it is)."""
+    return "; ".join(f"`{key.replace('`', chr(39))}`: {plain_markdown(why)}" for key, why in errors.items())
 
 
 class DashboardState:
@@ -160,9 +166,10 @@ class DashboardState:
         self.refused.clear()  # only the latest refusal is marked: older ones do not pile up under their boxes
         for key in changes:  # a refused input is marked at its control (a refused file: in the status only)
             # its own error, or what it clashes with (path.shape 'file' without a path names path.file)
-            self.refused[key] = errors.get(key) or "; ".join(f"`{k}`: {m}" for k, m in errors.items())
+            own = errors.get(key)
+            self.refused[key] = plain_markdown(own) if own else _reasons(errors)
         kept = " Kept the last good result." if self.solution is not None else ""
-        message = "; ".join(f"`{k}`: {m}" for k, m in errors.items())
+        message = _reasons(errors)
         self.notice = f"⚠ Not applied. {message}.{kept}"
         return Outcome(Verdict.REFUSED, self.config, self.revision, errors)
 

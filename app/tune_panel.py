@@ -34,6 +34,7 @@ import viser
 
 from .config import Config, ConfigError
 from .controllers import BY_KEY
+from .metrics import plain_markdown
 from .panel import CheckedSlider, script_html
 from .params import Param
 from .results import metric
@@ -61,6 +62,7 @@ PICK_RADIUS_PX = 12
 # the budget's ranges (the boxes refuse a value outside them, like a setting's)
 RUNS = Param("seeds K", "int", DEFAULT_RUNS, "Auto-tune", "closed loops per trial; K more seeds are held out", 2, 50, 1)
 TRIALS = Param("trials", "int", DEFAULT_TRIALS, "Auto-tune", "weights tried", 4, 400, 1)
+REFUSED = "⚠ Auto-tune not run: "  # how a refusal of the settings begins (`refusal_markdown`)
 CHART_PADDING = (14, 24, 0, 0)  # [top, right, bottom, left] px: room for the top tick label (viser's default top is 0)
 
 PICK_JS = """
@@ -169,6 +171,13 @@ class TunePanel:
             trials=int(self.trials.value),
             sampler=default_sampler(len(objectives)),
         )
+
+    def settings_changed(self) -> None:
+        """The settings changed: a refusal of the previous ones ("not run: the plant is noise-free") no
+        longer holds and goes; Run checks the new ones."""
+        with self._lock:
+            if self.status.content.startswith(REFUSED):
+                self.status.content = ""
 
     def start(self) -> None:
         """Start a tuning of the current config in the background (one at a time). What
@@ -351,7 +360,7 @@ def front_line(second: np.ndarray) -> np.ndarray:
 def refusal_markdown(exc: ConfigError) -> str:
     """The status of a tuning refused before it ran: each reason with what it names (the tab's
     control for a CLI argument: `controller`, not `--controller`)."""
-    return "⚠ Auto-tune not run: " + "; ".join(f"`{k.removeprefix('--')}`: {m}" for k, m in exc.errors)
+    return REFUSED + "; ".join(f"`{k.removeprefix('--')}`: {plain_markdown(m)}" for k, m in exc.errors)
 
 
 def preview_markdown(result: TuneResult, trial: Trial) -> str:

@@ -166,11 +166,12 @@ def test_export_yaml_downloads_the_config(browser_page):
 
 def test_uploading_a_tuned_yaml_moves_the_sliders(browser_page, tmp_path):
     dash, page = browser_page
-    tuned = tmp_path / "tuned.yaml"
+    tuned = tmp_path / "tuned *v2* <img src=x>.yaml"  # a name that markdown would read: shown as it is
     tuned.write_text("cost:\n  Q: {x: 42}\n  R: {omega: 0.5}\nilqr: {ddp: true}\n")
     published = dash.published
     upload(page, "File", "Load YAML", tuned)
     wait_until(lambda: dash.config["cost.Q.x"] == 42.0, message="the upload to apply")
+    page.get_by_text("loaded tuned *v2* <img src=x>.yaml").first.wait_for(timeout=30_000)
     wait_until(lambda: dash.published > published and dash.worker.idle(), message="the re-solve")
     assert dash.solution.scenario.config["cost.R.omega"] == 0.5 and dash.solution.ilqr.stats.ilqr.ddp
     assert dash.config["cost.Q.y"] == 10.0, "a loaded file replaces the whole config"

@@ -21,23 +21,24 @@ from test_browser import ARTIFACTS, browser_page, enter, export, number_box, typ
         ("runs", "Auto-tune", "1", "type", "[2, 50]", DEFAULT_RUNS, 3),
         ("trials", "Auto-tune", "0", "fill", "[4, 400]", DEFAULT_TRIALS, 24),
         ("speed", None, "100", "type", "[0.1, 5]", 1.0, 2.5),
+        ("time", None, "-3", "type", "[0, 9.9]", 0.0, 4.5),  # its range: the run's duration (100 knots of 0.1 s)
+        ("time", None, "99999", "fill", "[0, 9.9]", 0.0, 9.9),
     ],
 )
 def test_a_box_outside_the_config_refuses_out_of_range_and_keeps_the_last_good_value(
     browser_page, field, tab, text, how, allowed, good, new  # noqa: F811
 ):
     """Trial: seeds K `1` became 2 on blur, trials `0` became 4, speed `100` was taken (its slider
-    pinned at 5), all without a word."""
+    pinned at 5), all without a word; the playback time kept -3 or 99999 in its box and said nothing."""
     dash, page = browser_page
-    slider = dash.speed if field == "speed" else getattr(dash.tune, field)
+    slider = {"speed": dash.speed, "time": dash.time}.get(field) or getattr(dash.tune, field)
     if tab:
         page.get_by_role("tab", name=tab, exact=True).click()
     box = number_box(page, slider)
     enter(page, box, text, how)
     wait_until(lambda: slider.message.visible, message=f"the refusal under {slider.label}")
     assert slider.label in slider.message.content and allowed in slider.message.content
-    read = int(text) if slider.param.kind == "int" else float(text)  # a whole-number field's value shows as one
-    page.get_by_text(f"{slider.label}: {read!r} is out of range").wait_for()
+    page.get_by_text(f"{slider.label}: {text} is out of range").wait_for()  # as typed (100, not 100.0)
     assert slider.value == good and slider.main.value == good, "the last good value is kept"
     assert box.input_value() == text, "the typed text stays while the box has the focus"
     ARTIFACTS.mkdir(exist_ok=True)

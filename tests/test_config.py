@@ -1,5 +1,6 @@
 """The config: one parameter table, validation with named errors, YAML round trips."""
 
+import re
 import subprocess
 
 import numpy as np
@@ -279,6 +280,12 @@ def test_a_refusal_shows_the_number_as_the_field_reads_it_and_a_range_that_is_in
         coerce(PARAMS["path.waypoints"], 25000.0)
     with pytest.raises(ValueError, match=r"^-1 is out of range"):
         coerce(PARAMS["plant.seed"], -1.0)
+    # trial: a float field echoed -5.0 for -5 and 1000000000.0 for 1e9, an empty box "null is not allowed"
+    for raw, shown in ((-5.0, "-5"), (1e9, "1e+09"), (123456.789, "123456.789")):
+        with pytest.raises(ValueError, match=rf"^{re.escape(shown)} is out of range; allowed: \[0, 10000\]$"):
+            coerce(PARAMS["cost.Q.x"], raw)
+    with pytest.raises(ValueError, match=r"^a value is required \(null, or an empty box, is not allowed\)"):
+        coerce(PARAMS["cost.Q.x"], None)
     heading = PARAMS["initial_offset.dtheta"]
     low, high = (float(b) for b in heading.range_text().strip("[]").split(", "))
     assert (low, high) == (-np.pi, np.pi) and coerce(heading, high) == high and coerce(heading, low) == low

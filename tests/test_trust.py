@@ -429,10 +429,21 @@ def test_one_rule_for_booleans(text, value):
 def test_config_list_prints_yaml_and_whole_number_ranges(capsys):
     assert main(["config", "--list"]) == 0
     out = capsys.readouterr().out
-    lines = {line.split()[0]: line for line in out.splitlines()}
+    rows = out.splitlines()  # each setting: its key and help, then its range and default indented under the help
+    lines = {key.split()[0]: f"{key} {facts}" for key, facts in zip(rows[::2], rows[1::2], strict=True)}
+    assert all(facts.startswith(" " * 29) and not facts[29].isspace() for facts in rows[1::2])
     assert "default null" in lines["path.file"] and "default false" in lines["plant.limits.enabled"]
     assert "[0, 2147483647]" in lines["plant.seed"]
     assert "None" not in out and "False" not in out and "e+09" not in out
+    # trial: --set was ignored silently; the listing now says the value it sets
+    assert main(["config", "--list", "--set", "cost.Q.x=20"]) == 0
+    listed = capsys.readouterr().out.splitlines()
+    assert listed[listed.index(next(r for r in listed if r.startswith("cost.Q.x "))) + 1].endswith(
+        "[0, 10000]; default 10.0; here 20.0"
+    )
+    with pytest.raises(SystemExit) as version:
+        main(["--version"])
+    assert version.value.code == 0 and capsys.readouterr().out.startswith("tracktune ")
 
 
 def test_the_better_column_names_no_winner_between_values_that_print_equal():

@@ -54,10 +54,16 @@ def press_run_refused(tune) -> str:
 
 def test_a_noise_free_plant_is_refused_at_once_naming_the_noise_settings(quiet_dashboard):
     """Trial: the tab tuned a noise-free plant (train = held-out); compare and the Monte Carlo refuse it."""
+    from app.metrics import plain_markdown
     from app.session import NOISE_FREE
 
     status = press_run_refused(quiet_dashboard.tune)
-    assert status.startswith("⚠ Auto-tune not run") and f"`plant`: nothing to tune over seeds: {NOISE_FREE}" in status
+    shown = plain_markdown(f"nothing to tune over seeds: {NOISE_FREE}")  # its `*` are text, not italics
+    assert status.startswith("⚠ Auto-tune not run") and f"`plant`: {shown}" in status
+    # trial: the refusal stayed after the plant was made noisy, until the next Run
+    dash = quiet_dashboard
+    dash._apply_config(dash.config.replace({"plant.process_noise.x": 0.01}), "a noisy plant")
+    assert dash.tune.status.content == "", "a refusal of settings that changed is gone"
 
 
 def test_mpc_without_mpc_enabled_is_refused_at_once(noisy_dashboard):
@@ -240,6 +246,8 @@ def test_in_the_browser_run_on_a_noise_free_plant_says_why_and_runs_nothing(brow
     page.get_by_text("Auto-tune not run").first.wait_for(timeout=30_000)
     shown = page.get_by_text("Auto-tune not run").first.inner_text()
     assert "nothing to tune over seeds" in shown and "plant.process_noise" in shown, shown
+    # trial: the message's asterisks were read as markdown (italics, two asterisks gone)
+    assert "(plant.process_noise.*, plant.actuator_noise.* or plant.sensor_noise.*)" in shown, shown
     assert dash.tune._thread is None and dash.tune.result is None, "nothing ran"
     assert page.get_by_role("button", name="Run auto-tune").is_enabled()
 
