@@ -425,7 +425,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
     def progress(done: int, total: int, best, trials) -> None:
         if not args.quiet:
-            note = f"  best {best.values[0]:.5g} (trial {best.number})" if best is not None else ""
+            note = f"  best {best.values[0]:#.5g} (trial {best.number})" if best is not None else ""
             _progress_bar("trials", done, total, note)
 
     previous = signal.signal(signal.SIGINT, interrupted)
@@ -469,8 +469,8 @@ def _tune_summary(result, where: str) -> str:
         rows.append(
             [
                 "start",
-                *(f"{v:.5g}" for v in start.values),
-                *(f"{held.get(o, float('nan')):.5g}" for o in spec.objectives),
+                *(f"{v:#.5g}" for v in start.values),
+                *(f"{held.get(o, float('nan')):#.5g}" for o in spec.objectives),
             ]
         )
     for t in result.best:
@@ -478,8 +478,8 @@ def _tune_summary(result, where: str) -> str:
         rows.append(
             [
                 f"trial {t.number}",
-                *(f"{v:.5g}" for v in t.values),
-                *(f"{held.get(o, float('nan')):.5g}" for o in spec.objectives),
+                *(f"{v:#.5g}" for v in t.values),
+                *(f"{held.get(o, float('nan')):#.5g}" for o in spec.objectives),
             ]
         )
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]

@@ -116,6 +116,7 @@ class Dashboard:
         self._last_mark = 0.0
         self._iterates: list[np.ndarray] = []
         self._framed: np.ndarray | None = None  # the reference path the cameras were last framed on
+        self._on_screen: tuple[tuple[str, ...], bool] = (("lqr", "ilqr"), False)  # controllers drawn, a pin drawn
         self._closed = threading.Event()
         self._tuned: Tuned | None = None  # the last applied tuning (exported while its weights are on screen)
         gui = server.gui
@@ -127,7 +128,8 @@ class Dashboard:
         with self.results_panel.add_tab("Results", viser.Icon.TABLE):
             self.status = gui.add_markdown("Starting…")
             self.progress = gui.add_progress_bar(0.0, animated=True, visible=False)
-            gui.add_html(legend_html() + table_style_html())
+            gui.add_html(table_style_html())
+            self.legend = gui.add_html(legend_html(("lqr", "ilqr"), pinned=False, monte_carlo=False))
             # buttons, not a button group: a group's buttons cannot be disabled
             self.history = {name: gui.add_button(name, disabled=name != "Pin baseline") for name in HISTORY}
             self.results = gui.add_markdown("")
@@ -397,11 +399,21 @@ class Dashboard:
             if refusal:
                 self.mc_results.content = refusal
                 self.scene.show_bundles(None)
+                self._render_legend()
             else:
                 self.jobs.monte_carlo(solution, request.revision)
         else:
             self.mc_results.content = ""
             self.scene.show_bundles(None)
+            self._render_legend()
+
+    def _render_legend(self) -> None:
+        """The legend of what the scene shows: the controllers drawn, the pin, the Monte Carlo paths."""
+        with self._view_lock:
+            controllers, pinned = self._on_screen
+            html = legend_html(controllers, pinned=pinned, monte_carlo=self.scene.bundles_shown)
+            if self.legend.content != html:
+                self.legend.content = html
 
     def _render_views(self) -> None:
         """Scene, plots, results, status and time slider from the shown solution and baseline."""
@@ -418,6 +430,9 @@ class Dashboard:
         self._framed = problem.r[:, :2]
         with self._view_lock, self.server.atomic():
             self.scene.show(solution, baseline, self._iterates, edges=solution.scenario.edges)
+            drawn = tuple(key for key, result in solution.controllers().items() if result is not None)
+            self._on_screen = (drawn, baseline is not None)
+            self._render_legend()
             if self.time.value > duration:
                 self.time.value = 0.0
             self.time.set_range(duration, problem.dt)
@@ -462,6 +477,7 @@ class Dashboard:
         self.mc_summary = result.summary
         with self._view_lock, self.server.atomic():
             self.scene.show_bundles(result.paths)
+            self._render_legend()
             self.mc_results.content = monte_carlo_markdown(result.summary, result.runs, result.seeds)
 
     # ---- playback ----------------------------------------------------------------------------

@@ -126,6 +126,7 @@ def chart_data(solution: Solution, baseline: Solution | None) -> dict[str, tuple
     return out
 
 
+CHART_PADDING = (14, 24, 0, 0)  # [top, right, bottom, left] px: room for the top tick label (viser's default top is 0)
 ITERATION_TICKS = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000]  # the cost chart's x tick steps
 
 
@@ -172,6 +173,7 @@ class Plots:
                 scales=_SCALES,
                 axes=_axes(y_label),
                 aspect=1.5,
+                padding=CHART_PADDING,
             )
         self.cost = gui.add_uplot(
             placeholder[:2],
@@ -181,6 +183,7 @@ class Plots:
             # whole iterations on x (uPlot's `incrs`: the tick steps it may take); room for "100,000" on y
             axes=({"label": "accepted step", "incrs": ITERATION_TICKS}, {"label": "J [-]", "size": 72}),
             aspect=1.5,
+            padding=CHART_PADDING,
         )
         # the server's (or client's) atomic(): a chart's new series and data arrive together
         self._atomic = gui._owner.atomic  # viser 1.1: the GuiApi's owner

@@ -215,9 +215,9 @@ def monte_carlo_markdown(
     return "\n".join([head, "", *lines, "", _caption(threshold)])
 
 
-def legend_html() -> str:
-    """The scene's legend: reference, each controller (its nested line width), the pinned
-    baseline and the Monte Carlo bundles."""
+def legend_html(controllers: Collection[str] | None = None, pinned: bool = True, monte_carlo: bool = True) -> str:
+    """The scene's legend of what it shows: reference, each controller of `controllers` (keys; None:
+    every one) with its nested line width, the pinned baseline and the Monte Carlo bundles."""
     def bar(color: str, px: float, style: str = "solid") -> str:
         return (
             f'<span style="display:inline-block;width:26px;height:0;border-top:{max(2.0, px / 2):.0f}px {style} '
@@ -225,9 +225,12 @@ def legend_html() -> str:
         )
 
     items = [bar(hex_color(REFERENCE_COLOR), 2) + "reference"]
-    items += [bar(hex_color(c.color), line_px(i)) + c.label for i, c in enumerate(CONTROLLERS)]
-    items.append(bar(hex_color(BASELINE_COLOR), 8, "dashed") + "pinned")
-    items.append(bar(hex_color(lighten(CONTROLLERS[0].color, BUNDLE_LIGHTEN)), 2) + "Monte Carlo runs (thin)")
+    items += [bar(hex_color(c.color), line_px(i)) + c.label for i, c in enumerate(CONTROLLERS)
+              if controllers is None or c.key in controllers]  # fmt: skip
+    if pinned:
+        items.append(bar(hex_color(BASELINE_COLOR), 8, "dashed") + "pinned")
+    if monte_carlo:
+        items.append(bar(hex_color(lighten(CONTROLLERS[0].color, BUNDLE_LIGHTEN)), 2) + "Monte Carlo runs (thin)")
     kept = (f'<span style="white-space:nowrap">{item}</span>' for item in items)  # an item never breaks inside
     return '<div style="font-size:0.85em;line-height:1.9">' + "".join(kept) + "</div>"
 

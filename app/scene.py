@@ -311,6 +311,11 @@ class TrackScene:
         self._iterates_wanted = visible
         self.iterates.visible = visible and self._has_iterates
 
+    @property
+    def bundles_shown(self) -> bool:
+        """Whether Monte Carlo paths are drawn."""
+        return self._bundle_paths is not None
+
     def show_bundles(self, paths: dict[str, np.ndarray] | None) -> None:
         """Draw each controller's Monte Carlo xy paths `(runs, N, 2)` (m) by key; None hides them."""
         with self._lock, self.server.atomic():

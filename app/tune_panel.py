@@ -37,6 +37,7 @@ from .controllers import BY_KEY
 from .metrics import plain_markdown
 from .panel import CheckedSlider, script_html
 from .params import Param
+from .plots import CHART_PADDING
 from .results import metric
 from .tune import (
     DEFAULT_RUNS,
@@ -63,7 +64,6 @@ PICK_RADIUS_PX = 12
 RUNS = Param("seeds K", "int", DEFAULT_RUNS, "Auto-tune", "closed loops per trial; K more seeds are held out", 2, 50, 1)
 TRIALS = Param("trials", "int", DEFAULT_TRIALS, "Auto-tune", "weights tried", 4, 400, 1)
 REFUSED = "⚠ Auto-tune not run: "  # how a refusal of the settings begins (`refusal_markdown`)
-CHART_PADDING = (14, 24, 0, 0)  # [top, right, bottom, left] px: room for the top tick label (viser's default top is 0)
 
 PICK_JS = """
 (function () {

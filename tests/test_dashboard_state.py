@@ -67,15 +67,16 @@ def test_a_later_refusal_takes_the_earlier_one_from_under_its_box(dashboard):
 def test_pin_is_an_undo_step(dashboard):
     d = dashboard
     first = d.solution
+    assert "pinned" not in d.legend.content and "MPC" not in d.legend.content  # the legend: what is drawn
     d._on_history("Pin baseline")
-    assert d.state.baseline is first
+    assert d.state.baseline is first and "pinned" in d.legend.content
     d.controls["cost.Q.x"].commit("50")
     assert d.wait_idle(60) and d.solution is not first
     assert "iLQR vs pin" in d.results.content
     d._on_history("Undo")  # the Q.x change
     assert d.config["cost.Q.x"] == 10.0 and d.state.baseline is first
     d._on_history("Undo")  # the pin
-    assert d.state.baseline is None
+    assert d.state.baseline is None and "pinned" not in d.legend.content
 
 
 def blocking_monte_carlo(entered: threading.Event, release: threading.Event):

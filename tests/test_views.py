@@ -299,6 +299,9 @@ def test_monte_carlo_table(default):
 def test_legend_names_every_controller_and_the_pin():
     html = legend_html()
     assert all(label in html for label in ("reference", "LQR", "iLQR", "MPC", "pinned"))
+    # trial: the legend listed MPC, the pin and the Monte Carlo paths when none of them was on screen
+    shown = legend_html(("lqr", "ilqr"), pinned=False, monte_carlo=False)
+    assert "iLQR" in shown and "LQR" in shown and not any(x in shown for x in ("MPC", "pinned", "Monte Carlo"))
 
 
 def test_a_closed_loop_that_ran_away_is_flagged_on_the_dashboard_and_never_better(default):
