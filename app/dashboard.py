@@ -160,7 +160,10 @@ class Dashboard:
             )
         with self.panel.tabs.add_tab("Auto-tune"):
             self.tune = TunePanel(gui, lambda: self.state.config, self._apply_config)
-        self.panel.add_checked(self.time, self.speed, self.tune.runs, self.tune.trials)  # typed like the settings
+        self.checked = (self.time, self.speed, self.tune.runs, self.tune.trials)
+        self.panel.add_checked(*self.checked)  # typed like the settings
+        for slider in self.checked:
+            slider.on_refused = lambda slider=slider: self._checked_refused(slider)
         with self.panel.tabs.add_tab("File"):
             self.export = gui.add_button("Export YAML", icon=viser.Icon.DOWNLOAD)
             self.upload = gui.add_upload_button("Load YAML", icon=viser.Icon.UPLOAD, mime_type="*/*")
@@ -321,6 +324,17 @@ class Dashboard:
                 self._after(outcome, list(self.controls))
         self._render_views()
 
+    def _checked_refused(self, slider: CheckedSlider) -> None:
+        """Only the latest refusal is marked: a slider outside the config refused a value, so the
+        settings' refusals and the other such sliders' go."""
+        for other in self.checked:
+            if other is not slider and other.message.visible:
+                other.message.visible = False
+        with self.state.lock:
+            if self.state.refused:
+                self.state.refused.clear()
+                self._render_inputs([])  # the boxes whose refusal is no longer the latest show none
+
     def _render_inputs(self, keys: list[str], keep_text: set[str] = frozenset()) -> None:
         """Show the config in the controls, which apply, which are modified and which refused
         (a refused box in `keep_text` keeps the typed text)."""
@@ -329,6 +343,10 @@ class Dashboard:
         with self.state.lock:
             config, refused = self.state.config, dict(self.state.refused)
             shape, model = config["path.shape"], get_model(config["model"])
+            if refused:  # only the latest refusal is marked: a setting's, not an older one outside the config
+                for slider in self.checked:
+                    if slider.message.visible:
+                        slider.message.visible = False
             self.panel.show_modified(config)
             # a box whose refusal is no longer the latest shows none (only the latest refusal is marked)
             stale = [k for k, c in self.controls.items() if c.message.visible and k not in refused and k not in keys]

@@ -282,6 +282,7 @@ class CheckedSlider:
         self._quiet = threading.local()
         self._good = coerce(param, param.default)
         self._on_change = on_change  # called with each good value taken (outside the lock)
+        self.on_refused: Callable[[], None] | None = None  # called after it shows a refusal (set by the dashboard)
         self.revert: Callable[[str], None] | None = None  # show a text in the box (set by the panel)
         self.main = gui.add_slider(self.label, param.min, param.max, param.step, self._good, hint=self._hint())
         self.message = gui.add_markdown("", visible=False)
@@ -344,12 +345,17 @@ class CheckedSlider:
                     self._show(self._good)
                 elif how == "blur" and self.revert is not None:
                     self.revert(format_value(self.param, self._good))
-                return
-            if self.message.visible:
-                self.message.visible = False  # first: whoever sees the new value sees no refusal
-            self._good = value
-            self._show(value)
-        if self._on_change is not None:  # outside the lock: the callback may take the caller's locks
+                refused = True
+            else:
+                refused = False
+                if self.message.visible:
+                    self.message.visible = False  # first: whoever sees the new value sees no refusal
+                self._good = value
+                self._show(value)
+        # the callbacks outside the lock: they may take the caller's locks
+        if refused and self.on_refused is not None:
+            self.on_refused()
+        elif not refused and self._on_change is not None:
             self._on_change(value)
 
     def _show(self, value: Any) -> None:

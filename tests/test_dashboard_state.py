@@ -64,6 +64,22 @@ def test_a_later_refusal_takes_the_earlier_one_from_under_its_box(dashboard):
     assert d.wait_idle(60)
 
 
+def test_a_refusal_outside_the_config_and_a_settings_refusal_replace_each_other(dashboard):
+    """Review: a refused playback speed stayed under its box beside a later refused setting (two marked
+    at once), and the other way round."""
+    d = dashboard
+    dt = d.controls["dt"]
+    dt.commit("0")
+    assert dt.message.visible and "dt" in d.state.refused
+    d.speed.commit("100")
+    assert d.speed.message.visible and not dt.message.visible and not d.state.refused
+    d.tune.trials.commit("1")
+    assert d.tune.trials.message.visible and not d.speed.message.visible
+    dt.commit("0")
+    assert dt.message.visible and not d.tune.trials.message.visible
+    assert d.speed.value == 1.0 and d.config["dt"] == 0.1, "nothing refused was applied"
+
+
 def test_pin_is_an_undo_step(dashboard):
     d = dashboard
     first = d.solution
