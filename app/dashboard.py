@@ -116,7 +116,6 @@ class Dashboard:
         self._last_mark = 0.0
         self._iterates: list[np.ndarray] = []
         self._framed: np.ndarray | None = None  # the reference path the cameras were last framed on
-        self._on_screen: tuple[tuple[str, ...], bool] = (("lqr", "ilqr"), False)  # controllers drawn, a pin drawn
         self._closed = threading.Event()
         self._tuned: Tuned | None = None  # the last applied tuning (exported while its weights are on screen)
         gui = server.gui
@@ -325,15 +324,15 @@ class Dashboard:
         self._render_views()
 
     def _checked_refused(self, slider: CheckedSlider) -> None:
-        """Only the latest refusal is marked: a slider outside the config refused a value, so the
-        settings' refusals and the other such sliders' go."""
+        """A slider outside the config refused a value: its refusal is the latest, so it is the one
+        marked (the settings' and the other such sliders' marks go) and the one the status says."""
         for other in self.checked:
-            if other is not slider and other.message.visible:
-                other.message.visible = False
+            if other is not slider:
+                other.clear_refusal()
         with self.state.lock:
-            if self.state.refused:
-                self.state.refused.clear()
-                self._render_inputs([])  # the boxes whose refusal is no longer the latest show none
+            self.state.refuse_outside(slider.label, slider.refusal)
+            self._render_inputs([])  # the boxes whose refusal is no longer the latest show none
+        self._render_status()
 
     def _render_inputs(self, keys: list[str], keep_text: set[str] = frozenset()) -> None:
         """Show the config in the controls, which apply, which are modified and which refused
@@ -345,8 +344,7 @@ class Dashboard:
             shape, model = config["path.shape"], get_model(config["model"])
             if refused:  # only the latest refusal is marked: a setting's, not an older one outside the config
                 for slider in self.checked:
-                    if slider.message.visible:
-                        slider.message.visible = False
+                    slider.clear_refusal()
             self.panel.show_modified(config)
             # a box whose refusal is no longer the latest shows none (only the latest refusal is marked)
             stale = [k for k, c in self.controls.items() if c.message.visible and k not in refused and k not in keys]
@@ -428,8 +426,8 @@ class Dashboard:
     def _render_legend(self) -> None:
         """The legend of what the scene shows: the controllers drawn, the pin, the Monte Carlo paths."""
         with self._view_lock:
-            controllers, pinned = self._on_screen
-            html = legend_html(controllers, pinned=pinned, monte_carlo=self.scene.bundles_shown)
+            controllers, pinned, monte_carlo = self.scene.shown
+            html = legend_html(controllers, pinned=pinned, monte_carlo=monte_carlo)
             if self.legend.content != html:
                 self.legend.content = html
 
@@ -448,12 +446,8 @@ class Dashboard:
         self._framed = problem.r[:, :2]
         with self._view_lock, self.server.atomic():
             self.scene.show(solution, baseline, self._iterates, edges=solution.scenario.edges)
-            drawn = tuple(key for key, result in solution.controllers().items() if result is not None)
-            self._on_screen = (drawn, baseline is not None)
             self._render_legend()
-            if self.time.value > duration:
-                self.time.value = 0.0
-            self.time.set_range(duration, problem.dt)
+            self.time.set_range(duration, problem.dt)  # a time beyond the new run goes back to 0
             k = self.scene.set_time(self.time.value)
             self.plots.show(solution, baseline, k)
             pin_note = "\n\n*The pinned baseline tracks another reference (path, dt or N): not compared.*"
@@ -529,10 +523,7 @@ class Dashboard:
             with self._play_lock:
                 if not self._playback.playing:
                     continue
-                t = self.time.value + period * self.speed.value
-                at_end = t >= self.time.max
-            self.time.value = min(t, self.time.max)
-            if at_end:
+            if self.time.advance(period * self.speed.value):  # at the end of the run
                 self.set_playing(False)
 
     # ---- files -------------------------------------------------------------------------------

@@ -159,9 +159,8 @@ def policy_c_header(policy: AffinePolicy) -> str:
     guard = f"TRACKTUNE_{policy.controller.upper()}_{policy.model.upper()}_H"
     note = f" *\n * {MPC_NOTE}.\n" if policy.controller == "mpc" else ""
     limit_lines = (
-        ["#define TRACKTUNE_HAS_LIMITS 1"]
+        ["#define TRACKTUNE_HAS_LIMITS 1 /* the drive's: it saturates there; the law does not clamp */"]
         + [f"#define TRACKTUNE_{k.upper()} {_num(v)}" for k, v in limits.items()]
-        + [f"static const double {p}limits[TRACKTUNE_NU] = {{TRACKTUNE_V_MAX, TRACKTUNE_OMEGA_MAX}};"]
         if limits
         else ["#define TRACKTUNE_HAS_LIMITS 0"]
     )
@@ -218,11 +217,7 @@ static inline void {p}control(int k, const double *x, double *u)
     for (i = 0; i < TRACKTUNE_NU; ++i) {{
         double s = 0.0;
         for (j = 0; j < TRACKTUNE_NX; ++j) s += {p}gains[k][i][j] * dx[j];
-        u[i] = {p}plan_controls[k][i] + s;
-#if TRACKTUNE_HAS_LIMITS
-        if (u[i] > {p}limits[i]) u[i] = {p}limits[i];
-        if (u[i] < -{p}limits[i]) u[i] = -{p}limits[i];
-#endif
+        u[i] = {p}plan_controls[k][i] + s; /* not clamped: the drive saturates (TRACKTUNE_V_MAX, ...) */
     }}
 }}
 

@@ -4,6 +4,7 @@ of every other value). No GUI imports: the CLI loads it without viser."""
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Collection
 from dataclasses import dataclass
@@ -54,14 +55,20 @@ NOT_SHOWN = ("status", "error", "reason", "closed_loop", "closed_loop_reason")  
 LARGE = 1e7  # values this large are shown in 4 significant digits (a runaway's effort: no 30-digit fixed point)
 
 
-_MARKDOWN_SPECIAL = re.compile(r"([\\`*<>~])")  # what markdown or HTML would read in a plain message
+_MARKDOWN_SPECIAL = re.compile(r"([\\`*_<>&~]|\](?=\())")  # what markdown or HTML would read in plain text
 
 
 def plain_markdown(text: str) -> str:
     """`text` (a message, a file name) shown as it is in a markdown element: backslashes, backticks, `*`,
-    `~` and `<`, `>` escaped (`noise.*, ...` is not italics, a file named `<img ...>` is text); brackets
-    and intraword underscores, which markdown leaves as they are here, are kept."""
+    `_`, `&`, `~`, `<`, `>` and a `]` before `(` (a link) escaped (`noise.*, ...` is not italics, a file
+    named `<img ...>` or `_v2_` is text, `[a](b)` no link); a range's brackets stay as they are."""
     return _MARKDOWN_SPECIAL.sub(r"\\\1", text)
+
+
+def reasons_markdown(errors: dict[str, str]) -> str:
+    """Refusal reasons as markdown: each key (a setting, an argument, a file's name) as code, its reason
+    as plain text (`plain_markdown`), separated by `;`."""
+    return "; ".join(f"`{key.replace('`', chr(39))}`: {plain_markdown(why)}" for key, why in errors.items())
 
 
 def plural(count: int, word: str) -> str:
@@ -102,17 +109,21 @@ def better(
     it or printing equal to it tie), when they beat every other value by more than `threshold` and
     do not print equal to it; "≈" when no controller does; "" when the metric is not compared.
     A controller in `ran_away` (its closed loop diverged) is never better: the others are compared
-    among themselves; one left alone is better where its value is also the lowest (never where the
-    runaway's prints lower: the column does not contradict the values); where all ran away, none is."""
+    among themselves, and only where no runaway's value prints lower than their best (the column never
+    contradicts the values); where all ran away, none is. NaN values are not compared."""
     if m.lower_is_better is None or len(values) < 2:
         return ""
     kept = {key: value for key, value in values.items() if key not in ran_away}
-    if len(kept) < len(values):
-        if len(kept) < 2:
-            lowest = min(values.values())
-            return ", ".join(BY_KEY[key].label for key, value in kept.items() if fmt(m, value) == fmt(m, lowest)
-                             or value <= lowest)  # fmt: skip
-        values = kept
+    if not kept or any(math.isnan(value) for value in kept.values()):  # none, or one without a value: no verdict
+        return ""
+    if len(kept) < len(values):  # compared among themselves, where no runaway prints lower than their best
+        best_kept = min(kept.values())
+        away = [value for key, value in values.items() if key in ran_away and not math.isnan(value)]
+        if any(value < best_kept and fmt(m, value) != fmt(m, best_kept) for value in away):
+            return ""
+        if len(kept) == 1:
+            return ", ".join(BY_KEY[key].label for key in kept)
+    values = kept
     lowest = min(values.values())
 
     def close(value: float) -> bool:

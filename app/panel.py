@@ -27,6 +27,7 @@ from typing import Any
 import viser
 
 from .config import Config, coerce
+from .metrics import reasons_markdown
 from .params import PARAMS, Param
 
 LOG_STEP = 0.01  # log10 units per log-slider step
@@ -283,6 +284,7 @@ class CheckedSlider:
         self._good = coerce(param, param.default)
         self._on_change = on_change  # called with each good value taken (outside the lock)
         self.on_refused: Callable[[], None] | None = None  # called after it shows a refusal (set by the dashboard)
+        self.refusal = ""  # why the last refused value was refused
         self.revert: Callable[[str], None] | None = None  # show a text in the box (set by the panel)
         self.main = gui.add_slider(self.label, param.min, param.max, param.step, self._good, hint=self._hint())
         self.message = gui.add_markdown("", visible=False)
@@ -297,14 +299,35 @@ class CheckedSlider:
         return self.param.max
 
     def set_range(self, high: float, step: float) -> None:
-        """A new upper bound and step (the playback time: the run's duration and dt); a value above it
-        becomes the bound."""
+        """A new upper bound and step (the playback time: the run's duration and dt); a value beyond it
+        goes back to the lower bound (the start of the new run)."""
         with self._lock:
             self.param = replace(self.param, max=high, step=step)
             self.main.max, self.main.step, self.main.hint = high, step, self._hint()
-            beyond = self._good > high
-        if beyond:
-            self.value = high
+            moved = self._good > high
+            if moved:
+                self._good = self.param.min
+                self._show(self._good)
+        if moved and self._on_change is not None:
+            self._on_change(self.param.min)
+
+    def advance(self, by: float) -> bool:
+        """Move the value `by` up, to the upper bound at most (a playback step: read and written under
+        the lock, so a `set_range` between cannot make it refuse); whether it is at the bound."""
+        with self._lock:
+            value = min(self._good + by, self.param.max)
+            self._good = value
+            self._show(value)
+            at_end = value >= self.param.max
+        if self._on_change is not None:
+            self._on_change(value)
+        return at_end
+
+    def clear_refusal(self) -> None:
+        """Take the refusal mark away (a later refusal elsewhere is the one marked)."""
+        with self._lock:
+            if self.message.visible:
+                self.message.visible = False
 
     @property
     def uuid(self) -> str:
@@ -339,7 +362,8 @@ class CheckedSlider:
             try:
                 value = coerce(self.param, raw)
             except ValueError as exc:
-                self.message.content = refusal_html(f"`{self.label}`: {exc}")
+                self.refusal = str(exc)
+                self.message.content = refusal_html(reasons_markdown({self.label: self.refusal}))
                 self.message.visible = True
                 if how == "live":  # a slider or a value from Python: back to the last good value at once
                     self._show(self._good)

@@ -68,12 +68,14 @@ class Param:
 
 
 def bound_text(x: float) -> str:
-    """`x` as the range shows it: `%g` where that reads back as `x`, else the shortest text that does
-    (`repr`: pi reads 3.141592653589793). The bound itself, not a rounding of it: every number the text
-    admits is accepted and every number above it refused (a rounded 3.141592 left 3.1415926 accepted
-    beyond the range it stated)."""
-    short = f"{x:g}"
-    return short if float(short) == x else repr(float(x))
+    """`x` in the fewest significant digits (6 at least) that read back as `x` itself: 1234567, 1e+06,
+    0.05, pi as 3.141592653589793. A range shows its bounds so (not a rounding of them: a rounded
+    3.141592 left 3.1415926 accepted beyond the range it stated), a refusal the number it read."""
+    for digits in range(6, 18):
+        text = f"{x:.{digits}g}"
+        if float(text) == x:
+            return text
+    return repr(float(x))
 
 
 def _state_names() -> list[str]:

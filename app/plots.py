@@ -1,5 +1,6 @@
 """uPlot charts of a solution against time (s): position and heading error, v and omega (with
-the plant's limits when they are on), the cost by term, and iLQR's cost after each accepted step.
+what the robot can run at the plant's limits when they are on: the limits times the mismatch scales), the
+cost by term, and iLQR's cost after each accepted step.
 
 Every series is finite (uPlot's scales turn NaN on a NaN): the applied controls `(N-1,)` are
 held over the last knot, a pinned baseline is interpolated onto the solution's time grid (held
@@ -85,7 +86,7 @@ def _on_grid(t: np.ndarray, t_source: np.ndarray, y: np.ndarray) -> np.ndarray:
 def chart_data(solution: Solution, baseline: Solution | None) -> dict[str, tuple[list[dict], list[np.ndarray]]]:
     """Per time chart the series configs and the `(N,)` y arrays (before decimation, without
     the time axis and the elapsed shading): the reference (v, omega), each controller, the
-    baseline's controllers (dashed, pale) and the limits (v, omega, when on)."""
+    baseline's controllers (dashed, pale) and what the robot can run at the limits (v, omega, when on)."""
     problem = solution.scenario.problem
     N, dt = problem.N, problem.dt
     t = np.arange(N) * dt

@@ -312,9 +312,15 @@ class TrackScene:
         self.iterates.visible = visible and self._has_iterates
 
     @property
-    def bundles_shown(self) -> bool:
-        """Whether Monte Carlo paths are drawn."""
-        return self._bundle_paths is not None
+    def shown(self) -> tuple[tuple[str, ...], bool, bool]:
+        """What is drawn (the legend's entries): the controllers (keys) with a closed loop, whether a
+        pinned baseline is, whether Monte Carlo paths are."""
+        with self._lock:
+            if not self._drawn:
+                return (), False, self._bundle_paths is not None
+            solution, baseline = self._drawn[:2]
+            keys = tuple(key for key, result in solution.controllers().items() if result is not None)
+            return keys, baseline is not None, self._bundle_paths is not None
 
     def show_bundles(self, paths: dict[str, np.ndarray] | None) -> None:
         """Draw each controller's Monte Carlo xy paths `(runs, N, 2)` (m) by key; None hides them."""

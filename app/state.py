@@ -19,7 +19,7 @@ from typing import Any
 
 from .config import Config, ConfigError
 from .controllers import BY_KEY
-from .metrics import plain_markdown, plural
+from .metrics import plain_markdown, plural, reasons_markdown
 from .session import Solution, all_iterations
 
 MAX_HISTORY = 100  # undo steps kept
@@ -66,12 +66,6 @@ def error_map(exc: Exception) -> dict[str, str]:
     return {"": str(exc)}
 
 
-def _reasons(errors: dict[str, str]) -> str:
-    """The reasons of a refusal as markdown: each key (a setting, or a file's name) as code, its reason as
-    plain text (`plain_markdown`: a typed `<b>` or a `*` in a message is shown as it is)."""
-    return "; ".join(f"`{key.replace('`', chr(39))}`: {plain_markdown(why)}" for key, why in errors.items())
-
-
 class DashboardState:
     """Config, solution, baseline, history and status of one dashboard.
 
@@ -99,7 +93,7 @@ class DashboardState:
         self.baseline: Solution | None = None
         self.undo_stack: list[Snapshot] = []
         self.redo_stack: list[Snapshot] = []
-        self.refused: dict[str, str] = {}  # key -> why its last typed value was refused
+        self.refused: dict[str, str] = {}  # key -> why its last typed value was refused (markdown)
         self.notice = ""  # the last user-facing event (saved, loaded, refused, undone), kept until the next one
         self.progress = ""  # what the solver is doing now ("" when idle)
 
@@ -161,15 +155,21 @@ class DashboardState:
         with self.lock:
             return self._refuse(exc, {})
 
+    def refuse_outside(self, label: str, why: str) -> None:
+        """A control outside the config (the playback speed, the tuning budget) refused a value: the
+        status says so and the settings' refusals are no longer the latest (none stays marked)."""
+        with self.lock:
+            self._refuse(ConfigError([(label, why)]), {})
+
     def _refuse(self, exc: Exception, changes: dict[str, Any]) -> Outcome:
         errors = error_map(exc)
         self.refused.clear()  # only the latest refusal is marked: older ones do not pile up under their boxes
         for key in changes:  # a refused input is marked at its control (a refused file: in the status only)
             # its own error, or what it clashes with (path.shape 'file' without a path names path.file)
             own = errors.get(key)
-            self.refused[key] = plain_markdown(own) if own else _reasons(errors)
+            self.refused[key] = plain_markdown(own) if own else reasons_markdown(errors)
         kept = " Kept the last good result." if self.solution is not None else ""
-        message = _reasons(errors)
+        message = reasons_markdown(errors)
         self.notice = f"⚠ Not applied. {message}.{kept}"
         return Outcome(Verdict.REFUSED, self.config, self.revision, errors)
 

@@ -34,7 +34,7 @@ import viser
 
 from .config import Config, ConfigError
 from .controllers import BY_KEY
-from .metrics import plain_markdown
+from .metrics import reasons_markdown
 from .panel import CheckedSlider, script_html
 from .params import Param
 from .plots import CHART_PADDING
@@ -360,7 +360,7 @@ def front_line(second: np.ndarray) -> np.ndarray:
 def refusal_markdown(exc: ConfigError) -> str:
     """The status of a tuning refused before it ran: each reason with what it names (the tab's
     control for a CLI argument: `controller`, not `--controller`)."""
-    return REFUSED + "; ".join(f"`{k.removeprefix('--')}`: {plain_markdown(m)}" for k, m in exc.errors)
+    return REFUSED + reasons_markdown({key.removeprefix("--"): why for key, why in exc.errors})
 
 
 def preview_markdown(result: TuneResult, trial: Trial) -> str:

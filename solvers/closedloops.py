@@ -22,7 +22,7 @@ import numpy as np
 
 from .backends import BackendChoice
 from .models import POSE
-from .plants import PLANT_KINDS, PlantSpec, command, draw_noise, move, saturate_and_scale, speed_source
+from .plants import PLANT_KINDS, PlantSpec, draw_noise, feedback, move, saturate_and_scale, speed_source
 from .problem import TrackingProblem, run_measures
 
 
@@ -53,9 +53,8 @@ def closed_loops(
     seeds: list[int] | range,
     backend: BackendChoice = BackendChoice(),
 ) -> ClosedLoops:
-    """The law `u_k = plan_controls[k] + gains[k] @ (y_k - plan_states[k])`, clamped to the limits
-    (`plants.command`), closed on `spec`'s plant once per seed (the spec's own `seed` is ignored),
-    from the problem's x0.
+    """The law `u_k = plan_controls[k] + gains[k] @ (y_k - plan_states[k])` closed on `spec`'s
+    plant once per seed (the spec's own `seed` is ignored), from the problem's x0.
 
     `plan_states: (N, n)`, `plan_controls: (N-1, m)`, `gains: (N-1, m, n)`; `backend` the
     caller's choice: the numba loops where it selects "numba" for the problem (by the problem's
@@ -78,11 +77,11 @@ def _numpy_loops(problem, plan_states, plan_controls, gains, spec, noise):
     S, (N, n), m = noise.process.shape[0], plan_states.shape, plan_controls.shape[1]
     X, applied, commands = np.empty((S, N, n)), np.empty((S, N - 1, m)), np.empty((S, N - 1, m))
     X[:, 0] = problem.x0
-    lag, alpha, limits = None, spec.lag_gain(problem.dt), np.asarray(spec.limits, dtype=float)
+    lag, alpha = None, spec.lag_gain(problem.dt)
     for k in range(N - 1):
         seen = X[:, k].copy()
         seen[:, POSE] += noise.sensor[:, k]
-        commands[:, k] = command(plan_controls[k], gains[k], seen - plan_states[k], limits)
+        commands[:, k] = feedback(plan_controls[k], gains[k], seen - plan_states[k])
         arrived = commands[:, max(0, k - spec.delay_steps)]
         lag = arrived if lag is None or alpha == 1.0 else lag + alpha * (arrived - lag)
         applied[:, k] = saturate_and_scale(spec, lag + noise.actuator[:, k])

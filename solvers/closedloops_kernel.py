@@ -56,7 +56,7 @@ def loops(
                 acc = 0.0
                 for i in range(n):
                     acc += K[k, j, i] * (seen[i] - plan_X[k, i])
-                commands[s, k, j] = min(max(plan_U[k, j] + acc, -limits[j]), limits[j])  # plants.command
+                commands[s, k, j] = plan_U[k, j] + acc
             arrived = max(0, k - delay)
             for j in range(m):
                 c = commands[s, arrived, j]

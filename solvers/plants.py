@@ -5,9 +5,8 @@ One control period k of a closed loop, in order:
 
 1. the controller sees `y_k = x_k + sensor noise` on the pose (x, y, theta); the other states
    are seen as they are; the metrics always measure the true state `x_k`;
-2. it commands `u_k`: the feedback law on `y_k`, clamped to the limits (`command`; the exported
-   controller clamps it the same way, so the robot is never sent more than its limits and what it
-   is sent is what the rest of the period acts on);
+2. it commands `u_k` (the feedback law on `y_k`, as it is: the exported law is the same, and
+   the drive saturates below, after the delay, the lag and the actuator noise);
 3. the command reaches the actuators `delay_steps` periods late: `c_k = u_{k-d}` (until the
    first command has come through, the robot runs `u_0`);
 4. first-order actuator lag of time constant `actuator_lag` tau (s), sampled once per period:
@@ -152,11 +151,10 @@ def rk4_unicycle(pose: np.ndarray, v, omega, dt: float, substeps: int) -> np.nda
     return p
 
 
-def command(plan_control: np.ndarray, gain: np.ndarray, error: np.ndarray, limits: np.ndarray) -> np.ndarray:
-    """The controller's command: `plan_control + gain @ error` clamped to `|u| <= limits: (m,)` (inf:
-    none), as the exported law (`AffinePolicy.control`). Batched over `error: (..., n)`, `gain: (m, n)`,
-    written elementwise so that every seed of a batch gets the bits of its own one-seed run."""
-    return np.clip(plan_control + (gain * error[..., None, :]).sum(axis=-1), -limits, limits)
+def feedback(plan_control: np.ndarray, gain: np.ndarray, error: np.ndarray) -> np.ndarray:
+    """`plan_control + gain @ error` batched over `error: (..., n)`, `gain: (m, n)`, written
+    elementwise so that every seed of a batch gets the bits of its own one-seed run."""
+    return plan_control + (gain * error[..., None, :]).sum(axis=-1)
 
 
 def saturate_and_scale(spec: PlantSpec, u: np.ndarray) -> np.ndarray:

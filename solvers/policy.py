@@ -3,9 +3,11 @@
 A tuned controller is the plan and its time-varying gains (`tracktune export` writes them as
 JSON, CSV, NumPy `.npz` or a C header, schema `tracktune.policy/1`). The law at knot k is
 
-    u_k = clip(plan_controls[k] + gains[k] @ (x_k - plan_states[k]), -limits, limits)
+    u_k = plan_controls[k] + gains[k] @ (x_k - plan_states[k])
 
-with the heading entry of `x_k - plan_states[k]` wrapped to [-pi, pi) (`wrap_heading_error`:
+not clamped (the `limits` are the drive's: it saturates what it is sent, after its delay, lag and
+noise, as the simulated plant does; a clamp here would change the loop wherever lag or noise acts
+on a command beyond them), with the heading entry of `x_k - plan_states[k]` wrapped to [-pi, pi) (`wrap_heading_error`:
 the robot may report its heading wrapped while the plan's is unwrapped), and `k` past the end
 holding the last knot (k = N-2). Inside [-pi, pi) the wrap is the identity to the last bit, so
 the law equals the solvers' closed loop (`solvers.sim.closed_loop`, plain differences)
@@ -30,9 +32,10 @@ import numpy as np
 
 SCHEMA = "tracktune.policy/1"
 LAW = (
-    "u_k = plan_controls[k] + gains[k] @ (x_k - plan_states[k]), then each control clipped to "
-    "[-limit, limit] when limits is not null; the heading entry of x_k - plan_states[k] is wrapped to "
-    "[-pi, pi); k past the end (k > N-2) holds the last knot N-2, k < 0 the first"
+    "u_k = plan_controls[k] + gains[k] @ (x_k - plan_states[k]), sent as it is (limits, when not null, are "
+    "the drive's: it saturates there, as the simulated plant does after its delay, lag and noise); the heading "
+    "entry of x_k - plan_states[k] is wrapped to [-pi, pi); k past the end (k > N-2) holds the last knot N-2, "
+    "k < 0 the first"
 )
 HEADING_NOTE = (
     "the heading entry (state index heading.index) of x_k - plan_states[k] is wrapped to [-pi, pi) as "
@@ -68,10 +71,11 @@ class AffinePolicy:
     """A time-varying affine state feedback along a plan.
 
     `plan_states: (N, n)`, `plan_controls: (N-1, m)`, `gains: (N-1, m, n)`, `dt`: s per knot;
-    `limits: (m,)` symmetric bounds |u_i| <= limits[i] (m/s, rad/s) or None; `heading_index`:
-    the state entry whose difference is wrapped (None: no wrap). Arrays are copied read-only.
-    The state `x` given to `control` is the model's: for diffdrive7, after the pose, the last
-    command sent (v m/s, omega rad/s) and its change from the one before (the robot keeps them).
+    `limits: (m,)` the drive's symmetric bounds |u_i| <= limits[i] (m/s, rad/s) or None (the law
+    does not clamp: the drive saturates); `heading_index`: the state entry whose difference is
+    wrapped (None: no wrap). Arrays are copied read-only. The state `x` given to `control` is the
+    model's: for diffdrive7, after the pose, the speeds run in the last period (v m/s, omega rad/s:
+    the robot's measured ones) and their change from the period before.
     """
 
     plan_states: np.ndarray
@@ -144,7 +148,7 @@ class AffinePolicy:
         if self.heading_index is not None:
             dx[self.heading_index] = wrap_heading_error(dx[self.heading_index])
         u = self.plan_controls[k] + self.gains[k] @ dx
-        return u if self.limits is None else np.clip(u, -self.limits, self.limits)
+        return u  # not clamped: the drive saturates at `limits` (module docstring)
 
     def knot_at_time(self, t: float) -> int:
         """The knot of time `t` (s since the start): k = floor(t / dt) (zero-order hold), clamped."""

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .backends import Backend, BackendChoice, Expansion
-from .plants import command
+from .plants import feedback
 from .problem import Plant, Status, TrackingProblem, check_plant
 from .results import AffineLaw, ControllerResult, SolverStats, measured_result
 
@@ -47,17 +47,16 @@ def plant_loop(
     problem: TrackingProblem, plan_states: np.ndarray, plan_controls: np.ndarray, gains: np.ndarray, plant: Plant
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The closed loop on a stateful `plants.Plant`, one period at a time from the problem's x0:
-    the law acts on what the plant lets the controller see (`plant.observe`), its command clamped to
-    the plant's limits (`plants.command`). Returns the true states `(N, n)`, the applied controls
-    `(N-1, m)` (what the robot ran) and the commands `(N-1, m)`;
+    the law acts on what the plant lets the controller see (`plant.observe`). Returns the true
+    states `(N, n)`, the applied controls `(N-1, m)` (what the robot ran) and the commands `(N-1, m)`;
     `TypeError` naming `plant` where it is not a `problem.Plant`."""
     check_plant(plant)
     N = plan_states.shape[0]
     X, commands = np.empty((N, problem.model.n)), np.empty(plan_controls.shape)
     X[0] = problem.x0
-    start, limits = len(plant.history), np.asarray(plant.spec.limits, dtype=float)
+    start = len(plant.history)
     for k in range(N - 1):
-        commands[k] = command(plan_controls[k], gains[k], plant.observe(X[k]) - plan_states[k], limits)
+        commands[k] = feedback(plan_controls[k], gains[k], plant.observe(X[k]) - plan_states[k])
         X[k + 1] = plant(X[k], commands[k])
     return X, np.array(plant.history[start:]).reshape(commands.shape), commands
 

@@ -72,6 +72,18 @@ static void step(const double *x, const double *u, double *out)
 #endif
 }
 
+/* the robot's drive: it saturates what it is sent (the law does not clamp) */
+static void drive(double *u)
+{
+#if TRACKTUNE_HAS_LIMITS
+    const double limits[TRACKTUNE_NU] = {TRACKTUNE_V_MAX, TRACKTUNE_OMEGA_MAX};
+    int i;
+    for (i = 0; i < TRACKTUNE_NU; ++i) u[i] = u[i] > limits[i] ? limits[i] : u[i] < -limits[i] ? -limits[i] : u[i];
+#else
+    (void)u;
+#endif
+}
+
 static void print(const char *tag, const double *v, int count)
 {
     int i;
@@ -96,6 +108,7 @@ int main(int argc, char **argv)
     for (i = 0; i < TRACKTUNE_NX; ++i) x[i] = strtod(argv[1 + i], NULL);
     for (k = 0; k < TRACKTUNE_N_KNOTS - 1; ++k) {
         tracktune_control(k, x, u);
+        drive(u);
         print("X", x, TRACKTUNE_NX);
         print("U", u, TRACKTUNE_NU);
         step(x, u, next);
@@ -136,11 +149,13 @@ def replay_c(header: Path, folder: Path, x0: np.ndarray) -> tuple[np.ndarray, np
 
 
 def replay_python(policy: AffinePolicy, model: str, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The exported law on our own model loop, knots by time."""
+    """The exported law on our own model loop, knots by time, through a drive that saturates at the
+    policy's limits (the law does not clamp): the states and the applied controls."""
     step = STEPS[model]
+    limits = np.inf if policy.limits is None else policy.limits
     X, U = [np.array(x0, dtype=float)], []
     for k in range(policy.N - 1):
-        U.append(policy.control_at_time(k * policy.dt, X[-1]))
+        U.append(np.clip(policy.control_at_time(k * policy.dt, X[-1]), -limits, limits))
         X.append(step(X[-1], U[-1], policy.dt))
     return np.array(X), np.array(U)
 
@@ -284,11 +299,8 @@ def test_limits_bind_in_the_limited_cases(case):
     if not case.limited:
         return
     lqr = case.doc["controllers"]["lqr"]
-    X, plan_X, plan_U, gains = (np.array(lqr[k]) for k in ("states", "plan_states", "plan_controls", "gains"))
-    law = np.abs(plan_U + np.einsum("kij,kj->ki", gains, X[:-1] - plan_X[:-1]))  # before the clamp
-    assert law[:, 0].max() > LIMITS[0] and law[:, 1].max() > LIMITS[1], "LQR saturates both"
-    commanded = np.abs(np.array(lqr["commands"]))  # the commands: clamped, as the exported law clamps them
-    assert commanded[:, 0].max() == pytest.approx(LIMITS[0]) and commanded[:, 1].max() == pytest.approx(LIMITS[1])
+    commanded = np.abs(np.array(lqr["commands"]))  # on a limited plant: the commands before saturation
+    assert commanded[:, 0].max() > LIMITS[0] and commanded[:, 1].max() > LIMITS[1], "LQR saturates both"
     applied = np.abs(np.array(lqr["controls"]))  # ... and what the robot ran
     assert applied[:, 0].max() == pytest.approx(LIMITS[0]) and applied[:, 1].max() == pytest.approx(LIMITS[1])
     ilqr = np.abs(np.array(case.doc["controllers"]["ilqr"]["controls"]))
@@ -340,10 +352,10 @@ ROBOT_PLANT = {  # everything a real robot adds at once, the limits binding
 @pytest.mark.parametrize("model", ["unicycle3", "diffdrive7"])
 @pytest.mark.parametrize("controller", ["lqr", "ilqr"])
 def test_the_exported_law_on_the_plant_is_the_closed_loop_the_solve_reports(model, controller, tmp_path):
-    """Trial (audit): with limits and actuator lag (or noise) the exported law, which clamps its command,
-    gave J 4.8158 where the solve reported 4.7912 (the solve's plant clamped after the lag). The exported
-    JSON run through the same plant (its own seed: the same noise), fed what the plant lets the robot
-    see, is the solve's closed loop: states, applied controls and commands."""
+    """Audit: with limits and actuator lag (or noise) the exported law, which clamped its command, gave
+    J 4.8158 where the solve reported 4.7912 (the simulated drive saturates after the lag). The law no
+    longer clamps: the exported JSON run through the same plant (its own seed: the same noise), fed what
+    the plant lets the robot see, is the solve's closed loop: states, applied controls and commands."""
     from app.config import Config
     from app.session import plant_spec
 
@@ -362,11 +374,8 @@ def test_the_exported_law_on_the_plant_is_the_closed_loop_the_solve_reports(mode
     np.testing.assert_allclose(commands, ran["commands"], rtol=0, atol=TOL)
     np.testing.assert_allclose(plant.history, ran["controls"], rtol=0, atol=TOL)
     np.testing.assert_allclose(X, ran["states"], rtol=0, atol=TOL)
-    law = np.array(ran["plan_controls"]) + np.einsum(
-        "kij,kj->ki", np.array(ran["gains"]), np.array(ran["states"])[:-1] - np.array(ran["plan_states"])[:-1]
-    )
-    assert np.abs(np.array(ran["commands"])).max(axis=0).tolist() == pytest.approx(list(LIMITS)), "the clamp binds"
-    assert np.abs(law).max() > max(LIMITS) or controller == "ilqr"  # LQR's law asks for more than the limits
+    commanded = np.abs(np.array(ran["commands"])).max(axis=0)
+    assert controller == "ilqr" or np.all(commanded > LIMITS), "LQR's commands go past the limits: the drive saturates"
 
 
 def test_header_compiles_alone_and_included_without_warnings(case, c_folder):

@@ -115,7 +115,11 @@ def test_better_only_beyond_the_stated_threshold(default):
     # audit: LQR ran away (delay 8); iLQR, alone on the path, was "better" on control effort at 10216 against 9419
     assert better(m, {"lqr": 9419.089, "ilqr": 10216.17}, ran_away={"lqr"}) == ""  # no verdict against the values
     assert better(m, {"lqr": 12.0, "ilqr": 3.0}, ran_away={"lqr"}) == "iLQR"
-    assert better(m, {"lqr": 1.0, "ilqr": 3.0, "mpc": 2.0}, ran_away={"lqr"}) == "MPC"  # the others among themselves
+    assert better(m, {"lqr": 9.0, "ilqr": 3.0, "mpc": 2.0}, ran_away={"lqr"}) == "MPC"  # the others among themselves
+    assert better(m, {"lqr": 1.0, "ilqr": 3.0, "mpc": 2.0}, ran_away={"lqr"}) == ""  # ... unless a runaway's is lower
+    nan = float("nan")  # review: the answer depended on the order of a NaN runaway
+    first, second = ({"lqr": nan, "ilqr": 5.0}, {"ilqr": 5.0, "lqr": nan})
+    assert better(m, first, ran_away={"lqr"}) == better(m, second, ran_away={"lqr"}) == "iLQR"
     assert fmt(METRICS["ran_away"], 4 / 1000) == "0.004"  # 4 of 1000 runs ran away: not 0.00
     assert better(m, {"lqr": 0.10001, "ilqr": 0.10003}, threshold=0.0) == "≈"  # they print equal
     gap = 1 - default.ilqr.metrics["rms_position_error"] / default.lqr.metrics["rms_position_error"]
@@ -301,7 +305,9 @@ def test_legend_names_every_controller_and_the_pin():
     assert all(label in html for label in ("reference", "LQR", "iLQR", "MPC", "pinned"))
     # trial: the legend listed MPC, the pin and the Monte Carlo paths when none of them was on screen
     shown = legend_html(("lqr", "ilqr"), pinned=False, monte_carlo=False)
-    assert "iLQR" in shown and "LQR" in shown and not any(x in shown for x in ("MPC", "pinned", "Monte Carlo"))
+    assert "</span>iLQR</span>" in shown and "</span>LQR</span>" in shown  # each controller's own item
+    assert not any(x in shown for x in ("MPC", "pinned", "Monte Carlo"))
+    assert "</span>LQR</span>" not in legend_html(("ilqr",), pinned=False, monte_carlo=False)
 
 
 def test_a_closed_loop_that_ran_away_is_flagged_on_the_dashboard_and_never_better(default):
