@@ -38,7 +38,9 @@ def test_a_box_outside_the_config_refuses_out_of_range_and_keeps_the_last_good_v
     enter(page, box, text, how)
     wait_until(lambda: slider.message.visible, message=f"the refusal under {slider.label}")
     assert slider.label in slider.message.content and allowed in slider.message.content
-    page.get_by_text(f"{slider.label}: {text} is out of range").wait_for()  # as typed (100, not 100.0)
+    said = page.get_by_text(f"{slider.label}: {text} is out of range")  # as typed (100, not 100.0)
+    said.first.wait_for()
+    assert said.count() == 2, "under the box and in the status line (the latest refusal)"
     assert slider.value == good and slider.main.value == good, "the last good value is kept"
     assert box.input_value() == text, "the typed text stays while the box has the focus"
     ARTIFACTS.mkdir(exist_ok=True)
