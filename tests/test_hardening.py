@@ -15,6 +15,7 @@ from viser import UploadedFile
 
 from app.access import FileAccess
 from app.config import Config, ConfigError, load_yaml, parse_yaml, save_yaml
+from app.metrics import plain_markdown
 from app.params import FILE_SHAPE, PARAMS
 from app.session import build_scenario, solve
 
@@ -98,7 +99,7 @@ def test_hostile_upload_changes_nothing_in_the_dashboard(dashboard, name):
     assert d.config == config and d.solution is solution
     # a server path in an uploaded config is refused before it is read (app/access.py)
     expected = "only files inside" if "path file" in name else EXPECTED[name]
-    assert "Not applied" in d.status.content and expected in d.status.content
+    assert "Not applied" in d.status.content and plain_markdown(expected) in d.status.content  # markdown: as text
     assert float(d.controls["cost.Q.x"].main.value) == config["cost.Q.x"]
     assert d.controls["path.shape"].main.value == config["path.shape"]
 
