@@ -53,6 +53,12 @@ def main() -> None:
             page.goto(f"http://127.0.0.1:{server.get_port()}")
             page.wait_for_function("() => !document.body.innerText.includes('Connecting')", timeout=60_000)
             time.sleep(5.0)  # the scene's first frames
+            close = "() => document.querySelectorAll('.mantine-Notification-closeButton').forEach(b => b.click())"
+            for _ in range(30):  # notices (viser's software-WebGL one) off the picture: they animate out
+                page.evaluate(close)
+                if page.locator(".mantine-Notification-root").count() == 0:
+                    break
+                time.sleep(0.5)
             args.out.parent.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(args.out))
             context.close()
