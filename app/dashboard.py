@@ -163,6 +163,7 @@ class Dashboard:
         self.panel.add_checked(*self.checked)  # typed like the settings
         for slider in self.checked:
             slider.on_refused = lambda slider=slider: self._checked_refused(slider)
+            slider.on_corrected = lambda slider=slider: self._checked_corrected(slider)
         with self.panel.tabs.add_tab("File"):
             self.export = gui.add_button("Export YAML", icon=viser.Icon.DOWNLOAD)
             self.upload = gui.add_upload_button("Load YAML", icon=viser.Icon.UPLOAD, mime_type="*/*")
@@ -332,6 +333,12 @@ class Dashboard:
         with self.state.lock:
             self.state.refuse_outside(slider.label, slider.refusal)
             self._render_inputs([])  # the boxes whose refusal is no longer the latest show none
+        self._render_status()
+
+    def _checked_corrected(self, slider: CheckedSlider) -> None:
+        """A good value after a refused one: the status no longer says that refusal."""
+        with self.state.lock:
+            self.state.correct_outside(slider.label)
         self._render_status()
 
     def _render_inputs(self, keys: list[str], keep_text: set[str] = frozenset()) -> None:

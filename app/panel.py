@@ -284,6 +284,7 @@ class CheckedSlider:
         self._good = coerce(param, param.default)
         self._on_change = on_change  # called with each good value taken (outside the lock)
         self.on_refused: Callable[[], None] | None = None  # called after it shows a refusal (set by the dashboard)
+        self.on_corrected: Callable[[], None] | None = None  # called when a good value takes a refusal away (likewise)
         self.refusal = ""  # why the last refused value was refused
         self.revert: Callable[[str], None] | None = None  # show a text in the box (set by the panel)
         self.main = gui.add_slider(self.label, param.min, param.max, param.step, self._good, hint=self._hint())
@@ -371,15 +372,19 @@ class CheckedSlider:
                     self.revert(format_value(self.param, self._good))
                 refused = True
             else:
-                refused = False
-                if self.message.visible:
+                refused, corrected = False, self.message.visible
+                if corrected:
                     self.message.visible = False  # first: whoever sees the new value sees no refusal
                 self._good = value
                 self._show(value)
         # the callbacks outside the lock: they may take the caller's locks
-        if refused and self.on_refused is not None:
-            self.on_refused()
-        elif not refused and self._on_change is not None:
+        if refused:
+            if self.on_refused is not None:
+                self.on_refused()
+            return
+        if corrected and self.on_corrected is not None:
+            self.on_corrected()
+        if self._on_change is not None:
             self._on_change(value)
 
     def _show(self, value: Any) -> None:

@@ -161,6 +161,12 @@ class DashboardState:
         with self.lock:
             self._refuse(ConfigError([(label, why)]), {})
 
+    def correct_outside(self, label: str) -> None:
+        """That control took a good value: where the status still says its refusal, it says nothing."""
+        with self.lock:
+            if self.notice.startswith(f"⚠ Not applied. {reasons_markdown({label: ''})}"):
+                self.notice = ""
+
     def _refuse(self, exc: Exception, changes: dict[str, Any]) -> Outcome:
         errors = error_map(exc)
         self.refused.clear()  # only the latest refusal is marked: older ones do not pile up under their boxes

@@ -78,6 +78,11 @@ def test_a_refusal_outside_the_config_and_a_settings_refusal_replace_each_other(
     dt.commit("0")
     assert dt.message.visible and not d.tune.trials.message.visible
     assert d.speed.value == 1.0 and d.config["dt"] == 0.1, "nothing refused was applied"
+    # re-trial: a good speed after a refused one took the mark away but the status still said the refusal
+    d.speed.commit("100")
+    assert "speed ×" in d.status.content and "Not applied" in d.status.content
+    d.speed.commit("2")
+    assert d.speed.value == 2.0 and not d.speed.message.visible and "Not applied" not in d.status.content
 
 
 def test_pin_is_an_undo_step(dashboard):
