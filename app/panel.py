@@ -303,26 +303,23 @@ class CheckedSlider:
         """A new upper bound and step (the playback time: the run's duration and dt); a value beyond it
         goes back to the lower bound (the start of the new run)."""
         with self._lock:
-            self.param = replace(self.param, max=high, step=step)
-            self.main.max, self.main.step, self.main.hint = high, step, self._hint()
+            if (high, step) != (self.param.max, self.param.step):  # every solve asks; the GUI hears of changes only
+                self.param = replace(self.param, max=high, step=step)
+                self.main.max, self.main.step, self.main.hint = high, step, self._hint()
             moved = self._good > high
             if moved:
-                self._good = self.param.min
-                self._show(self._good)
-        if moved and self._on_change is not None:
-            self._on_change(self.param.min)
+                self._keep(self.param.min)
+        if moved:
+            self._changed_to(self.param.min)
 
     def advance(self, by: float) -> bool:
         """Move the value `by` up, to the upper bound at most (a playback step: read and written under
         the lock, so a `set_range` between cannot make it refuse); whether it is at the bound."""
         with self._lock:
             value = min(self._good + by, self.param.max)
-            self._good = value
-            self._show(value)
-            at_end = value >= self.param.max
-        if self._on_change is not None:
-            self._on_change(value)
-        return at_end
+            self._keep(value)
+        self._changed_to(value)
+        return value >= self.param.max
 
     def clear_refusal(self) -> None:
         """Take the refusal mark away (a later refusal elsewhere is the one marked)."""
@@ -375,8 +372,7 @@ class CheckedSlider:
                 refused, corrected = False, self.message.visible
                 if corrected:
                     self.message.visible = False  # first: whoever sees the new value sees no refusal
-                self._good = value
-                self._show(value)
+                self._keep(value)
         # the callbacks outside the lock: they may take the caller's locks
         if refused:
             if self.on_refused is not None:
@@ -384,6 +380,15 @@ class CheckedSlider:
             return
         if corrected and self.on_corrected is not None:
             self.on_corrected()
+        self._changed_to(value)
+
+    def _keep(self, value: Any) -> None:
+        """Take `value` as the last good one and show it (under the lock)."""
+        self._good = value
+        self._show(value)
+
+    def _changed_to(self, value: Any) -> None:
+        """Tell `on_change` (outside the lock: it may take the caller's locks)."""
         if self._on_change is not None:
             self._on_change(value)
 
